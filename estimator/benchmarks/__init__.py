@@ -1,0 +1,1 @@
+"""Benchmarks behind ``estimator bench``: each module has ``run(quick: bool) -> dict`` of figures."""

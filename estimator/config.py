@@ -1,0 +1,301 @@
+"""Configuration: TOML (stdlib tomllib) -> frozen dataclasses -> the kernels' params array.
+
+This module is the single source of truth for every parameter and its default. Validation errors are
+one line and name the key and what was expected; an unknown key is an error.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimator.errors import ConfigError
+from estimator.kernels.slots import N_PARAMS, Mode, P
+
+EXAMPLE_CONFIG = Path(__file__).resolve().parent / "data" / "estimator.toml"
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """[vehicle]: the car (defaults: the seed paper's Table 1, track misprint 15 m fixed to 1.5 m)."""
+
+    mass_kg: float = 1159.0
+    lf_m: float = 1.04
+    lr_m: float = 1.56
+    track_m: float = 1.5
+    cg_height_m: float = 0.5
+    yaw_inertia_kgm2: float = 1750.0
+    wheel_radius_m: float = 0.30
+    wheel_inertia_kgm2: float = 1.2
+    steering_ratio: float = 16.0
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """[can]: the python-can bus."""
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = 500000
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """[estimator]: the loop."""
+
+    mode: str = "robust"  # paper | coupled | robust
+    rate_hz: float = 100.0  # 1 .. 1000
+    timeout_factor: float = 3.0  # a message times out after this many of its DBC cycle times
+    bad_frames_to_invalid: int = 5  # consecutive rejected frames that mark an input invalid
+    state_file: str = ""  # "" -> $STATE_DIRECTORY/estimator-state.json, or no persistence if unset
+    save_interval_s: float = 60.0
+    prior_variance_inflation: float = 4.0  # restored stiffness variance is multiplied by this
+
+
+@dataclass(frozen=True)
+class TuningConfig:
+    """[tuning]: filter parameters (SI; the unit is in every name)."""
+
+    motor_torque_constant_nm_per_a: float = 1.5
+    friction_coefficient: float = 1.0
+    gravity_mps2: float = 9.81
+    relaxation_length_m: float = 0.4
+    min_speed_mps: float = 3.0
+    force_observer_cutoff_rad_s: float = 60.0
+    beta_lpf_time_constant_s: float = 0.03
+    rls_forgetting: float = 0.995
+    rls_p0: float = 1.0e8
+    stiffness_min_n_per_rad: float = 2000.0
+    stiffness_max_n_per_rad: float = 120000.0
+    stiffness_init_n_per_rad: float = 30000.0
+    gate_steer_rad: float = 0.005
+    gate_yaw_rate_rad_s: float = 0.02
+    gate_lat_accel_mps2: float = 0.5
+    dd1_q_beta_rad: float = 0.01
+    dd1_q_yaw_rate_rad_s: float = 0.05
+    dd1_q_force_n: float = 500.0
+    dd1_q_stiffness_n_per_rad: float = 2000.0
+    dd1_r_yaw_rate_rad_s: float = 0.005
+    dd1_r_force_n: float = 150.0
+    dd1_r_stiffness_n_per_rad: float = 1000.0
+    dd1_p0_beta_rad: float = 0.05
+    valid_stiffness_rel_std: float = 0.10
+    valid_beta_std_rad: float = 0.01
+    valid_excitation_hold_s: float = 2.0
+    robust_q_beta_rad: float = 0.01
+    robust_q_stiffness_rel: float = 0.05
+    robust_q_gyro_bias_rad_s: float = 1.0e-4
+    robust_r_force_rel: float = 0.03
+    robust_r_force_abs_n: float = 30.0
+    robust_friction_utilisation: float = 0.7
+    robust_p0_stiffness_rel: float = 0.5
+    robust_p0_gyro_bias_rad_s: float = 0.005
+    robust_spare_0: float = 0.0
+    robust_spare_1: float = 0.0
+    robust_spare_2: float = 0.0
+    robust_spare_3: float = 0.0
+
+
+# TuningConfig field -> params slot (values are SI already).
+_TUNING_SLOTS: dict[str, P] = {
+    "motor_torque_constant_nm_per_a": P.MOTOR_TORQUE_CONSTANT,
+    "friction_coefficient": P.FRICTION_COEFFICIENT,
+    "gravity_mps2": P.GRAVITY,
+    "relaxation_length_m": P.RELAXATION_LENGTH,
+    "min_speed_mps": P.MIN_SPEED,
+    "force_observer_cutoff_rad_s": P.FORCE_OBSERVER_CUTOFF,
+    "beta_lpf_time_constant_s": P.BETA_LPF_TIME_CONSTANT,
+    "rls_forgetting": P.RLS_FORGETTING,
+    "rls_p0": P.RLS_P0,
+    "stiffness_min_n_per_rad": P.STIFFNESS_MIN,
+    "stiffness_max_n_per_rad": P.STIFFNESS_MAX,
+    "stiffness_init_n_per_rad": P.STIFFNESS_INIT,
+    "gate_steer_rad": P.GATE_STEER,
+    "gate_yaw_rate_rad_s": P.GATE_YAW_RATE,
+    "gate_lat_accel_mps2": P.GATE_LAT_ACCEL,
+    "dd1_q_beta_rad": P.DD1_Q_BETA,
+    "dd1_q_yaw_rate_rad_s": P.DD1_Q_YAW_RATE,
+    "dd1_q_force_n": P.DD1_Q_FORCE,
+    "dd1_q_stiffness_n_per_rad": P.DD1_Q_STIFFNESS,
+    "dd1_r_yaw_rate_rad_s": P.DD1_R_YAW_RATE,
+    "dd1_r_force_n": P.DD1_R_FORCE,
+    "dd1_r_stiffness_n_per_rad": P.DD1_R_STIFFNESS,
+    "dd1_p0_beta_rad": P.DD1_P0_BETA,
+    "valid_stiffness_rel_std": P.VALID_STIFFNESS_REL_STD,
+    "valid_beta_std_rad": P.VALID_BETA_STD,
+    "valid_excitation_hold_s": P.VALID_EXCITATION_HOLD,
+    "robust_q_beta_rad": P.ROBUST_Q_BETA,
+    "robust_q_stiffness_rel": P.ROBUST_Q_STIFFNESS_REL,
+    "robust_q_gyro_bias_rad_s": P.ROBUST_Q_GYRO_BIAS,
+    "robust_r_force_rel": P.ROBUST_R_FORCE_REL,
+    "robust_r_force_abs_n": P.ROBUST_R_FORCE_ABS,
+    "robust_friction_utilisation": P.ROBUST_FRICTION_UTILISATION,
+    "robust_p0_stiffness_rel": P.ROBUST_P0_STIFFNESS_REL,
+    "robust_p0_gyro_bias_rad_s": P.ROBUST_P0_GYRO_BIAS,
+    "robust_spare_0": P.ROBUST_SPARE_0,
+    "robust_spare_1": P.ROBUST_SPARE_1,
+    "robust_spare_2": P.ROBUST_SPARE_2,
+    "robust_spare_3": P.ROBUST_SPARE_3,
+}
+
+_VEHICLE_SLOTS: dict[str, P] = {
+    "mass_kg": P.MASS,
+    "lf_m": P.LF,
+    "lr_m": P.LR,
+    "track_m": P.TRACK,
+    "cg_height_m": P.CG_HEIGHT,
+    "yaw_inertia_kgm2": P.YAW_INERTIA,
+    "wheel_radius_m": P.WHEEL_RADIUS,
+    "wheel_inertia_kgm2": P.WHEEL_INERTIA,
+    "steering_ratio": P.STEERING_RATIO,
+}
+
+# Keys whose value may be zero or negative; every other number must be > 0.
+_MAY_BE_ZERO = {"robust_spare_0", "robust_spare_1", "robust_spare_2", "robust_spare_3"}
+_MODES = {m.name.lower(): m for m in Mode}
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration."""
+
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    can: CanConfig = field(default_factory=CanConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    tuning: TuningConfig = field(default_factory=TuningConfig)
+
+    @property
+    def mode(self) -> Mode:
+        return _MODES[self.estimator.mode]
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.estimator.rate_hz
+
+    def with_mode(self, mode: str) -> "Config":
+        """A copy with another estimator mode (validated)."""
+        return from_dict(_as_dict(self) | {"estimator": _as_dict(self.estimator) | {"mode": mode}})
+
+    def with_values(self, section: str, **values: Any) -> "Config":
+        """A copy with some keys of one section replaced (validated)."""
+        current = _as_dict(self)
+        current[section] = current[section] | values
+        return from_dict(current)
+
+    def to_params(self) -> np.ndarray:
+        """The kernels' params array [N_PARAMS], SI."""
+        params = np.zeros(N_PARAMS, dtype=np.float64)
+        params[P.MODE] = float(self.mode)
+        params[P.DT] = self.period_s
+        for key, slot in _VEHICLE_SLOTS.items():
+            params[slot] = getattr(self.vehicle, key)
+        for key, slot in _TUNING_SLOTS.items():
+            params[slot] = getattr(self.tuning, key)
+        return params
+
+
+def _as_dict(obj: Any) -> dict[str, Any]:
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+
+
+_SECTIONS = {"vehicle": VehicleConfig, "can": CanConfig, "estimator": EstimatorConfig, "tuning": TuningConfig}
+
+
+def _check_section(name: str, cls: type, values: Any) -> Any:
+    if not isinstance(values, dict):
+        raise ConfigError(f"[{name}]: expected a table, got {type(values).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    for key in values:
+        if key not in known:
+            raise ConfigError(f"[{name}] {key}: unknown key (expected one of: {', '.join(known)})")
+    checked = {}
+    for key, value in values.items():
+        default = known[key].default
+        where = f"[{name}] {key}"
+        if isinstance(default, bool) or isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a {type(default).__name__}, got {value!r}")
+        if isinstance(default, str):
+            if not isinstance(value, str):
+                raise ConfigError(f"{where}: expected a string, got {value!r}")
+        elif isinstance(default, int) and not isinstance(default, bool):
+            if not isinstance(value, int):
+                raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        elif isinstance(default, float):
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+            value = float(value)
+            if key not in _MAY_BE_ZERO and value <= 0.0:
+                raise ConfigError(f"{where}: expected a number > 0, got {value!r}")
+        checked[key] = value
+    return cls(**checked)
+
+
+def _check_ranges(cfg: Config) -> None:
+    est, tun, veh = cfg.estimator, cfg.tuning, cfg.vehicle
+    if est.mode not in _MODES:
+        raise ConfigError(f"[estimator] mode: expected one of {', '.join(_MODES)}, got {est.mode!r}")
+    if not 1.0 <= est.rate_hz <= 1000.0:
+        raise ConfigError(f"[estimator] rate_hz: expected 1 .. 1000 Hz, got {est.rate_hz!r}")
+    if est.bad_frames_to_invalid < 1:
+        raise ConfigError(f"[estimator] bad_frames_to_invalid: expected >= 1, got {est.bad_frames_to_invalid!r}")
+    if est.timeout_factor < 1.0:
+        raise ConfigError(f"[estimator] timeout_factor: expected >= 1, got {est.timeout_factor!r}")
+    if est.prior_variance_inflation < 1.0:
+        raise ConfigError(f"[estimator] prior_variance_inflation: expected >= 1, got {est.prior_variance_inflation!r}")
+    if not 0.9 < tun.rls_forgetting <= 1.0:
+        raise ConfigError(f"[tuning] rls_forgetting: expected a forgetting factor in (0.9, 1], got {tun.rls_forgetting!r}")
+    if tun.stiffness_min_n_per_rad >= tun.stiffness_max_n_per_rad:
+        raise ConfigError("[tuning] stiffness_min_n_per_rad: expected < stiffness_max_n_per_rad, got "
+                          f"{tun.stiffness_min_n_per_rad!r} >= {tun.stiffness_max_n_per_rad!r}")
+    if not tun.stiffness_min_n_per_rad <= tun.stiffness_init_n_per_rad <= tun.stiffness_max_n_per_rad:
+        raise ConfigError(f"[tuning] stiffness_init_n_per_rad: expected within [stiffness_min_n_per_rad, "
+                          f"stiffness_max_n_per_rad], got {tun.stiffness_init_n_per_rad!r}")
+    if veh.steering_ratio < 1.0:
+        raise ConfigError(f"[vehicle] steering_ratio: expected >= 1, got {veh.steering_ratio!r}")
+    if est.bad_frames_to_invalid > 100:
+        raise ConfigError(f"[estimator] bad_frames_to_invalid: expected <= 100, got {est.bad_frames_to_invalid!r}")
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """Validate a parsed TOML document into a Config (raises ConfigError with a one-line message)."""
+    for name in data:
+        if name not in _SECTIONS:
+            raise ConfigError(f"[{name}]: unknown section (expected one of: {', '.join(_SECTIONS)})")
+    sections = {name: _check_section(name, cls, data.get(name, {})) for name, cls in _SECTIONS.items()}
+    cfg = Config(**sections)
+    _check_ranges(cfg)
+    return cfg
+
+
+def load(path: str | Path) -> Config:
+    """Read and validate a TOML config file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    try:
+        return from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def default() -> Config:
+    """The built-in defaults (the same values as the shipped example config)."""
+    return Config()
+
+
+def default_params(mode: Mode | str = Mode.ROBUST, **vehicle: float) -> np.ndarray:
+    """Params array for tests and benchmarks: defaults, a mode, optional [vehicle] overrides."""
+    cfg = Config(vehicle=dataclasses.replace(VehicleConfig(), **vehicle))
+    name = mode.name.lower() if isinstance(mode, Mode) else mode
+    return cfg.with_mode(name).to_params()
