@@ -179,7 +179,7 @@ class Config:
 
     def with_mode(self, mode: str) -> "Config":
         """A copy with another estimator mode (validated)."""
-        return from_dict(_as_dict(self) | {"estimator": _as_dict(self.estimator) | {"mode": mode}})
+        return self.with_values("estimator", mode=mode)
 
     def with_values(self, section: str, **values: Any) -> "Config":
         """A copy with some keys of one section replaced (validated)."""
@@ -200,7 +200,8 @@ class Config:
 
 
 def _as_dict(obj: Any) -> dict[str, Any]:
-    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+    """A dataclass as a plain (nested) dict, as TOML would give it."""
+    return dataclasses.asdict(obj)
 
 
 _SECTIONS = {"vehicle": VehicleConfig, "can": CanConfig, "estimator": EstimatorConfig, "tuning": TuningConfig}
