@@ -1,0 +1,89 @@
+"""``estimator bench``: every speed figure of the project, measured in one run, with the ratios.
+
+Each benchmark module in ``estimator.benchmarks`` returns a dict of figures; this command runs them in
+order, prints one table (with the goal of each figure) and, with ``--json``, one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+# module -> what it measures
+SUITES = {
+    "kernels": "numba kernels: DD1 step, cycle step, batch, compile/cache start-up, numpy and filterpy peers",
+    "loop": "daemon cycle on python-can's virtual bus: back-to-back, CPU at 100 Hz, misses at 1 kHz, naive codec",
+    "replay": "replay throughput from a pre-parsed log",
+}
+
+# figure -> (unit, goal text, check) ; check(figures) -> bool or None when the figure is missing
+GOALS = {
+    "dd1_step_us": ("us", "<= 5", lambda f: f["dd1_step_us"] <= 5.0),
+    "dd1_numpy_over_numba": ("x", ">= 25", lambda f: f["dd1_numpy_over_numba"] >= 25.0),
+    "ukf_filterpy_over_dd1": ("x", ">= 40", lambda f: f["ukf_filterpy_over_dd1"] >= 40.0),
+    "batch_1h_s": ("s", "<= 2.5", lambda f: f["batch_1h_s"] <= 2.5),
+    "cached_first_call_s": ("s", "<= 0.5", lambda f: f["cached_first_call_s"] <= 0.5),
+    "cycle_us": ("us", "<= 70", lambda f: f["cycle_us"] <= 70.0),
+    "naive_over_hot_cycle": ("x", ">= 2", lambda f: f["naive_over_hot_cycle"] >= 2.0),
+    "cpu_pct_100hz": ("%", "<= 4", lambda f: f["cpu_pct_100hz"] <= 4.0),
+    "miss_pct_1khz": ("%", "<= 0.5", lambda f: f["miss_pct_1khz"] <= 0.5),
+    "replay_cycles_per_s": ("1/s", ">= 35000", lambda f: f["replay_cycles_per_s"] >= 35000.0),
+    "cycle_step_us": ("us", "", None),
+    "dd1_numpy_step_us": ("us", "", None),
+    "ukf_filterpy_step_us": ("us", "", None),
+    "cold_compile_s": ("s", "", None),
+    "naive_cycle_us": ("us", "", None),
+}
+
+
+def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
+    parser = sub.add_parser(name, help="measure the speed figures (medians) and print them with their goals",
+                            description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, noisier figures)")
+    parser.add_argument("--only", choices=sorted(SUITES), action="append",
+                        help="run only this suite (repeatable)")
+    parser.set_defaults(func=run)
+
+
+def add_ratios(figures: dict[str, float]) -> None:
+    """Derived ratios, computed from figures measured in this same run."""
+    pairs = {
+        "dd1_numpy_over_numba": ("dd1_numpy_step_us", "dd1_step_us"),
+        "ukf_filterpy_over_dd1": ("ukf_filterpy_step_us", "dd1_step_us"),
+        "naive_over_hot_cycle": ("naive_cycle_us", "cycle_us"),
+    }
+    for ratio, (slow, fast) in pairs.items():
+        if slow in figures and fast in figures and figures[fast] > 0:
+            figures[ratio] = figures[slow] / figures[fast]
+
+
+def measure(suites: list[str], quick: bool) -> dict[str, float]:
+    figures: dict[str, float] = {}
+    for suite in suites:
+        module = importlib.import_module(f"estimator.benchmarks.{suite}")
+        figures.update(module.run(quick=quick))
+    add_ratios(figures)
+    return figures
+
+
+def format_table(figures: dict[str, float]) -> str:
+    lines = [f"{'figure':28} {'value':>12}  {'unit':4} {'goal':>9}  met"]
+    for key in sorted(figures):
+        value = figures[key]
+        unit, goal, check = GOALS.get(key, ("", "", None))
+        met = "" if check is None else ("yes" if check(figures) else "NO")
+        lines.append(f"{key:28} {value:12.4g}  {unit:4} {goal:>9}  {met}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    suites = args.only or list(SUITES)
+    figures = measure(suites, args.quick)
+    if args.json:
+        json.dump(figures, sys.stdout, indent=2, sort_keys=True)
+        sys.stdout.write("\n")
+    else:
+        print(format_table(figures))
+    return 0
