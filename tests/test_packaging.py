@@ -1,0 +1,31 @@
+"""The wheel carries its package data, and both console scripts are declared."""
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_wheel_ships_dbcs_example_config_and_vehicles(tmp_path):
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                    "-w", str(tmp_path), str(REPO)], check=True)
+    (wheel,) = tmp_path.glob("*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for required in ("estimator/dbc/vehicle.dbc", "estimator/dbc/estimator.dbc", "estimator/data/estimator.toml",
+                     "firmware_sim/vehicles/default.toml", "firmware_sim/vehicles/heavy.toml"):
+        assert required in names, f"{required} missing from {wheel.name}"
+
+
+def test_console_scripts_declared():
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert project["scripts"] == {"estimator": "estimator.cli:main", "firmware-sim": "firmware_sim.cli:main"}
+
+
+def test_example_config_is_the_systemd_one_and_valid():
+    from estimator import config
+
+    example = REPO / "systemd" / "estimator.toml"
+    assert example.resolve() == config.EXAMPLE_CONFIG
+    assert config.load(example) == config.default()
