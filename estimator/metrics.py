@@ -1,0 +1,340 @@
+"""Accuracy of the estimates against firmware_sim ground truth.
+
+Everything is evaluated on the truth's time grid (100 Hz), with the estimate a consumer would hold at each
+truth sample (the last published value at or before it: zero-order hold). The windows are defined from the
+truth only, and their definitions are written into the report:
+
+* excited: ``|a_y| > 0.5 m/s^2`` or ``|delta_f| > 0.005 rad``, and ``v_x`` above 3 m/s;
+* excitation start: the first excited sample ("steering starts");
+* beta window: excited samples from 1 s after the excitation start;
+* stiffness window: every sample from 1 s after the excitation start, except each recovery period (from a
+  stiffness change until 1 s after excitation resumes after it), which the convergence figures cover;
+* straight sections: runs of at least 1 s with no excitation within 0.5 s of them.
+
+Errors: ``e_beta = beta_est - beta_true`` [deg]; ``e_C = (C_est - C_true) / C_true`` [%].
+Convergence time: from a reference instant, the time until ``|e_C|`` enters 10 % and stays there until the
+next stiffness change (or the end of the run). Drift: the largest change of the estimate within a straight
+section, relative to its value at the section's start [%].
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from estimator.errors import EstimatorError
+from estimator.kernels.slots import OUT
+
+# window thresholds (truth)
+EXCITED_LAT_ACCEL_MPS2 = 0.5  # [m/s^2]
+EXCITED_STEER_RAD = 0.005  # [rad] road-wheel angle
+MIN_SPEED_MPS = 3.0  # [m/s]
+SETTLE_S = 1.0  # [s] after the excitation starts (and resumes after a change)
+STRAIGHT_MARGIN_S = 0.5  # [s] no excitation this close to a straight section
+STRAIGHT_MIN_S = 1.0  # [s]
+CONVERGED_PCT = 10.0  # [%]
+# a stiffness change: a step in mu, or a jump of the true stiffness within one truth sample
+MU_STEP = 0.02  # [-]
+STIFFNESS_STEP_REL = 0.02  # [-] per truth sample
+EVENT_MERGE_S = 0.5  # [s] steps closer than this are one change
+
+WINDOW_DEFINITIONS = {
+    "excited": f"|a_y| > {EXCITED_LAT_ACCEL_MPS2} m/s^2 or |delta_f| > {EXCITED_STEER_RAD} rad (truth), "
+               f"and v_x > {MIN_SPEED_MPS} m/s",
+    "excitation_start": "first excited truth sample (steering starts)",
+    "beta": f"excited samples from {SETTLE_S} s after the excitation start; e = beta_est - beta_true [deg]",
+    "stiffness": f"all samples with v_x > {MIN_SPEED_MPS} m/s from {SETTLE_S} s after the excitation start, "
+                 f"without the recovery periods (stiffness change -> {SETTLE_S} s after excitation resumes); "
+                 "e = (C_est - C_true) / C_true [%]",
+    "stiffness_change": f"|delta mu| > {MU_STEP} or |delta C_true| / C_true > {STIFFNESS_STEP_REL} within one truth "
+                        f"sample; steps closer than {EVENT_MERGE_S} s merged",
+    "convergence": f"time from the reference until |e_C| <= {CONVERGED_PCT} % and stays so until the next change "
+                   "or the end; reference = excitation start, or the change and the resumed excitation after it",
+    "straight": f"runs of >= {STRAIGHT_MIN_S} s with no excited sample within {STRAIGHT_MARGIN_S} s; drift = max "
+                "|C_est(t) - C_est(t0)| / C_est(t0) inside the run [%]",
+}
+
+
+@dataclass
+class Estimates:
+    """Estimator outputs over time, in the units of the output DBC (deg, N/rad); t [s] on the log's clock."""
+
+    t: np.ndarray
+    beta_deg: np.ndarray
+    beta_raw_deg: np.ndarray
+    beta_std_deg: np.ndarray
+    cf: np.ndarray  # [N/rad] per tire
+    cr: np.ndarray
+    cf_std: np.ndarray
+    cr_std: np.ndarray
+    cf_valid: np.ndarray  # bool
+    cr_valid: np.ndarray
+    beta_valid: np.ndarray
+
+    @classmethod
+    def from_outputs(cls, t: np.ndarray, outputs: np.ndarray) -> "Estimates":
+        """From the kernels' OUT rows [n, N_OUTPUTS] (SI, rad) at times t [s]."""
+        outputs = np.asarray(outputs, dtype=np.float64)
+        return cls(
+            t=np.asarray(t, dtype=np.float64),
+            beta_deg=np.degrees(outputs[:, OUT.BETA]),
+            beta_raw_deg=np.degrees(outputs[:, OUT.BETA_RAW]),
+            beta_std_deg=np.degrees(outputs[:, OUT.BETA_STD]),
+            cf=outputs[:, OUT.CF].copy(), cr=outputs[:, OUT.CR].copy(),
+            cf_std=outputs[:, OUT.CF_STD].copy(), cr_std=outputs[:, OUT.CR_STD].copy(),
+            cf_valid=outputs[:, OUT.CF_VALID] > 0.5, cr_valid=outputs[:, OUT.CR_VALID] > 0.5,
+            beta_valid=outputs[:, OUT.BETA_VALID] > 0.5,
+        )
+
+    @classmethod
+    def from_frames(cls, timestamps: np.ndarray, ids: np.ndarray, data: np.ndarray,
+                    dbc_path: str | Path | None = None) -> "Estimates":
+        """Decode EST_STIFFNESS / EST_SIDESLIP frames (cantools) into estimates, one row per EST_SIDESLIP.
+
+        Each row carries the latest EST_STIFFNESS at or before it. Other frames are ignored.
+        """
+        import cantools
+
+        if dbc_path is None:
+            from estimator.dbc import ESTIMATOR_DBC as dbc_path
+        db = cantools.database.load_file(str(dbc_path))
+        stiffness = db.get_message_by_name("EST_STIFFNESS")
+        sideslip = db.get_message_by_name("EST_SIDESLIP")
+        rows: list[tuple[float, ...]] = []
+        last_c = (math.nan, math.nan, math.nan, math.nan, 0.0, 0.0)
+        for t, can_id, payload in zip(np.asarray(timestamps).tolist(), np.asarray(ids).tolist(),
+                                      np.asarray(data, dtype=np.uint8)):
+            if can_id == stiffness.frame_id:
+                s = stiffness.decode(payload.tobytes(), decode_choices=False)
+                last_c = (s["CF"], s["CR"], s["CF_STD"], s["CR_STD"], s["CF_VALID"], s["CR_VALID"])
+            elif can_id == sideslip.frame_id:
+                s = sideslip.decode(payload.tobytes(), decode_choices=False)
+                rows.append((t, s["BETA"], s["BETA_RAW"], s["BETA_STD"], *last_c, s["BETA_VALID"]))
+        if not rows:
+            raise EstimatorError("no EST_SIDESLIP frame among the frames given")
+        a = np.asarray(rows, dtype=np.float64)
+        return cls(t=a[:, 0], beta_deg=a[:, 1], beta_raw_deg=a[:, 2], beta_std_deg=a[:, 3],
+                   cf=a[:, 4], cr=a[:, 5], cf_std=a[:, 6], cr_std=a[:, 7],
+                   cf_valid=a[:, 8] > 0.5, cr_valid=a[:, 9] > 0.5, beta_valid=a[:, 10] > 0.5)
+
+
+def load_truth(path: str | Path) -> dict[str, np.ndarray]:
+    """The firmware_sim truth CSV as a dict of float arrays (one per column)."""
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8") as handle:
+            reader = csv.reader(handle)
+            header = next(reader)
+            rows = [row for row in reader if row]
+    except (OSError, StopIteration) as exc:
+        raise EstimatorError(f"{path}: cannot read truth CSV: {exc}") from exc
+    try:
+        values = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(header))
+    except ValueError as exc:
+        raise EstimatorError(f"{path}: truth CSV is not a table of numbers: {exc}") from exc
+    truth = {name.strip(): values[:, i] for i, name in enumerate(header)}
+    for column in ("t", "beta_deg", "cf_n_per_rad", "cr_n_per_rad"):
+        if column not in truth:
+            raise EstimatorError(f"{path}: truth CSV lacks the column {column!r}")
+    return truth
+
+
+def _lateral_accel(truth: dict[str, np.ndarray]) -> np.ndarray:
+    """a_y [m/s^2] from the truth (its own column, else dv_y/dt + v_x gamma)."""
+    if "ay_mps2" in truth:
+        return truth["ay_mps2"]
+    t = truth["t"]
+    return np.gradient(truth["vy_mps"], t) + truth["vx_mps"] * np.radians(truth["yaw_rate_deg_s"])
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) index pairs of the True runs of a boolean array."""
+    padded = np.concatenate(([False], mask, [False])).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return list(zip(edges[0::2].tolist(), edges[1::2].tolist()))
+
+
+def _dilate(mask: np.ndarray, samples: int) -> np.ndarray:
+    if samples <= 0 or not mask.any():
+        return mask.copy()
+    kernel = np.ones(2 * samples + 1)
+    return np.convolve(mask.astype(np.float64), kernel, mode="same") > 0.5
+
+
+def _hold(est_t: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Zero-order hold of an estimate series onto times t (NaN before the first estimate)."""
+    index = np.searchsorted(est_t, t + 1e-9, side="right") - 1
+    held = np.asarray(values, dtype=np.float64)[np.clip(index, 0, None)]
+    held[index < 0] = np.nan
+    return held
+
+
+def stiffness_changes(truth: dict[str, np.ndarray]) -> list[float]:
+    """Times [s] of road / stiffness changes in the truth (see WINDOW_DEFINITIONS['stiffness_change'])."""
+    t = truth["t"]
+    jump = np.zeros(t.shape[0] - 1, dtype=bool)
+    if "mu" in truth:
+        jump |= np.abs(np.diff(truth["mu"])) > MU_STEP
+    for column in ("cf_n_per_rad", "cr_n_per_rad"):
+        c = truth[column]
+        jump |= np.abs(np.diff(c)) > STIFFNESS_STEP_REL * np.maximum(np.abs(c[:-1]), 1.0)
+    events: list[float] = []
+    for i in np.flatnonzero(jump).tolist():
+        if not events or t[i + 1] - events[-1] > EVENT_MERGE_S:
+            events.append(float(t[i + 1]))
+    return events
+
+
+def _error_stats(error: np.ndarray) -> dict[str, float | None]:
+    if error.size == 0:
+        return {"bias": None, "mean_abs": None, "max_abs": None}
+    return {"bias": float(np.mean(error)), "mean_abs": float(np.mean(np.abs(error))),
+            "max_abs": float(np.max(np.abs(error)))}
+
+
+def _round(value: float | None, digits: int = 4) -> float | None:
+    return None if value is None or not math.isfinite(value) else round(float(value), digits)
+
+
+def _convergence_time(t: np.ndarray, within: np.ndarray, start: int, stop: int) -> float | None:
+    """Seconds from t[start] until `within` holds for good on [start, stop); None if it never does."""
+    segment = within[start:stop]
+    if segment.size == 0 or not segment[-1]:
+        return None
+    outside = np.flatnonzero(~segment)
+    first_good = start if outside.size == 0 else start + int(outside[-1]) + 1
+    return float(t[first_good] - t[start])
+
+
+def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
+    """All accuracy figures of one run (a JSON-ready dict; units in the key names)."""
+    t = np.asarray(truth["t"], dtype=np.float64)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.01
+    vx = truth.get("vx_mps", np.full(t.shape, np.inf))
+    steer = truth.get("steer_rad", np.zeros(t.shape))
+    moving = vx > MIN_SPEED_MPS
+    excited = ((np.abs(_lateral_accel(truth)) > EXCITED_LAT_ACCEL_MPS2) | (np.abs(steer) > EXCITED_STEER_RAD)) & moving
+    has_estimate = t >= est.t[0] - 1e-9
+    report: dict = {"windows": dict(WINDOW_DEFINITIONS), "duration_s": _round(float(t[-1] - t[0]), 3)}
+    excited_idx = np.flatnonzero(excited)
+    if excited_idx.size == 0:
+        report["excitation_start_s"] = None
+        report["note"] = "no excitation in the truth: only drift is evaluated"
+        excitation_start = math.inf
+    else:
+        excitation_start = float(t[excited_idx[0]])
+        report["excitation_start_s"] = _round(excitation_start, 3)
+    settled = t >= excitation_start + SETTLE_S
+
+    # beta over the excited windows
+    beta_true = truth["beta_deg"]
+    beta_mask = excited & settled & has_estimate
+    beta = {}
+    for name, series in (("", est.beta_deg), ("raw_", est.beta_raw_deg)):
+        error = _hold(est.t, series, t)[beta_mask] - beta_true[beta_mask]
+        beta[f"{name}rms_deg"] = _round(float(np.sqrt(np.mean(error ** 2))) if error.size else None)
+        beta[f"{name}max_deg"] = _round(float(np.max(np.abs(error))) if error.size else None)
+    beta["samples"] = int(beta_mask.sum())
+    beta["valid_fraction"] = _round(float(np.mean(_hold(est.t, est.beta_valid, t)[beta_mask] > 0.5))
+                                    if beta_mask.any() else None, 3)
+    report["beta"] = beta
+
+    # stiffness: changes, recovery periods, errors, convergence
+    events = stiffness_changes(truth)
+    report["stiffness_changes_s"] = [_round(e, 3) for e in events]
+    recovery = np.zeros(t.shape, dtype=bool)
+    resumes: list[float | None] = []
+    for event in events:
+        after = np.flatnonzero(excited & (t >= event))
+        resume = float(t[after[0]]) if after.size else None
+        resumes.append(resume)
+        recovery |= (t >= event) & (t < (resume + SETTLE_S if resume is not None else math.inf))
+    stiffness_mask = settled & moving & has_estimate & ~recovery
+    boundaries = [excitation_start] + events
+    convergence = []
+    for axle, values, valid, column in (("cf", est.cf, est.cf_valid, "cf_n_per_rad"),
+                                        ("cr", est.cr, est.cr_valid, "cr_n_per_rad")):
+        c_true = truth[column]
+        c_est = _hold(est.t, values, t)
+        error_pct = 100.0 * (c_est - c_true) / c_true
+        stats = _error_stats(error_pct[stiffness_mask])
+        report[axle] = {
+            "bias_pct": _round(stats["bias"], 3), "mean_abs_pct": _round(stats["mean_abs"], 3),
+            "max_abs_pct": _round(stats["max_abs"], 3), "samples": int(stiffness_mask.sum()),
+            "valid_fraction": _round(float(np.mean(_hold(est.t, valid, t)[stiffness_mask] > 0.5))
+                                     if stiffness_mask.any() else None, 3),
+        }
+        within = np.abs(np.nan_to_num(error_pct, nan=np.inf)) <= CONVERGED_PCT
+        for k, reference in enumerate(boundaries):
+            if not math.isfinite(reference):
+                continue
+            stop_time = boundaries[k + 1] if k + 1 < len(boundaries) else math.inf
+            start = int(np.searchsorted(t, reference))
+            stop = int(np.searchsorted(t, stop_time)) if math.isfinite(stop_time) else t.size
+            entry = {"axle": axle, "event": "start" if k == 0 else "change", "t_event_s": _round(reference, 3),
+                     "after_event_s": _round(_convergence_time(t, within, start, stop), 3)}
+            if k > 0:
+                resume = resumes[k - 1]
+                entry["t_excitation_s"] = _round(resume, 3)
+                if resume is not None:
+                    entry["after_excitation_s"] = _round(
+                        _convergence_time(t, within, int(np.searchsorted(t, resume)), stop), 3)
+                else:
+                    entry["after_excitation_s"] = None
+            convergence.append(entry)
+    report["convergence"] = convergence
+
+    # drift over straight sections
+    near_excitation = _dilate(excited | ~moving, int(round(STRAIGHT_MARGIN_S / dt)))
+    sections = [(a, b) for a, b in _runs(~near_excitation & has_estimate) if (b - a) * dt >= STRAIGHT_MIN_S]
+    drift = {"sections_s": [[_round(float(t[a]), 3), _round(float(t[b - 1]), 3)] for a, b in sections]}
+    for axle, values in (("cf", est.cf), ("cr", est.cr)):
+        worst = None
+        for a, b in sections:
+            held = _hold(est.t, values, t[a:b])
+            change = 100.0 * np.max(np.abs(held - held[0])) / abs(held[0]) if held[0] else math.inf
+            worst = change if worst is None else max(worst, change)
+        drift[f"{axle}_pct"] = _round(worst, 3)
+    report["drift"] = drift
+    return report
+
+
+def table_rows(report: dict) -> list[tuple[str, str]]:
+    """(figure, value) pairs for a printed table."""
+    def fmt(value, unit="", digits=3):
+        return "n/a" if value is None else f"{value:.{digits}f}{unit}"
+
+    rows = [("excitation start", fmt(report.get("excitation_start_s"), " s", 2))]
+    beta = report["beta"]
+    rows += [("beta RMS / max", f"{fmt(beta['rms_deg'], '')} / {fmt(beta['max_deg'], ' deg')}"),
+             ("beta raw RMS / max", f"{fmt(beta['raw_rms_deg'], '')} / {fmt(beta['raw_max_deg'], ' deg')}")]
+    for axle, label in (("cf", "C_f"), ("cr", "C_r")):
+        m = report[axle]
+        rows.append((f"{label} bias / mean|e| / max|e|",
+                     f"{fmt(m['bias_pct'], '', 2)} / {fmt(m['mean_abs_pct'], '', 2)} / {fmt(m['max_abs_pct'], ' %', 2)}"))
+    for entry in report["convergence"]:
+        label = f"{'C_f' if entry['axle'] == 'cf' else 'C_r'} to 10 % after {entry['event']} @ {entry['t_event_s']} s"
+        value = fmt(entry["after_event_s"], " s", 2)
+        if "after_excitation_s" in entry:
+            value += f" ({fmt(entry['after_excitation_s'], ' s', 2)} after steering resumes)"
+        rows.append((label, value))
+    drift = report["drift"]
+    rows.append(("straight drift C_f / C_r", f"{fmt(drift['cf_pct'], '', 2)} / {fmt(drift['cr_pct'], ' %', 2)}"
+                 f" over {len(drift['sections_s'])} sections"))
+    return rows
+
+
+def print_table(report: dict, title: str = "accuracy against truth", console=None) -> None:
+    """The metrics as a rich table."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for name, value in table_rows(report):
+        table.add_row(name, value)
+    (console or Console()).print(table)
