@@ -1,0 +1,197 @@
+"""Log reading (every python-can format, bad input reported and counted) and candump writing."""
+import gzip
+import logging
+
+import can
+import numpy as np
+import pytest
+
+from estimator import logio
+from estimator.errors import LogError
+
+
+@pytest.fixture
+def frames():
+    """60 classic frames on 3 IDs, 10 ms apart, random payloads (seeded)."""
+    rng = np.random.default_rng(7)
+    ids = np.array([0x110, 0x120, 0x130] * 20, dtype=np.uint32)
+    data = rng.integers(0, 256, size=(60, 8), dtype=np.uint8)
+    timestamps = 12.5 + 0.01 * np.arange(60)
+    return timestamps, ids, data
+
+
+def _messages(frames):
+    timestamps, ids, data = frames
+    return [can.Message(timestamp=float(t), arbitration_id=int(i), data=bytes(d), is_extended_id=False, channel="can0")
+            for t, i, d in zip(timestamps, ids, data)]
+
+
+def _candump(tmp_path, frames, name="in.log"):
+    path = tmp_path / name
+    logio.write_candump(path, *frames, channel="can0", is_rx=True)
+    return path
+
+
+def test_candump_round_trip(tmp_path, frames):
+    path = _candump(tmp_path, frames)
+    first = path.read_text().splitlines()[0]
+    assert first.startswith("(12.500000) can0 110#") and first.endswith(" R")
+    log = logio.read_log(path)
+    timestamps, ids, data = frames
+    assert len(log) == 60 and log.channel == "can0"
+    np.testing.assert_allclose(log.timestamps, timestamps, atol=1e-6)
+    np.testing.assert_array_equal(log.ids, ids)
+    np.testing.assert_array_equal(log.data, data)
+    assert (log.dlcs == 8).all() and (log.flags == 0).all()
+    assert log.lines.tolist() == list(range(1, 61))
+    assert log.summary() == {"frames": 60, "corrupt": 0, "truncated": 0, "wrong_dlc": 0}
+
+
+def test_written_log_is_transmit_on_the_given_clock(tmp_path, frames):
+    path = tmp_path / "out.log"
+    assert logio.write_candump(path, *frames, channel="vcan3") == 60
+    lines = path.read_text().splitlines()
+    assert lines[5] == f"(12.550000) vcan3 130#{bytes(frames[2][5]).hex().upper()} T"
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".trc", ".csv", ".blf", ".log.gz", ".asc.gz", ".csv.gz"])
+def test_every_python_can_format(tmp_path, frames, suffix):
+    path = tmp_path / f"in{suffix}"
+    with can.Logger(str(path)) as writer:
+        for msg in _messages(frames):
+            writer.on_message_received(msg)
+    log = logio.read_log(path)
+    timestamps, ids, data = frames
+    assert len(log) == 60, log.problems
+    np.testing.assert_array_equal(log.ids, ids)
+    np.testing.assert_array_equal(log.data, data)
+    # some formats store time relative to the first frame: compare the clock's steps
+    np.testing.assert_allclose(np.diff(log.timestamps), np.diff(timestamps), atol=2e-4)
+    assert not log.problems
+
+
+def test_mf4_without_its_optional_package_is_a_clear_error(tmp_path):
+    try:
+        import asammdf  # noqa: F401
+    except ImportError:
+        path = tmp_path / "in.mf4"
+        path.write_bytes(b"MDF     4.10    " + bytes(64))
+        with pytest.raises(LogError, match="asammdf"):
+            logio.read_log(path)
+    else:
+        pytest.skip("asammdf installed: .mf4 is read through python-can like the other formats")
+
+
+def test_corrupt_lines_are_reported_with_their_line_numbers_and_reading_goes_on(tmp_path, frames, caplog):
+    path = _candump(tmp_path, frames)
+    lines = path.read_text().splitlines(keepends=True)
+    lines[9] = "(12.590000) can0 110#ZZ00000000000000 R\n"  # line 10: not hex
+    lines[19] = "this is not a candump line\n"  # line 20
+    lines[29] = "(12.790000) can0 1234#0011 R\n"  # line 30: 4-digit ID
+    path.write_text("".join(lines))
+    with caplog.at_level(logging.WARNING, logger="estimator.logio"):
+        log = logio.read_log(path)
+    assert len(log) == 57
+    assert [(p.line, p.kind) for p in log.problems] == [(10, "corrupt"), (20, "corrupt"), (30, "corrupt")]
+    assert log.problem_counts == {"corrupt": 3}
+    assert "in.log:10: corrupt" in caplog.text and "in.log:30: corrupt" in caplog.text
+    assert 10 not in log.lines and 11 in log.lines
+
+
+def test_truncated_file_reports_its_last_line(tmp_path, frames):
+    path = _candump(tmp_path, frames)
+    text = path.read_text()
+    path.write_text(text[: len(text) - 12])  # cut inside the last frame's data
+    log = logio.read_log(path)
+    assert len(log) == 59
+    assert [(p.line, p.kind) for p in log.problems] == [(60, "truncated")]
+
+
+def test_truncated_gzip_keeps_what_was_readable(tmp_path, frames):
+    path = _candump(tmp_path, frames)
+    packed = gzip.compress(path.read_bytes())
+    cut = tmp_path / "cut.log.gz"
+    cut.write_bytes(packed[: len(packed) * 2 // 3])
+    log = logio.read_log(cut)
+    assert 0 < len(log) < 60
+    assert log.problem_counts == {"truncated": 1}
+    np.testing.assert_array_equal(log.data, frames[2][: len(log)])
+
+
+def test_wrong_dlc_is_reported_counted_flagged_and_kept(tmp_path, frames):
+    path = _candump(tmp_path, frames)
+    lines = path.read_text().splitlines(keepends=True)
+    lines[3] = "(12.530000) can0 110#01020304 R\n"  # line 4: 4 bytes on an 8-byte ID
+    lines[4] = "(12.540000) can0 120#0102030405060708 R\n"
+    lines[7] = "(12.570000) can0 7FF#0102 R\n"  # an ID without a DBC length: not checked
+    path.write_text("".join(lines))
+    log = logio.read_log(path, expected_dlc={0x110: 8, 0x120: 8, 0x130: 8})
+    assert len(log) == 60
+    assert [(p.line, p.kind) for p in log.problems] == [(4, "wrong_dlc")]
+    assert "0x110" in log.problems[0].detail and "DLC 4" in log.problems[0].detail
+    assert log.dlcs[3] == 4 and log.flags[3] & logio.FLAG_WRONG_DLC
+    assert log.data[3].tolist() == [1, 2, 3, 4, 0, 0, 0, 0]
+    assert log.flags[7] == 0 and log.dlcs[7] == 2
+
+
+def test_special_frames_are_flagged(tmp_path):
+    path = tmp_path / "special.log"
+    path.write_text("(1.000000) can0 12345678#00112233 R\n"
+                    "(1.010000) can0 110#R R\n"
+                    "(1.020000) can0 20000080#0000000000000000 R\n"
+                    "(1.030000) can0 111##10011223344556677 R\n")
+    log = logio.read_log(path)
+    assert log.flags.tolist() == [logio.FLAG_EXTENDED, logio.FLAG_REMOTE, logio.FLAG_ERROR, logio.FLAG_FD]
+    assert log.ids[0] == 0x12345678 and log.dlcs[3] == 8
+
+
+def test_corrupt_csv_line_is_reported_with_its_line_number(tmp_path, frames):
+    path = tmp_path / "in.csv"
+    with can.Logger(str(path)) as writer:
+        for msg in _messages(frames):
+            writer.on_message_received(msg)
+    lines = path.read_text().splitlines(keepends=True)
+    lines[5] = "12.54,0x11Z,0,0,0,8,AAAAAAAAAAA=\n"  # line 6 (line 1 is the header)
+    path.write_text("".join(lines))
+    log = logio.read_log(path)
+    assert len(log) == 59
+    assert [(p.line, p.kind) for p in log.problems] == [(6, "corrupt")]
+
+
+def test_truncated_blf_is_reported(tmp_path, frames):
+    path = tmp_path / "in.blf"
+    many = [can.Message(timestamp=0.001 * k, arbitration_id=0x110, data=bytes(8)) for k in range(20000)]
+    with can.Logger(str(path)) as writer:
+        for msg in many:
+            writer.on_message_received(msg)
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])
+    log = logio.read_log(path)
+    assert 0 < len(log) < 20000
+    assert log.problem_counts.get("truncated") == 1
+
+
+@pytest.mark.parametrize("content", [None, b"", bytes(range(256)) * 4])
+def test_unreadable_file_is_a_log_error(tmp_path, content):
+    path = tmp_path / "bad.log"
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises(LogError, match="bad.log"):
+        logio.read_log(path)
+
+
+def test_unknown_format_is_a_log_error(tmp_path):
+    path = tmp_path / "frames.xyz"
+    path.write_text("(1.0) can0 110#00\n")
+    with pytest.raises(LogError, match="unknown log format"):
+        logio.read_log(path)
+
+
+def test_many_problems_are_listed_once_then_summarised(tmp_path, frames, caplog):
+    path = _candump(tmp_path, frames)
+    path.write_text(path.read_text() + "garbage\n" * 100)
+    with caplog.at_level(logging.WARNING, logger="estimator.logio"):
+        log = logio.read_log(path, max_reported=5)
+    assert log.problem_counts == {"corrupt": 100}
+    assert caplog.text.count(": corrupt:") == 5
+    assert "100 problems in all" in caplog.text
