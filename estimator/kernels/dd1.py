@@ -1,0 +1,154 @@
+"""DD1 filter in square-root form (Norgaard, Poulsen & Ravn 2000), paper eqs (34)-(50), h = sqrt(3).
+
+Additive process and measurement noise with diagonal square roots S_v = diag(sq), S_w = diag(sr).
+Triangularisation of compound matrices by Householder reflections (no LAPACK in the step). All work
+buffers are passed in (views of ``state``); nothing is allocated.
+
+One step, from (x_hat, S_hat) at k-1 to (x_hat, S_hat) at k:
+  time update      x_bar = f(x_hat, u)                                                     (42)
+                   S_xx(i,j) = (f_i(x_hat + h s_j) - f_i(x_hat - h s_j)) / 2h              (44)
+                   S_bar = tri([S_xx  S_v])                                                (43), (45)
+  measurement      y_bar = g(x_bar)                                                        (46)
+                   S_yx(i,j) = (g_i(x_bar + h s_bar_j) - g_i(x_bar - h s_bar_j)) / 2h      (48), corrected:
+                     the printed (48) mixes x_bar and x_hat; both evaluations are at x_bar
+                   S_y = tri([S_yx  S_w])                                                  (47), (49)
+                   P_xy = S_bar S_yx^T                                                     (50)
+                   K = P_xy (S_y S_y^T)^-1                                                 (35)
+                   x_hat = x_bar + K (y - y_bar)                                           (34)
+                   S_hat = tri([S_bar - K S_yx   K S_w])                                   (40), square-root form
+"""
+import math
+
+from numba import njit
+
+from estimator.kernels.model import constrain, measurement, transition
+
+INTERVAL = math.sqrt(3.0)  # h: the optimal interval for Gaussian priors (Norgaard 2000)
+
+
+@njit(cache=True)
+def triangularise(matrix, rows, cols):
+    """In place: matrix[:rows, :cols] = [L 0] Q with L lower-triangular, diag(L) >= 0, so L L^T = M M^T.
+
+    Householder reflections applied from the right (an LQ factorisation). L ends in matrix[:rows, :rows].
+    """
+    for i in range(rows):
+        norm2 = 0.0
+        for j in range(i, cols):
+            norm2 += matrix[i, j] * matrix[i, j]
+        if norm2 == 0.0:
+            continue
+        norm = math.sqrt(norm2)
+        head = matrix[i, i]
+        alpha = -norm if head >= 0.0 else norm
+        v0 = head - alpha  # reflector v = [v0, matrix[i, i+1:cols]]
+        vv = norm2 - head * head + v0 * v0
+        for r in range(i + 1, rows):
+            dot = v0 * matrix[r, i]
+            for j in range(i + 1, cols):
+                dot += matrix[i, j] * matrix[r, j]
+            scale = 2.0 * dot / vv
+            matrix[r, i] -= scale * v0
+            for j in range(i + 1, cols):
+                matrix[r, j] -= scale * matrix[i, j]
+        matrix[i, i] = alpha
+        for j in range(i + 1, cols):
+            matrix[i, j] = 0.0
+    for i in range(rows):  # unique factor: non-negative diagonal (flip whole columns of L)
+        if matrix[i, i] < 0.0:
+            for r in range(i, rows):
+                matrix[r, i] = -matrix[r, i]
+
+
+@njit(cache=True)
+def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
+             compound, syx, gain, point, value, innovation):
+    """One DD1 step (time update with u over dt, then measurement update with y), in place.
+
+    x[n] estimate, sqrt_cov[n, n] lower-triangular S with P = S S^T; sq[n], sr[m] diagonal square roots of
+    Q and R; y[m]. Work: compound[n, >= 2n], syx[m, n], gain[n, m], point[n], value[n], innovation[m].
+    Needs m <= n.
+    """
+    n = x.shape[0]
+    m = y.shape[0]
+    h = INTERVAL
+    # ---- time update (42)-(45)
+    for j in range(n):
+        for i in range(n):
+            point[i] = x[i] + h * sqrt_cov[i, j]
+        transition(model, model_params, model_inputs, dt, point, value)
+        for i in range(n):
+            compound[i, j] = value[i]
+        for i in range(n):
+            point[i] = x[i] - h * sqrt_cov[i, j]
+        transition(model, model_params, model_inputs, dt, point, value)
+        for i in range(n):
+            compound[i, j] = (compound[i, j] - value[i]) / (2.0 * h)
+    for i in range(n):
+        for j in range(n):
+            compound[i, n + j] = 0.0
+        compound[i, n + i] = sq[i]
+    transition(model, model_params, model_inputs, dt, x, value)  # (42)
+    for i in range(n):
+        x[i] = value[i]
+    triangularise(compound, n, 2 * n)  # (43)
+    for i in range(n):
+        for j in range(n):
+            sqrt_cov[i, j] = compound[i, j]
+    # ---- measurement update (46)-(50), (34), (35), (40)
+    for j in range(n):
+        for i in range(n):
+            point[i] = x[i] + h * sqrt_cov[i, j]
+        measurement(model, model_params, point, value[:m])
+        for i in range(m):
+            syx[i, j] = value[i]
+        for i in range(n):
+            point[i] = x[i] - h * sqrt_cov[i, j]
+        measurement(model, model_params, point, value[:m])
+        for i in range(m):
+            syx[i, j] = (syx[i, j] - value[i]) / (2.0 * h)  # (48), both points at x_bar
+    measurement(model, model_params, x, innovation)  # (46)
+    for i in range(m):
+        innovation[i] = y[i] - innovation[i]
+    for i in range(m):
+        for j in range(n):
+            compound[i, j] = syx[i, j]
+        for j in range(m):
+            compound[i, n + j] = 0.0
+        compound[i, n + i] = sr[i]
+    triangularise(compound, m, n + m)  # (47): S_y = compound[:m, :m]
+    # gain rows: P_xy = S_bar S_yx^T (50); solve K S_y S_y^T = P_xy (35) by two triangular solves
+    for k in range(n):
+        for i in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += sqrt_cov[k, j] * syx[i, j]
+            gain[k, i] = acc
+        for i in range(m):  # forward: S_y z = p
+            acc = gain[k, i]
+            for j in range(i):
+                acc -= compound[i, j] * gain[k, j]
+            gain[k, i] = acc / compound[i, i]
+        for i in range(m - 1, -1, -1):  # backward: S_y^T k = z
+            acc = gain[k, i]
+            for j in range(i + 1, m):
+                acc -= compound[j, i] * gain[k, j]
+            gain[k, i] = acc / compound[i, i]
+    for k in range(n):  # (34)
+        acc = 0.0
+        for i in range(m):
+            acc += gain[k, i] * innovation[i]
+        x[k] += acc
+    for k in range(n):  # (40): S_hat = tri([S_bar - K S_yx, K S_w])
+        for j in range(n):
+            acc = sqrt_cov[k, j]
+            for i in range(m):
+                acc -= gain[k, i] * syx[i, j]
+            compound[k, j] = acc
+        for i in range(m):
+            compound[k, n + i] = gain[k, i] * sr[i]
+    triangularise(compound, n, n + m)
+    for i in range(n):
+        for j in range(n):
+            sqrt_cov[i, j] = compound[i, j] if j <= i else 0.0
+    constrain(model, model_params, x)

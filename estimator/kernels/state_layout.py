@@ -1,0 +1,57 @@
+"""Layout of the kernels' part of the ``state`` array: state[0 : ROBUST_STATE_OFFSET].
+
+Every block is a fixed slice ``state[X : X + X_SIZE]``; 2-D blocks are row-major views made with
+``reshape`` inside the kernels (no allocation). The robust filter owns
+state[ROBUST_STATE_OFFSET : ROBUST_STATE_OFFSET + ROBUST_STATE_SIZE] (kernels/robust.py).
+
+Module-level ints are compile-time constants for numba.
+"""
+from estimator.kernels.slots import N_OUTPUTS, ROBUST_STATE_OFFSET
+
+# Sizes of the paper's DD1 observer (27)/(28).
+NX = 6  # states [beta, gamma, F_f, F_r, C_f, C_r]
+NY = 5  # measurements [gamma, F_f, F_r, C_f_rls, C_r_rls]
+N_WHEELS = 4
+
+_offset = 0
+
+
+def _block(size: int) -> int:
+    """Reserve ``size`` slots and return the first one."""
+    global _offset
+    start = _offset
+    _offset += size
+    return start
+
+
+# --- scalars ---
+RESETS = _block(1)  # [-] times a non-finite filter state was found and reset
+INITIALISED = _block(1)  # [-] 1.0 after the first cycle primed the force observers
+FRONT_EXCITATION_AGE = _block(1)  # [s] time since the front stiffness last had excitation
+REAR_EXCITATION_AGE = _block(1)  # [s] time since the rear stiffness last had excitation
+CF_EVER_VALID = _block(1)  # [-] C_f has been valid since the last reset
+CR_EVER_VALID = _block(1)  # [-] C_r has been valid since the last reset
+# --- the last published outputs, indexed by OUT (held while invalid, replaces non-finite values) ---
+HELD = _block(N_OUTPUTS)
+# --- longitudinal force observer (22), per wheel FL, FR, RL, RR: Tustin low-pass memories ---
+OBSERVER = _block(2 * N_WHEELS)  # [torque LPF memory N m, wheel-speed LPF memory rad/s] per wheel
+# --- RLS (18)-(21) ---
+RLS_FRONT = _block(2)  # [theta = C_f N/rad, P (N/rad)^2] on (13)
+RLS_REAR = _block(2)  # [theta = C_r N/rad, P (N/rad)^2] on (14)
+RLS_COUPLED = _block(2 + 4)  # theta = [C_f/C_r, C_f], P 2x2 row-major, on (9) + corrected (12)
+# --- DD1 filter (Norgaard 2000) on (31)/(32) ---
+DD1_X = _block(NX)  # state estimate
+DD1_S = _block(NX * NX)  # lower-triangular square root of P, row-major
+DD1_SQ = _block(NX)  # diagonal square root of the discrete process noise Q (scratch)
+DD1_SR = _block(NY)  # diagonal square root of R (scratch)
+DD1_Y = _block(NY)  # measurement vector (scratch)
+DD1_COMPOUND = _block(NX * 2 * NX)  # compound matrix triangularised by Householder (scratch)
+DD1_SYX = _block(NY * NX)  # divided differences S_yx (48) (scratch)
+DD1_GAIN = _block(NX * NY)  # Kalman gain K (35) (scratch)
+DD1_POINT = _block(NX)  # one sigma point x +- h s_j (scratch)
+DD1_VALUE = _block(NX)  # f or g at a sigma point (scratch)
+DD1_INNOVATION = _block(NY)  # y - y_bar (scratch)
+
+KERNEL_STATE_SIZE = _offset
+assert KERNEL_STATE_SIZE <= ROBUST_STATE_OFFSET, "kernel state overlaps the robust filter's region"
+del _offset

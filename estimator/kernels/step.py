@@ -1,0 +1,420 @@
+"""The one jitted cycle step: preprocessing, the mode's filter, low-pass (51), validity, NaN guard.
+
+API (all @njit(cache=True) except new_state):
+    new_state(params) -> state[N_STATE]                          cold start
+    reset_state(params, state)
+    cycle_step(params, inputs, state, outputs)                   one cycle
+    run_batch(params, inputs_matrix, state, outputs_matrix)      n cycles, rows of the matrices
+    restore_prior(params, state, front_stiffness, rear_stiffness, front_variance, rear_variance)
+
+Per cycle, for every mode: dt clamp, v_x from the valid wheels' speeds * r, delta_f = steering-wheel
+angle / steering ratio, the force observer (22) per wheel clamped by the friction circle (25), M_z (3).
+Then PAPER: RLS on (13)/(14) -> C_f, C_r (published, as in the paper's Figs 7-14) and as pseudo-
+measurements y4, y5 of DD1 on (31)/(32) -> beta. COUPLED: the same with the 2-parameter RLS on (9) and the
+corrected (12). ROBUST: kernels/robust.py. Then (51) on BETA_RAW -> BETA, CONVERGED, and the guard that
+replaces any non-finite output by the last published value.
+"""
+import math
+
+import numpy as np
+from numba import njit
+
+from estimator.kernels import state_layout as L
+from estimator.kernels.dd1 import dd1_step
+from estimator.kernels.model import VEHICLE_MODEL, yaw_moment
+from estimator.kernels.observers import (force_observer_prime, force_observer_step, friction_circle_clamp,
+                                         lowpass51)
+from estimator.kernels.rls import coupled_regressors, paper_regressors, rls_pair_update, rls_scalar_update
+from estimator.kernels.robust import robust_reset, robust_restore, robust_update
+from estimator.kernels.slots import (IN, N_OUTPUTS, N_STATE, OUT, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, Mode,
+                                     P)
+
+_PAPER = int(Mode.PAPER)
+_COUPLED = int(Mode.COUPLED)
+_ROBUST = int(Mode.ROBUST)
+_NEVER = 1.0e9  # [s] excitation age meaning "never excited"
+_NX = L.NX
+_NY = L.NY
+_IN_TORQUE = int(IN.MOTOR_TORQUE_FL)
+_IN_CURRENT = int(IN.MOTOR_CURRENT_FL)
+_IN_SPEED = int(IN.WHEEL_SPEED_FL)
+_IN_FY = int(IN.FY_FL)
+_IN_FZ = int(IN.FZ_FL)
+_IN_MOTOR_OK = int(IN.MOTOR_FL_OK)
+_IN_TIRE_OK = int(IN.TIRE_FL_OK)
+_IN_TORQUE_OK = int(IN.TORQUE_OK_FL)
+_OUT_FX = int(OUT.FX_FL)
+_MODEL_INPUTS = int(OUT.VX)  # outputs[VX : FX_RR + 1] = [v_x, delta_f, F_fl^x, F_fr^x, F_rl^x, F_rr^x] (29)
+_MODEL_INPUTS_END = int(OUT.FX_RR) + 1
+
+
+# ---------------------------------------------------------------- state views
+@njit(cache=True)
+def _dd1_views(state):
+    """Views of the DD1 blocks of ``state``."""
+    x = state[L.DD1_X:L.DD1_X + _NX]
+    sqrt_cov = state[L.DD1_S:L.DD1_S + _NX * _NX].reshape((_NX, _NX))
+    return x, sqrt_cov
+
+
+@njit(cache=True)
+def _dd1_initial_std(params, index):
+    """Initial standard deviation of DD1 state ``index`` (beta, gamma, F_f, F_r, C_f, C_r)."""
+    if index == 0:
+        return params[P.DD1_P0_BETA]
+    if index == 1:
+        return 10.0 * params[P.DD1_R_YAW_RATE]
+    if index <= 3:
+        return 10.0 * params[P.DD1_R_FORCE]
+    return math.sqrt(params[P.RLS_P0])
+
+
+@njit(cache=True)
+def _reset_filters(params, state):
+    """Cold-start the RLS and DD1 blocks (the reset counter and the observers are left alone)."""
+    init = params[P.STIFFNESS_INIT]
+    p0 = params[P.RLS_P0]
+    state[L.RLS_FRONT] = init
+    state[L.RLS_FRONT + 1] = p0
+    state[L.RLS_REAR] = init
+    state[L.RLS_REAR + 1] = p0
+    c = L.RLS_COUPLED
+    state[c] = 1.0  # C_f / C_r
+    state[c + 1] = init
+    state[c + 2] = p0 / (init * init)
+    state[c + 3] = 0.0
+    state[c + 4] = 0.0
+    state[c + 5] = p0
+    x, sqrt_cov = _dd1_views(state)
+    for i in range(_NX):
+        x[i] = 0.0
+        for j in range(_NX):
+            sqrt_cov[i, j] = 0.0
+        sqrt_cov[i, i] = _dd1_initial_std(params, i)
+    x[4] = init
+    x[5] = init
+    state[L.FRONT_EXCITATION_AGE] = _NEVER
+    state[L.REAR_EXCITATION_AGE] = _NEVER
+    state[L.CF_EVER_VALID] = 0.0
+    state[L.CR_EVER_VALID] = 0.0
+
+
+@njit(cache=True)
+def reset_state(params, state):
+    """Cold start of the whole state (counters zeroed, estimates at P.STIFFNESS_INIT, beta 0)."""
+    for i in range(ROBUST_STATE_OFFSET):
+        state[i] = 0.0
+    _reset_filters(params, state)
+    held = state[L.HELD:L.HELD + N_OUTPUTS]
+    held[OUT.CF] = params[P.STIFFNESS_INIT]
+    held[OUT.CR] = params[P.STIFFNESS_INIT]
+    held[OUT.CF_STD] = math.sqrt(params[P.RLS_P0])
+    held[OUT.CR_STD] = math.sqrt(params[P.RLS_P0])
+    held[OUT.BETA_STD] = params[P.DD1_P0_BETA]
+    if int(params[P.MODE]) == _ROBUST:
+        robust_reset(params, state)
+
+
+def new_state(params):
+    """A fresh state array [N_STATE] at cold start."""
+    state = np.zeros(N_STATE, dtype=np.float64)
+    reset_state(np.ascontiguousarray(params, dtype=np.float64), state)
+    return state
+
+
+@njit(cache=True)
+def restore_prior(params, state, front_stiffness, rear_stiffness, front_variance, rear_variance):
+    """Start from a persisted C_f, C_r [N/rad] with variances [(N/rad)^2] (clamped to the bounds)."""
+    lo = params[P.STIFFNESS_MIN]
+    hi = params[P.STIFFNESS_MAX]
+    p0 = params[P.RLS_P0]
+    cf = min(max(front_stiffness, lo), hi) if math.isfinite(front_stiffness) else params[P.STIFFNESS_INIT]
+    cr = min(max(rear_stiffness, lo), hi) if math.isfinite(rear_stiffness) else params[P.STIFFNESS_INIT]
+    vf = front_variance if (math.isfinite(front_variance) and front_variance > 0.0) else p0
+    vr = rear_variance if (math.isfinite(rear_variance) and rear_variance > 0.0) else p0
+    vf = min(vf, p0)
+    vr = min(vr, p0)
+    state[L.RLS_FRONT] = cf
+    state[L.RLS_FRONT + 1] = vf
+    state[L.RLS_REAR] = cr
+    state[L.RLS_REAR + 1] = vr
+    c = L.RLS_COUPLED
+    ratio = cf / cr
+    state[c] = ratio
+    state[c + 1] = cf
+    state[c + 2] = ratio * ratio * (vf / (cf * cf) + vr / (cr * cr))
+    state[c + 3] = ratio * vf / cf  # cov(C_f/C_r, C_f) to first order
+    state[c + 4] = state[c + 3]
+    state[c + 5] = vf
+    x, sqrt_cov = _dd1_views(state)
+    x[4] = cf
+    x[5] = cr
+    for k in range(4, _NX):  # zero the stiffness rows/columns of S: still lower-triangular
+        for j in range(_NX):
+            sqrt_cov[k, j] = 0.0
+            sqrt_cov[j, k] = 0.0
+    sqrt_cov[4, 4] = math.sqrt(vf)
+    sqrt_cov[5, 5] = math.sqrt(vr)
+    held = state[L.HELD:L.HELD + N_OUTPUTS]
+    held[OUT.CF] = cf
+    held[OUT.CR] = cr
+    held[OUT.CF_STD] = math.sqrt(vf)
+    held[OUT.CR_STD] = math.sqrt(vr)
+    if int(params[P.MODE]) == _ROBUST:
+        robust_restore(params, state, front_stiffness, rear_stiffness, front_variance, rear_variance)
+
+
+# ---------------------------------------------------------------- per-cycle pieces
+@njit(cache=True)
+def _inputs_finite(inputs):
+    for i in range(inputs.shape[0]):
+        if not math.isfinite(inputs[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _preprocess(params, inputs, state, outputs, dt):
+    """v_x, delta_f, F_x per wheel (22)+(25), M_z (3) into outputs. Returns True when v_x is measured."""
+    held = state[L.HELD:L.HELD + N_OUTPUTS]
+    radius = params[P.WHEEL_RADIUS]
+    speed_sum = 0.0
+    n_speed = 0
+    for w in range(4):
+        if inputs[_IN_MOTOR_OK + w] > 0.5:
+            speed_sum += inputs[_IN_SPEED + w] * radius
+            n_speed += 1
+    outputs[OUT.VX] = speed_sum / n_speed if n_speed > 0 else held[OUT.VX]
+    steer = inputs[IN.STEER_WHEEL_ANGLE] / params[P.STEERING_RATIO]
+    outputs[OUT.STEER_ANGLE] = steer
+    observer = state[L.OBSERVER:L.OBSERVER + 8]
+    cutoff = params[P.FORCE_OBSERVER_CUTOFF]
+    first = state[L.INITIALISED] < 0.5
+    for w in range(4):
+        if inputs[_IN_TORQUE_OK + w] > 0.5:
+            torque = inputs[_IN_TORQUE + w]
+        else:
+            torque = inputs[_IN_CURRENT + w] * params[P.MOTOR_TORQUE_CONSTANT]
+        if first:
+            force_observer_prime(observer, w, torque, inputs[_IN_SPEED + w], cutoff, dt)
+        force = force_observer_step(observer, w, torque, inputs[_IN_SPEED + w], radius,
+                                    params[P.WHEEL_INERTIA], cutoff, dt)
+        outputs[_OUT_FX + w] = friction_circle_clamp(force, inputs[_IN_FY + w], inputs[_IN_FZ + w],
+                                                     params[P.FRICTION_COEFFICIENT])  # (25)
+    state[L.INITIALISED] = 1.0
+    outputs[OUT.YAW_MOMENT] = yaw_moment(outputs[OUT.FX_FL], outputs[OUT.FX_FR], outputs[OUT.FX_RL],
+                                         outputs[OUT.FX_RR], steer, params[P.TRACK])
+    return n_speed > 0
+
+
+@njit(cache=True)
+def _lateral_inputs_valid(inputs):
+    """Steering, IMU and all four tire-force messages fresh."""
+    if inputs[IN.STEERING_OK] < 0.5 or inputs[IN.IMU_OK] < 0.5:
+        return False
+    for w in range(4):
+        if inputs[_IN_TIRE_OK + w] < 0.5:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _filters_finite(state):
+    for i in range(L.RLS_FRONT, L.DD1_S + _NX * _NX):
+        if not math.isfinite(state[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _paper_filters(params, inputs, state, outputs, dt, usable):
+    """RLS (paper pair or coupled) and DD1 on (31)/(32); writes CF.., BETA_RAW, BETA_STD and the valid flags."""
+    mode = int(params[P.MODE])
+    held = state[L.HELD:L.HELD + N_OUTPUTS]
+    lo = params[P.STIFFNESS_MIN]
+    hi = params[P.STIFFNESS_MAX]
+    p0 = params[P.RLS_P0]
+    lam = params[P.RLS_FORGETTING]
+    lf = params[P.LF]
+    lr = params[P.LR]
+    wheelbase = lf + lr
+    track = params[P.TRACK]
+    sigma_force = params[P.DD1_R_FORCE]
+    speed = outputs[OUT.VX]
+    steer = outputs[OUT.STEER_ANGLE]
+    yaw_rate = inputs[IN.YAW_RATE]
+    front_left = inputs[IN.FY_FL]
+    front_right = inputs[IN.FY_FR]
+    front_force = front_left + front_right
+    rear_force = inputs[IN.FY_RL] + inputs[IN.FY_RR]
+    lateral = abs(inputs[IN.LAT_ACCEL]) > params[P.GATE_LAT_ACCEL]
+    steer_excited = abs(steer) > params[P.GATE_STEER]
+    yaw_excited = abs(yaw_rate) > params[P.GATE_YAW_RATE]
+    # excitation gates (ERRATA: the paper's 0.001 dead zone is below sensor noise)
+    front_excited = usable and lateral and steer_excited
+    rear_excited = usable and lateral and yaw_excited
+    if mode == _COUPLED:
+        theta = state[L.RLS_COUPLED:L.RLS_COUPLED + 2]
+        cov = state[L.RLS_COUPLED + 2:L.RLS_COUPLED + 6]
+        front_excited = usable and lateral and (steer_excited or yaw_excited)
+        rear_excited = front_excited
+        if front_excited:
+            y9, a9, b9, y12, b12 = coupled_regressors(steer, yaw_rate, speed, front_force, rear_force,
+                                                      front_left, front_right, wheelbase, track)
+            max_ratio_var = p0 / (params[P.STIFFNESS_INIT] ** 2)
+            rls_pair_update(theta, cov, a9, b9, y9, sigma_force, lam, max_ratio_var, p0)  # (9)
+            if steer_excited and yaw_excited:  # (12) corrected: only informative with d gamma delta != 0
+                rls_pair_update(theta, cov, 0.0, b12, y12, sigma_force * speed, 1.0, max_ratio_var, p0)
+            theta[0] = min(max(theta[0], lo / hi), hi / lo)
+            theta[1] = min(max(theta[1], lo), hi)
+        front_stiffness = theta[1]
+        front_variance = cov[3]
+        rear_stiffness = min(max(theta[1] / theta[0], lo), hi)
+        # delta method: C_r = theta1 / theta0
+        g0 = -theta[1] / (theta[0] * theta[0])
+        g1 = 1.0 / theta[0]
+        rear_variance = g0 * g0 * cov[0] + 2.0 * g0 * g1 * cov[1] + g1 * g1 * cov[3]
+    else:
+        phi_front, phi_rear = paper_regressors(steer, yaw_rate, max(speed, params[P.MIN_SPEED]), wheelbase)
+        if front_excited:
+            rls_scalar_update(state[L.RLS_FRONT:L.RLS_FRONT + 2], phi_front, front_force, sigma_force, lam,
+                              lo, hi, p0)  # (13)
+        if rear_excited:
+            rls_scalar_update(state[L.RLS_REAR:L.RLS_REAR + 2], phi_rear, rear_force, sigma_force, lam,
+                              lo, hi, p0)  # (14)
+        front_stiffness = state[L.RLS_FRONT]
+        front_variance = state[L.RLS_FRONT + 1]
+        rear_stiffness = state[L.RLS_REAR]
+        rear_variance = state[L.RLS_REAR + 1]
+    state[L.FRONT_EXCITATION_AGE] = 0.0 if front_excited else state[L.FRONT_EXCITATION_AGE] + dt
+    state[L.REAR_EXCITATION_AGE] = 0.0 if rear_excited else state[L.REAR_EXCITATION_AGE] + dt
+
+    x, sqrt_cov = _dd1_views(state)
+    if usable:
+        y = state[L.DD1_Y:L.DD1_Y + _NY]
+        y[0] = yaw_rate
+        y[1] = front_force
+        y[2] = rear_force
+        y[3] = front_stiffness  # pseudo-measurements y4, y5: C_f, C_r from RLS
+        y[4] = rear_stiffness
+        sq = state[L.DD1_SQ:L.DD1_SQ + _NX]
+        root_dt = math.sqrt(dt)
+        sq[0] = params[P.DD1_Q_BETA] * root_dt
+        sq[1] = params[P.DD1_Q_YAW_RATE] * root_dt
+        sq[2] = params[P.DD1_Q_FORCE] * root_dt
+        sq[3] = sq[2]
+        sq[4] = params[P.DD1_Q_STIFFNESS] * root_dt
+        sq[5] = sq[4]
+        sr = state[L.DD1_SR:L.DD1_SR + _NY]
+        sr[0] = params[P.DD1_R_YAW_RATE]
+        sr[1] = params[P.DD1_R_FORCE]
+        sr[2] = params[P.DD1_R_FORCE]
+        sr[3] = params[P.DD1_R_STIFFNESS]
+        sr[4] = params[P.DD1_R_STIFFNESS]
+        dd1_step(VEHICLE_MODEL, params, outputs[_MODEL_INPUTS:_MODEL_INPUTS_END], dt, y, x, sqrt_cov, sq, sr,
+                 state[L.DD1_COMPOUND:L.DD1_COMPOUND + _NX * 2 * _NX].reshape((_NX, 2 * _NX)),
+                 state[L.DD1_SYX:L.DD1_SYX + _NY * _NX].reshape((_NY, _NX)),
+                 state[L.DD1_GAIN:L.DD1_GAIN + _NX * _NY].reshape((_NX, _NY)),
+                 state[L.DD1_POINT:L.DD1_POINT + _NX], state[L.DD1_VALUE:L.DD1_VALUE + _NX],
+                 state[L.DD1_INNOVATION:L.DD1_INNOVATION + _NY])
+    if not _filters_finite(state):
+        _reset_filters(params, state)
+        state[L.RESETS] += 1.0
+        usable = False
+        front_stiffness = held[OUT.CF]
+        rear_stiffness = held[OUT.CR]
+        front_variance = params[P.RLS_P0]
+        rear_variance = params[P.RLS_P0]
+
+    beta_var = 0.0
+    for j in range(_NX):
+        beta_var += sqrt_cov[0, j] * sqrt_cov[0, j]
+    front_std = math.sqrt(max(front_variance, 0.0))
+    rear_std = math.sqrt(max(rear_variance, 0.0))
+    beta_std = math.sqrt(beta_var)
+    hold = params[P.VALID_EXCITATION_HOLD]
+    rel = params[P.VALID_STIFFNESS_REL_STD]
+    cf_valid = usable and state[L.FRONT_EXCITATION_AGE] <= hold and front_std < rel * front_stiffness
+    cr_valid = usable and state[L.REAR_EXCITATION_AGE] <= hold and rear_std < rel * rear_stiffness
+    if cf_valid:
+        state[L.CF_EVER_VALID] = 1.0
+    if cr_valid:
+        state[L.CR_EVER_VALID] = 1.0
+    beta_valid = (usable and beta_std < params[P.VALID_BETA_STD]
+                  and state[L.CF_EVER_VALID] > 0.5 and state[L.CR_EVER_VALID] > 0.5)
+    # invalid values hold the last published value
+    outputs[OUT.CF] = front_stiffness if cf_valid else held[OUT.CF]
+    outputs[OUT.CR] = rear_stiffness if cr_valid else held[OUT.CR]
+    outputs[OUT.CF_STD] = front_std
+    outputs[OUT.CR_STD] = rear_std
+    outputs[OUT.CF_VALID] = 1.0 if cf_valid else 0.0
+    outputs[OUT.CR_VALID] = 1.0 if cr_valid else 0.0
+    outputs[OUT.BETA_RAW] = x[0] if beta_valid else held[OUT.BETA_RAW]
+    outputs[OUT.BETA_STD] = beta_std
+    outputs[OUT.BETA_VALID] = 1.0 if beta_valid else 0.0
+
+
+@njit(cache=True)
+def _robust_region_finite(state):
+    for i in range(ROBUST_STATE_OFFSET, ROBUST_STATE_OFFSET + ROBUST_STATE_SIZE):
+        if not math.isfinite(state[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _step(params, inputs, state, outputs):
+    """The body of cycle_step (shared by run_batch)."""
+    held = state[L.HELD:L.HELD + N_OUTPUTS]
+    nominal = params[P.DT]
+    dt = inputs[IN.DT]
+    if not math.isfinite(dt):
+        dt = nominal
+    dt = min(max(dt, 0.1 * nominal), 10.0 * nominal)
+    mode = int(params[P.MODE])
+    if not _inputs_finite(inputs):
+        for i in range(N_OUTPUTS):  # a non-finite input: hold everything, flag invalid
+            outputs[i] = held[i]
+        outputs[OUT.CF_VALID] = 0.0
+        outputs[OUT.CR_VALID] = 0.0
+        outputs[OUT.BETA_VALID] = 0.0
+        outputs[OUT.CONVERGED] = 0.0
+        return
+    speed_measured = _preprocess(params, inputs, state, outputs, dt)
+    usable = (speed_measured and _lateral_inputs_valid(inputs) and outputs[OUT.VX] >= params[P.MIN_SPEED])
+    if mode == _ROBUST:
+        robust_update(params, inputs, state, outputs)
+        if not _robust_region_finite(state):
+            robust_reset(params, state)
+            state[L.RESETS] += 1.0
+            outputs[OUT.CF_VALID] = 0.0
+            outputs[OUT.CR_VALID] = 0.0
+            outputs[OUT.BETA_VALID] = 0.0
+    else:
+        _paper_filters(params, inputs, state, outputs, dt, usable)
+    # (51) on the raw sideslip; an invalid beta holds
+    if outputs[OUT.BETA_VALID] > 0.5 and math.isfinite(outputs[OUT.BETA_RAW]):
+        outputs[OUT.BETA] = lowpass51(held[OUT.BETA], outputs[OUT.BETA_RAW], params[P.BETA_LPF_TIME_CONSTANT], dt)
+    else:
+        outputs[OUT.BETA] = held[OUT.BETA]
+    outputs[OUT.RESETS] = state[L.RESETS]
+    for i in range(N_OUTPUTS):  # never NaN: the last published value instead
+        if not math.isfinite(outputs[i]):
+            outputs[i] = held[i]
+    outputs[OUT.CONVERGED] = 1.0 if (outputs[OUT.CF_VALID] > 0.5 and outputs[OUT.CR_VALID] > 0.5
+                                     and outputs[OUT.BETA_VALID] > 0.5) else 0.0
+    for i in range(N_OUTPUTS):
+        held[i] = outputs[i]
+
+
+@njit(cache=True)
+def cycle_step(params, inputs, state, outputs):
+    """One estimation cycle: inputs[N_INPUTS] -> outputs[N_OUTPUTS], state updated in place."""
+    _step(params, inputs, state, outputs)
+
+
+@njit(cache=True)
+def run_batch(params, inputs_matrix, state, outputs_matrix):
+    """cycle_step over the rows of inputs_matrix[n, N_INPUTS] into outputs_matrix[n, N_OUTPUTS]."""
+    for k in range(inputs_matrix.shape[0]):
+        _step(params, inputs_matrix[k], state, outputs_matrix[k])
