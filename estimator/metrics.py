@@ -36,8 +36,8 @@ SETTLE_S = 1.0  # [s] after the excitation starts (and resumes after a change)
 STRAIGHT_MARGIN_S = 0.5  # [s] no excitation this close to a straight section
 STRAIGHT_MIN_S = 1.0  # [s]
 CONVERGED_PCT = 10.0  # [%]
-# a stiffness change: a step in mu, or a jump of the true stiffness within one truth sample
-MU_STEP = 0.02  # [-]
+# a stiffness change: mu moving (a road change), or a jump of the true stiffness within one truth sample
+MU_STEP = 0.05  # [-] total change of mu
 STIFFNESS_STEP_REL = 0.02  # [-] per truth sample
 EVENT_MERGE_S = 0.5  # [s] steps closer than this are one change
 
@@ -49,8 +49,9 @@ WINDOW_DEFINITIONS = {
     "stiffness": f"all samples with v_x > {MIN_SPEED_MPS} m/s from {SETTLE_S} s after the excitation start, "
                  f"without the recovery periods (stiffness change -> {SETTLE_S} s after excitation resumes); "
                  "e = (C_est - C_true) / C_true [%]",
-    "stiffness_change": f"|delta mu| > {MU_STEP} or |delta C_true| / C_true > {STIFFNESS_STEP_REL} within one truth "
-                        f"sample; steps closer than {EVENT_MERGE_S} s merged",
+    "stiffness_change": f"start of a change of mu by more than {MU_STEP} (a step or a ramp), or a jump of "
+                        f"|delta C_true| / C_true > {STIFFNESS_STEP_REL} within one truth sample; changes closer "
+                        f"than {EVENT_MERGE_S} s are one",
     "convergence": f"time from the reference until |e_C| <= {CONVERGED_PCT} % and stays so until the next change "
                    "or the end; reference = excitation start, or the change and the resumed excitation after it",
     "straight": f"runs of >= {STRAIGHT_MIN_S} s with no excited sample within {STRAIGHT_MARGIN_S} s; drift = max "
@@ -173,18 +174,28 @@ def _hold(est_t: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def stiffness_changes(truth: dict[str, np.ndarray]) -> list[float]:
-    """Times [s] of road / stiffness changes in the truth (see WINDOW_DEFINITIONS['stiffness_change'])."""
+    """Start times [s] of road / stiffness changes in the truth (see WINDOW_DEFINITIONS['stiffness_change'])."""
     t = truth["t"]
-    jump = np.zeros(t.shape[0] - 1, dtype=bool)
-    if "mu" in truth:
-        jump |= np.abs(np.diff(truth["mu"])) > MU_STEP
-    for column in ("cf_n_per_rad", "cr_n_per_rad"):
+    starts: list[float] = []
+    if "mu" in truth:  # a road change: mu moves (a step or a short ramp) by more than MU_STEP in all
+        mu = truth["mu"]
+        moving = np.flatnonzero(np.abs(np.diff(mu)) > 1e-6)
+        group: list[int] = []
+        for i in moving.tolist() + [None]:
+            if group and (i is None or t[i] - t[group[-1]] > EVENT_MERGE_S):
+                if abs(mu[group[-1] + 1] - mu[group[0]]) > MU_STEP:
+                    starts.append(float(t[group[0] + 1]))
+                group = []
+            if i is not None:
+                group.append(i)
+    for column in ("cf_n_per_rad", "cr_n_per_rad"):  # a step of the stiffness itself
         c = truth[column]
-        jump |= np.abs(np.diff(c)) > STIFFNESS_STEP_REL * np.maximum(np.abs(c[:-1]), 1.0)
+        jumps = np.abs(np.diff(c)) > STIFFNESS_STEP_REL * np.maximum(np.abs(c[:-1]), 1.0)
+        starts += [float(t[i + 1]) for i in np.flatnonzero(jumps).tolist()]
     events: list[float] = []
-    for i in np.flatnonzero(jump).tolist():
-        if not events or t[i + 1] - events[-1] > EVENT_MERGE_S:
-            events.append(float(t[i + 1]))
+    for start in sorted(starts):
+        if not events or start - events[-1] > EVENT_MERGE_S:
+            events.append(start)
     return events
 
 

@@ -26,47 +26,56 @@ def _shade(ax, t: np.ndarray, mask: np.ndarray, color: str, label: str | None) -
         ax.axvspan(t[a], t[min(b, t.size - 1)], color=color, alpha=0.15, lw=0, label=label if k == 0 else None)
 
 
-def plot_run(path: str | Path, truth: dict[str, np.ndarray], est: Estimates, title: str = "") -> Path:
-    """Five panels: beta raw+filtered vs truth; beta error; C_f and C_r vs truth with validity; C errors."""
+def plot_run(path: str | Path, truth: dict[str, np.ndarray] | None, est: Estimates, title: str = "") -> Path:
+    """Five panels: beta raw+filtered vs truth; beta error; C_f and C_r vs truth with validity; C errors.
+
+    Without truth: the three estimate panels only.
+    """
     plt = _pyplot()
-    t = truth["t"]
-    fig, axes = plt.subplots(5, 1, figsize=(11, 13), sharex=True, constrained_layout=True)
+    if truth is None:
+        fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True, constrained_layout=True)
+        axes = [axes[0], None, axes[1], axes[2], None]
+    else:
+        fig, axes = plt.subplots(5, 1, figsize=(11, 13), sharex=True, constrained_layout=True)
     ax = axes[0]
-    ax.plot(t, truth["beta_deg"], "k-", lw=1.6, label="truth")
+    if truth is not None:
+        ax.plot(truth["t"], truth["beta_deg"], "k-", lw=1.6, label="truth")
     ax.plot(est.t, est.beta_raw_deg, color="tab:orange", lw=0.7, alpha=0.8, label="estimate, raw")
     ax.plot(est.t, est.beta_deg, color="tab:blue", lw=1.1, label="estimate, low-pass (51)")
     _shade(ax, est.t, ~est.beta_valid, "tab:red", "BETA_VALID = 0")
     ax.set_ylabel("sideslip β [deg]")
     ax.legend(loc="upper right", fontsize=8)
 
-    ax = axes[1]
-    truth_on_est = np.interp(est.t, t, truth["beta_deg"])
-    ax.plot(est.t, est.beta_raw_deg - truth_on_est, color="tab:orange", lw=0.7, alpha=0.8, label="raw")
-    ax.plot(est.t, est.beta_deg - truth_on_est, color="tab:blue", lw=1.0, label="low-pass")
-    ax.axhline(0.0, color="k", lw=0.5)
-    ax.set_ylabel("β error [deg]")
-    ax.legend(loc="upper right", fontsize=8)
-
     for ax, label, values, valid, column, color in (
             (axes[2], "C_f", est.cf, est.cf_valid, "cf_n_per_rad", "tab:green"),
             (axes[3], "C_r", est.cr, est.cr_valid, "cr_n_per_rad", "tab:purple")):
-        ax.plot(t, truth[column] / 1000.0, "k-", lw=1.6, label="truth")
+        if truth is not None:
+            ax.plot(truth["t"], truth[column] / 1000.0, "k-", lw=1.6, label="truth")
         ax.plot(est.t, values / 1000.0, color=color, lw=1.1, label="estimate")
         _shade(ax, est.t, valid, "tab:green", "valid")
         ax.set_ylabel(f"{label} [kN/rad per tire]")
         ax.legend(loc="upper right", fontsize=8)
 
-    ax = axes[4]
-    for label, values, column, color in (("C_f", est.cf, "cf_n_per_rad", "tab:green"),
-                                         ("C_r", est.cr, "cr_n_per_rad", "tab:purple")):
-        c_est = _hold(est.t, values, t)
-        ax.plot(t, 100.0 * (c_est - truth[column]) / truth[column], color=color, lw=1.0, label=label)
-    ax.axhline(0.0, color="k", lw=0.5)
-    for level in (-10.0, 10.0):
-        ax.axhline(level, color="grey", lw=0.5, ls="--")
-    ax.set_ylabel("stiffness error [%]")
-    ax.set_xlabel("time [s]")
-    ax.legend(loc="upper right", fontsize=8)
+    if truth is not None:
+        t = truth["t"]
+        ax = axes[1]
+        truth_on_est = np.interp(est.t, t, truth["beta_deg"])
+        ax.plot(est.t, est.beta_raw_deg - truth_on_est, color="tab:orange", lw=0.7, alpha=0.8, label="raw")
+        ax.plot(est.t, est.beta_deg - truth_on_est, color="tab:blue", lw=1.0, label="low-pass")
+        ax.axhline(0.0, color="k", lw=0.5)
+        ax.set_ylabel("β error [deg]")
+        ax.legend(loc="upper right", fontsize=8)
+        ax = axes[4]
+        for label, values, column, color in (("C_f", est.cf, "cf_n_per_rad", "tab:green"),
+                                             ("C_r", est.cr, "cr_n_per_rad", "tab:purple")):
+            c_est = _hold(est.t, values, t)
+            ax.plot(t, 100.0 * (c_est - truth[column]) / truth[column], color=color, lw=1.0, label=label)
+        ax.axhline(0.0, color="k", lw=0.5)
+        for level in (-10.0, 10.0):
+            ax.axhline(level, color="grey", lw=0.5, ls="--")
+        ax.set_ylabel("stiffness error [%]")
+        ax.legend(loc="upper right", fontsize=8)
+    [a for a in axes if a is not None][-1].set_xlabel("time [s]")
     if title:
         fig.suptitle(title)
     path = Path(path)

@@ -211,3 +211,15 @@ def test_table_rows_name_every_figure():
     names = [name for name, _ in metrics.table_rows(metrics.evaluate(truth, _estimates(truth)))]
     assert any("beta RMS" in n for n in names) and any("C_r bias" in n for n in names)
     assert any("after change" in n for n in names) and any("drift" in n for n in names)
+
+
+def test_a_ramped_road_change_is_one_change_at_its_start():
+    truth = _truth(duration=25.0, steer_from=2.0, steer_to=6.0, resume_at=12.0)
+    t = truth["t"]
+    ramp = np.clip((t - 8.0) / 0.3, 0.0, 1.0)  # dry -> wet over 0.3 s, as firmware_sim's road tables do
+    truth["mu"] = 1.0 - 0.4 * ramp
+    truth["cf_n_per_rad"] = 40000.0 * (1.0 - 0.2 * ramp)
+    assert metrics.stiffness_changes(truth) == [pytest.approx(8.0 + DT, abs=1e-9)]
+    truth["mu"] = 1.0 - 0.01 * ramp  # too small to be a road change
+    truth["cf_n_per_rad"] = np.full_like(t, 40000.0)
+    assert metrics.stiffness_changes(truth) == []

@@ -1,0 +1,186 @@
+"""Replay a drive log through the estimator: frames in, EST_* frames out, metrics against truth.
+
+The estimation is ``Estimator.run_log``: the daemon's own decode -> cycle step -> encode kernel, run at the
+configured rate on the log's own clock in one jitted pass, so a replay is deterministic and as fast as the
+machine allows. Bad input frames are reported by ``estimator.logio`` and reach the estimator as they are
+(a wrong DLC is rejected and counted there, exactly as on the bus).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from estimator import logio, metrics
+from estimator.config import Config
+from estimator.errors import LogError
+from estimator.kernels.slots import OUT
+
+log = logging.getLogger(__name__)
+
+LONG_INPUT_BYTES = 4_000_000  # [bytes] inputs above this get a progress display
+
+
+@lru_cache(maxsize=1)
+def input_lengths() -> dict[int, int]:
+    """Frame ID -> DLC of every input message of dbc/vehicle.dbc."""
+    import cantools
+
+    from estimator.dbc import VEHICLE_DBC
+
+    return {m.frame_id: m.length for m in cantools.database.load_file(str(VEHICLE_DBC)).messages}
+
+
+def core_flags(flags: np.ndarray) -> np.ndarray:
+    """logio FLAG_* bits -> estimator.core.FLAG bits (the wrong-DLC mark is logio's own: dropped)."""
+    from estimator.core import FLAG
+
+    out = np.zeros(flags.shape[0], dtype=np.int64)
+    for mine, theirs in ((logio.FLAG_EXTENDED, FLAG.EXTENDED), (logio.FLAG_FD, FLAG.FD),
+                         (logio.FLAG_ERROR, FLAG.ERROR), (logio.FLAG_REMOTE, FLAG.REMOTE)):
+        out |= np.where(flags & mine, int(theirs), 0)
+    return out
+
+
+@dataclass
+class ReplayResult:
+    """Everything one replay produced. Times [s] on the input's clock."""
+
+    frames: logio.FrameLog
+    config: Config
+    cycle_times: np.ndarray  # [m]
+    outputs: np.ndarray  # [m, N_OUTPUTS] SI
+    out_timestamps: np.ndarray  # [3m]
+    out_ids: np.ndarray  # [3m]
+    out_data: np.ndarray  # [3m, 8]
+    status: dict
+    estimate_s: float  # [s] wall time of the estimation pass
+    reordered: int = 0  # frames that were out of time order in the file (stable-sorted before replay)
+    report: dict | None = field(default=None)
+
+    @property
+    def cycles(self) -> int:
+        return int(self.cycle_times.shape[0])
+
+    def estimates(self) -> metrics.Estimates:
+        return metrics.Estimates.from_outputs(self.cycle_times, self.outputs)
+
+    def summary(self) -> str:
+        """One line: what went in, what came out, how fast, where it ended."""
+        counts = self.frames.summary()
+        bad = ", ".join(f"{counts[k]} {k.replace('_', ' ')}" for k in logio.PROBLEM_KINDS if counts[k])
+        last = self.outputs[-1]
+        rate = self.cycles / self.estimate_s if self.estimate_s > 0 else math.inf
+        line = (f"{Path(self.frames.path).name}: {counts['frames']} frames{f' ({bad})' if bad else ''}"
+                f" -> {self.cycles} cycles ({self.cycles * self.config.period_s:.1f} s, mode "
+                f"{self.config.estimator.mode}) in {self.estimate_s:.2f} s ({rate:,.0f} cycles/s); final C_f "
+                f"{last[OUT.CF]:.0f}{'' if last[OUT.CF_VALID] else '?'} C_r {last[OUT.CR]:.0f}"
+                f"{'' if last[OUT.CR_VALID] else '?'} N/rad, beta {math.degrees(last[OUT.BETA]):.2f}"
+                f"{'' if last[OUT.BETA_VALID] else '?'} deg; e2e errors {self.status.get('e2e_errors', 0)}")
+        if self.report and self.report.get("metrics"):
+            m = self.report["metrics"]
+            line += (f"; vs truth: beta RMS {m['beta']['rms_deg']} deg, C_f bias {m['cf']['bias_pct']} %, "
+                     f"C_r bias {m['cr']['bias_pct']} %")
+        return line
+
+
+def replay_frames(frames: logio.FrameLog, config: Config) -> ReplayResult:
+    """Run a pre-parsed log through a fresh Estimator (deterministic)."""
+    from estimator.core import Estimator
+
+    timestamps, ids, dlcs, data, flags = frames.timestamps, frames.ids, frames.dlcs, frames.data, frames.flags
+    reordered = 0
+    if timestamps.size > 1 and np.any(np.diff(timestamps) < 0.0):
+        order = np.argsort(timestamps, kind="stable")
+        reordered = int(np.count_nonzero(order != np.arange(order.size)))
+        log.warning("%s: %d frames out of time order; replaying them sorted by timestamp", frames.path, reordered)
+        timestamps, ids, dlcs, data, flags = timestamps[order], ids[order], dlcs[order], data[order], flags[order]
+    estimator = Estimator(config)
+    started = time.perf_counter()
+    out_t, out_ids, out_data, outputs = estimator.run_log(timestamps, ids.astype(np.int64), dlcs.astype(np.int64),
+                                                          data, core_flags(flags))
+    elapsed = time.perf_counter() - started
+    per_cycle = out_t.shape[0] // max(outputs.shape[0], 1)
+    return ReplayResult(frames=frames, config=config, cycle_times=out_t[::per_cycle].copy(), outputs=outputs,
+                        out_timestamps=out_t, out_ids=out_ids, out_data=out_data, status=estimator.status,
+                        estimate_s=elapsed, reordered=reordered)
+
+
+def build_report(result: ReplayResult, truth: dict[str, np.ndarray] | None, output: str | None) -> dict:
+    """The report JSON: input, problems, run figures, final outputs and (with truth) the metrics."""
+    frames = result.frames
+    last = result.outputs[-1]
+    suffix, compressed = logio.log_format(frames.path)
+    report = {
+        "input": frames.path,
+        "format": suffix + (".gz" if compressed else ""),
+        "frames": len(frames),
+        "problems": {k: frames.problem_counts.get(k, 0) for k in logio.PROBLEM_KINDS},
+        "first_problems": [p.describe(frames.path) for p in frames.problems[:20]],
+        "frames_out_of_order": result.reordered,
+        "mode": result.config.estimator.mode,
+        "rate_hz": result.config.estimator.rate_hz,
+        "cycles": result.cycles,
+        "log_duration_s": round(frames.duration_s, 3),
+        "estimate_s": round(result.estimate_s, 4),
+        "cycles_per_s": round(result.cycles / result.estimate_s, 1) if result.estimate_s > 0 else None,
+        "status": result.status,
+        "final": {"cf_n_per_rad": float(last[OUT.CF]), "cr_n_per_rad": float(last[OUT.CR]),
+                  "beta_deg": float(math.degrees(last[OUT.BETA])), "cf_valid": bool(last[OUT.CF_VALID]),
+                  "cr_valid": bool(last[OUT.CR_VALID]), "beta_valid": bool(last[OUT.BETA_VALID]),
+                  "converged": bool(last[OUT.CONVERGED])},
+        "output": output,
+        "metrics": metrics.evaluate(truth, result.estimates()) if truth is not None else None,
+    }
+    return report
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return nullcontext(None)
+    from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    return Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
+                    transient=True)
+
+
+def replay(input_path: str | Path, config: Config, *, output: str | Path | None = None,
+           truth: str | Path | None = None, report: str | Path | None = None, plot: str | Path | None = None,
+           progress: bool | None = None) -> ReplayResult:
+    """INPUT log -> estimator -> optional output log, report JSON and plot. LogError if INPUT is unreadable."""
+    input_path = Path(input_path)
+    try:
+        size = input_path.stat().st_size
+    except OSError as exc:
+        raise LogError(f"{input_path}: cannot read log: {exc.strerror or exc}") from exc
+    show = size > LONG_INPUT_BYTES if progress is None else progress
+    with _progress(show) as bar:
+        task = bar.add_task("reading", total=3) if bar else None
+        frames = logio.read_log(input_path, expected_dlc=input_lengths())
+        if bar:
+            bar.update(task, advance=1, description=f"estimating {len(frames)} frames")
+        result = replay_frames(frames, config)
+        if bar:
+            bar.update(task, advance=1, description=f"writing {result.out_timestamps.shape[0]} frames")
+        if output is not None:
+            logio.write_candump(output, result.out_timestamps, result.out_ids, result.out_data,
+                                channel=frames.channel, is_rx=False)
+        if bar:
+            bar.update(task, advance=1)
+    truth_data = metrics.load_truth(truth) if truth is not None else None
+    result.report = build_report(result, truth_data, str(output) if output is not None else None)
+    if report is not None:
+        Path(report).write_text(json.dumps(result.report, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    if plot is not None:
+        from estimator import plot as plotting
+
+        plotting.plot_run(plot, truth_data, result.estimates(),
+                          title=f"{input_path.name}: mode {config.estimator.mode}")
+    return result
