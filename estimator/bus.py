@@ -1,0 +1,143 @@
+"""The CAN link: python-can open with kernel filters, drain, send, and reconnect with backoff. Nothing numeric.
+
+Only the input IDs of ``vehicle.dbc`` pass the filters (kernel filters on SocketCAN; python-can filters them in
+software on other interfaces). Error frames are delivered by SocketCAN separately from the ID filters. When
+the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports the
+fault once, closes the bus and reopens it with exponential backoff until the interface is back.
+"""
+from __future__ import annotations
+
+import errno
+import logging
+import time
+from collections.abc import Callable, Sequence
+
+import can
+
+from estimator.errors import BusError
+
+log = logging.getLogger(__name__)
+
+STANDARD_ID_MASK = 0x7FF
+# send errors that mean "try again next cycle", not "the interface is gone"
+TRANSIENT_SEND_ERRNOS = {errno.ENOBUFS, errno.EAGAIN}
+
+
+class CanLink:
+    """One python-can bus that survives the interface going away.
+
+    ``drain(sink)`` hands every queued message to ``sink(message)``; ``send(frames)`` writes
+    (frame_id, data) pairs; ``faults`` counts interface faults (each reported once to the caller through
+    ``take_new_faults``).
+    """
+
+    def __init__(self, interface: str, channel: str, input_ids: Sequence[int], *, bitrate: int | None = None,
+                 backoff_min_s: float = 0.05, backoff_max_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic):
+        self.interface = interface
+        self.channel = channel
+        self.filters = [{"can_id": frame_id, "can_mask": STANDARD_ID_MASK, "extended": False}
+                        for frame_id in input_ids]
+        self.bitrate = bitrate
+        self._backoff_min = backoff_min_s
+        self._backoff_max = backoff_max_s
+        self._backoff = backoff_min_s
+        self._clock = clock
+        self._bus: can.BusABC | None = None
+        self._retry_at = 0.0
+        self._messages: dict[int, can.Message] = {}
+        self.faults = 0
+        self._new_faults = 0
+        self.send_drops = 0
+
+    @property
+    def is_up(self) -> bool:
+        return self._bus is not None
+
+    def open(self, *, required: bool = False) -> bool:
+        """Open the bus; with required=True a failure raises BusError, else it is retried later."""
+        kwargs = {"interface": self.interface, "channel": self.channel, "can_filters": self.filters}
+        if self.interface == "socketcan":
+            kwargs["fd"] = True  # receive CAN FD frames too, so a wrong frame type is seen and counted
+        elif self.bitrate and self.interface not in ("virtual",):
+            kwargs["bitrate"] = self.bitrate
+        try:
+            self._bus = can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            if required:
+                raise BusError(f"cannot open CAN interface {self.interface}:{self.channel}: {exc}") from exc
+            self._schedule_retry(f"cannot open {self.interface}:{self.channel}: {exc}")
+            return False
+        self._backoff = self._backoff_min
+        log.info("CAN %s:%s open, filters for %d input IDs", self.interface, self.channel, len(self.filters))
+        return True
+
+    def poll(self) -> None:
+        """Reopen the bus if it is down and its backoff has elapsed (call once per cycle)."""
+        if self._bus is None and self._clock() >= self._retry_at:
+            self.open()
+
+    def drain(self, sink: Callable[[can.Message], None], limit: int) -> int:
+        """Hand every queued message (at most limit) to sink; returns the count."""
+        bus = self._bus
+        if bus is None:
+            return 0
+        count = 0
+        try:
+            while count < limit:
+                message = bus.recv(0.0)
+                if message is None:
+                    break
+                sink(message)
+                count += 1
+        except (can.CanError, OSError) as exc:
+            self._fault("receive", exc)
+        return count
+
+    def send(self, frames: Sequence[tuple[int, bytes]]) -> bool:
+        """Send (frame_id, data) classic frames; False if any was not sent."""
+        bus = self._bus
+        if bus is None:
+            return False
+        try:
+            for frame_id, data in frames:
+                message = self._messages.get(frame_id)
+                if message is None:
+                    message = self._messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False,
+                                                                     data=data)
+                else:
+                    message.data = bytearray(data)
+                bus.send(message, timeout=0.0)
+        except (can.CanError, OSError) as exc:
+            code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+            if code in TRANSIENT_SEND_ERRNOS or "buffer full" in str(exc).lower():
+                self.send_drops += 1
+                return False
+            self._fault("send", exc)
+            return False
+        return True
+
+    def take_new_faults(self) -> int:
+        """Faults since the last call (the caller flags them in the status)."""
+        new, self._new_faults = self._new_faults, 0
+        return new
+
+    def close(self) -> None:
+        if self._bus is not None:
+            try:
+                self._bus.shutdown()
+            except (can.CanError, OSError) as exc:
+                log.debug("shutdown of %s:%s: %s", self.interface, self.channel, exc)
+            self._bus = None
+
+    def _fault(self, what: str, exc: Exception) -> None:
+        self.faults += 1
+        self._new_faults += 1
+        self.close()
+        self._backoff = self._backoff_min
+        self._schedule_retry(f"{what} on {self.interface}:{self.channel} failed: {exc}")
+
+    def _schedule_retry(self, reason: str) -> None:
+        self._retry_at = self._clock() + self._backoff
+        log.warning("%s; retrying in %.2f s", reason, self._backoff)
+        self._backoff = min(self._backoff * 2.0, self._backoff_max)

@@ -1,0 +1,192 @@
+"""The fixed-rate loop: drain the bus, one estimator cycle, send EST_*, tell systemd, save what was learned.
+
+Deadlines are absolute, on ``time.monotonic``: cycle k is due at t0 + k * period, so sleep jitter never
+accumulates. A cycle that ends after the next deadline is an overrun: the missed deadlines are counted and
+skipped. A clock jump (the monotonic clock far ahead of the schedule, e.g. after a suspend) re-anchors the
+schedule instead of replaying the missed cycles. Any exception inside a cycle is logged with the frame that
+caused it and the loop goes on. SIGTERM/SIGINT: STOPPING=1, the learned stiffness is saved, exit 0.
+"""
+from __future__ import annotations
+
+import ctypes
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from estimator import persistence
+from estimator.bus import CanLink
+from estimator.config import Config
+from estimator.core import QUEUE_CAPACITY, Estimator
+from estimator.sdnotify import Notifier
+
+log = logging.getLogger(__name__)
+
+STATUS_INTERVAL_S = 1.0  # [s] sd_notify STATUS= and debug log period
+CLOCK_JUMP_PERIODS = 50  # a schedule this many periods behind (and at least 1 s) is a clock jump
+PR_SET_TIMERSLACK = 29  # prctl(2)
+
+
+def reduce_timer_slack() -> None:
+    """Ask Linux for 1 us timer slack (default 50 us) so sleeps end closer to the deadline; best effort."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1000, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _describe(message) -> str:
+    if message is None:
+        return "no frame"
+    return (f"frame 0x{message.arbitration_id:X} dlc={len(message.data)} data={bytes(message.data).hex()}"
+            f"{' extended' if message.is_extended_id else ''}{' fd' if message.is_fd else ''}"
+            f"{' error' if message.is_error_frame else ''}")
+
+
+class Daemon:
+    """The loop around one Estimator and one CanLink (see the module docstring)."""
+
+    def __init__(self, config: Config, estimator: Estimator, link: CanLink, notifier: Notifier, *,
+                 state_file: Path | None = None, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
+        self.config = config
+        self.estimator = estimator
+        self.link = link
+        self.notifier = notifier
+        self.state_file = state_file
+        self.period = config.period_s
+        self._clock = clock
+        self._sleep = sleep
+        self._stop = threading.Event()
+        self._saver: threading.Thread | None = None
+        self._current_message = None
+        self.cycles = 0
+        self.overruns = 0
+        self.clock_jumps = 0
+        self.cycle_exceptions = 0
+        self.ready = False
+
+    # ------------------------------------------------------------------ control
+    def request_stop(self, *_signal_args) -> None:
+        """Stop after the current cycle (safe from a signal handler or another thread)."""
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, max_cycles: int | None = None) -> int:
+        """Run until request_stop (or max_cycles); returns the exit code (0)."""
+        clock, period = self._clock, self.period
+        estimator, link, notifier = self.estimator, self.link, self.notifier
+        watchdog_interval = notifier.watchdog_interval_s
+        next_deadline = clock()
+        next_watchdog = next_status = next_save = next_deadline
+        next_save += self.config.estimator.save_interval_s
+        overruns_at_ping, cycles_at_ping = 0, 0
+
+        def sink(message, estimator=estimator):
+            self._current_message = message
+            estimator.handle_frame(now, message.arbitration_id, message.data, is_extended=message.is_extended_id,
+                                   is_fd=message.is_fd, is_error=message.is_error_frame,
+                                   is_remote=message.is_remote_frame)
+
+        while not self._stop.is_set() and (max_cycles is None or self.cycles < max_cycles):
+            now = clock()
+            if now - next_deadline > max(1.0, CLOCK_JUMP_PERIODS * period):
+                self.clock_jumps += 1
+                log.warning("clock jumped %.3f s ahead of the schedule: re-anchoring the deadlines",
+                            now - next_deadline)
+                next_deadline = now
+                next_watchdog = min(next_watchdog, now)
+            self._cycle(now, sink)
+            self.cycles += 1
+            if not self.ready and self.cycles_ok():
+                self.ready = True
+                notifier.ready(estimator.summary())
+                log.info("ready: %s", estimator.summary())
+
+            end = clock()
+            if watchdog_interval is not None and end >= next_watchdog:
+                cycles = self.cycles - cycles_at_ping
+                if self.overruns - overruns_at_ping <= max(1, cycles // 10):
+                    notifier.watchdog()
+                overruns_at_ping, cycles_at_ping = self.overruns, self.cycles
+                next_watchdog = end + watchdog_interval
+            if end >= next_status:
+                summary = estimator.summary()
+                notifier.status(summary)
+                log.debug("%s", summary)
+                next_status = end + STATUS_INTERVAL_S
+            if self.state_file is not None and end >= next_save:
+                self._save(background=True)
+                next_save = end + self.config.estimator.save_interval_s
+
+            next_deadline += period
+            end = clock()
+            if end > next_deadline:
+                missed = int(math.floor((end - next_deadline) / period)) + 1
+                self.overruns += missed
+                estimator.note_overruns(missed)
+                next_deadline += missed * period
+            delay = next_deadline - clock()
+            if delay > 0.0:
+                self._sleep(delay)
+        return self._shutdown()
+
+    def cycles_ok(self) -> bool:
+        """A full cycle ran: frames were drained, the kernel stepped and outputs were produced."""
+        return self.cycles > 0 and self.cycle_exceptions < self.cycles
+
+    def _cycle(self, now: float, sink) -> None:
+        estimator, link = self.estimator, self.link
+        link.poll()
+        self._current_message = None
+        try:
+            link.drain(sink, QUEUE_CAPACITY)
+            self._current_message = None
+            frames = estimator.run_cycle(now)
+        except Exception:  # noqa: BLE001 - nothing may stop the loop; the frame is in the log
+            self.cycle_exceptions += 1
+            log.exception("cycle %d failed (%s); continuing", self.cycles, _describe(self._current_message))
+            return
+        if link.send(frames):
+            estimator.status_sent()
+        for _ in range(link.take_new_faults()):
+            estimator.note_link_error()
+        if not link.is_up:
+            estimator.note_link_down()
+
+    # ------------------------------------------------------------------ persistence and stop
+    def _save(self, *, background: bool) -> None:
+        learned = self.estimator.learned_stiffness()
+        if learned is None or self.state_file is None:
+            return
+        value = persistence.LearnedStiffness(*learned)
+        if background:
+            if self._saver is not None and self._saver.is_alive():
+                return
+            self._saver = threading.Thread(target=self._write, args=(value,), name="state-save", daemon=True)
+            self._saver.start()
+        else:
+            self._write(value)
+
+    def _write(self, value: persistence.LearnedStiffness) -> None:
+        try:
+            persistence.save(self.state_file, value)
+            log.debug("saved learned stiffness to %s", self.state_file)
+        except OSError as exc:
+            log.warning("cannot save state to %s: %s", self.state_file, exc.strerror or exc)
+
+    def _shutdown(self) -> int:
+        self.notifier.stopping(f"stopping after {self.cycles} cycles; {self.estimator.summary()}")
+        log.info("stopping after %d cycles (%d overruns)", self.cycles, self.overruns)
+        if self._saver is not None:
+            self._saver.join()
+        self._save(background=False)
+        self.link.close()
+        return 0
