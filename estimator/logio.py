@@ -378,6 +378,15 @@ def read_log(path: str | Path, *, expected_dlc: Mapping[int, int] | None = None,
     return result
 
 
+def frames_from_messages(messages, *, name: str = "<frames>", expected_dlc: Mapping[int, int] | None = None,
+                         max_reported: int = 20) -> FrameLog:
+    """python-can Messages (e.g. firmware_sim's SimResult.frames) as a FrameLog; rows numbered from 1."""
+    out = _Collector(name, expected_dlc, max_reported)
+    for number, msg in enumerate(messages, start=1):
+        _add_message(out, number, msg)
+    return out.result()
+
+
 def write_candump(path: str | Path, timestamps: np.ndarray, ids: np.ndarray, data: np.ndarray, *,
                   dlcs: np.ndarray | None = None, is_rx: np.ndarray | bool = False,
                   channel: str = "vcan0") -> int:

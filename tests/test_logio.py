@@ -195,3 +195,13 @@ def test_many_problems_are_listed_once_then_summarised(tmp_path, frames, caplog)
     assert log.problem_counts == {"corrupt": 100}
     assert caplog.text.count(": corrupt:") == 5
     assert "100 problems in all" in caplog.text
+
+
+def test_frames_from_messages_match_the_file_reader(tmp_path, frames):
+    path = _candump(tmp_path, frames)
+    from_file = logio.read_log(path)
+    from_messages = logio.frames_from_messages(_messages(frames), name="sim")
+    np.testing.assert_array_equal(from_messages.data, from_file.data)
+    np.testing.assert_array_equal(from_messages.ids, from_file.ids)
+    np.testing.assert_allclose(from_messages.timestamps, from_file.timestamps, atol=1e-6)
+    assert from_messages.channel == "can0"
