@@ -1,0 +1,68 @@
+"""``estimator run``: the daemon on a CAN interface (SocketCAN by default), until SIGTERM."""
+from __future__ import annotations
+
+import argparse
+import logging
+
+import can
+
+from estimator import config as config_module
+from estimator import persistence
+from estimator.bus import CanLink
+from estimator.codec import load_codec
+from estimator.core import Estimator
+from estimator.daemon import Daemon, reduce_timer_slack
+from estimator.errors import BusError
+from estimator.sdnotify import Notifier
+
+log = logging.getLogger("estimator.run")
+
+
+def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
+    parser = sub.add_parser(name, help="run the estimator daemon on a CAN interface",
+                            description=__doc__.splitlines()[0])
+    parser.add_argument("--config", metavar="FILE", help="TOML config (default: the built-in defaults)")
+    parser.add_argument("--interface", help="python-can interface, overrides [can] interface (socketcan, virtual)")
+    parser.add_argument("--channel", help="CAN channel, overrides [can] channel (can0)")
+    parser.add_argument("--mode", help="paper | coupled | robust, overrides [estimator] mode")
+    parser.add_argument("--cycles", type=int, default=None, help=argparse.SUPPRESS)  # tests: stop after N cycles
+    parser.set_defaults(func=run)
+
+
+def build_config(args: argparse.Namespace) -> config_module.Config:
+    cfg = config_module.load(args.config) if args.config else config_module.default()
+    overrides = {key: value for key, value in (("interface", args.interface), ("channel", args.channel)) if value}
+    if overrides:
+        cfg = cfg.with_values("can", **overrides)
+    if args.mode:
+        cfg = cfg.with_mode(args.mode)
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = build_config(args)
+    codec = load_codec()
+    Estimator(cfg, codec).run_cycle(0.0)  # warm-up: load the compiled kernels before the first real cycle
+    estimator = Estimator(cfg, codec)
+    state_file = persistence.state_path(cfg)
+    if state_file is not None:
+        learned = persistence.load(state_file, cfg)
+        if learned is not None:
+            inflation = cfg.estimator.prior_variance_inflation
+            estimator.restore(learned.front_stiffness, learned.rear_stiffness,
+                              learned.front_variance * inflation, learned.rear_variance * inflation)
+    else:
+        log.info("no state_file and no $STATE_DIRECTORY: learned stiffness is not persisted")
+    link = CanLink(cfg.can.interface, cfg.can.channel, codec.input_ids, bitrate=cfg.can.bitrate)
+    try:
+        link.open(required=True)
+    except BusError as exc:
+        if isinstance(exc.__cause__, (can.CanInterfaceNotImplementedError, ImportError, ValueError)):
+            raise
+        log.warning("%s; the loop starts anyway and retries", exc)
+    reduce_timer_slack()
+    daemon = Daemon(cfg, estimator, link, Notifier(), state_file=state_file)
+    daemon.install_signal_handlers()
+    log.info("running %s mode at %.0f Hz on %s:%s", cfg.estimator.mode, cfg.estimator.rate_hz, cfg.can.interface,
+             cfg.can.channel)
+    return daemon.run(max_cycles=args.cycles)
