@@ -1,0 +1,247 @@
+"""DBC-driven simulated ECUs: one sender per message of ``vehicle.dbc``.
+
+Each ECU samples the plant's sensor channels at its own rate (the DBC ``GenMsgCycleTime``) with a random
+phase, adds the sensor model (noise, optional bias/gain), quantises by the DBC scaling (clipped to the
+signal range), packs the frame, stamps it ``latency + jitter`` after the sample, and protects it with the
+AUTOSAR E2E Profile 2 counter and CRC (cantools' ``compute_profile2_crc``, Data-ID = frame_id & 0xFF).
+Faults from :mod:`firmware_sim.faults` are applied per ECU and time window.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import can
+import numpy as np
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+from .errors import DbcContractError, FaultSpecError
+from .faults import Fault
+from .plant import S
+from .vehicle import VP, Vehicle
+
+WHEELS = ("FL", "FR", "RL", "RR")
+E2E_SIGNALS = ("CHECKSUM", "COUNTER")
+
+
+@dataclass(frozen=True)
+class SensorOptions:
+    """Sensor faults common to all runs: gyro bias [rad/s], lateral-force gain error (0.05 = +5 %)."""
+
+    gyro_bias_rad_s: float = 0.0
+    force_gain_error: float = 0.0
+
+
+def _wheel_of(message_name: str) -> int | None:
+    suffix = message_name.rsplit("_", 1)[-1]
+    return WHEELS.index(suffix) if suffix in WHEELS else None
+
+
+def _unit_factor(unit: str | None) -> float:
+    """Conversion from the SI source (rad, rad/s, N, ...) to the DBC unit."""
+    return math.degrees(1.0) if unit in ("deg", "deg/s") else 1.0
+
+
+def signal_source(message_name: str, signal_name: str, sensors: np.ndarray, vehicle: Vehicle,
+                  options: SensorOptions, rng: np.random.Generator) -> np.ndarray:
+    """True value plus sensor model for one signal at the sampled plant steps, SI units."""
+    cfg = vehicle.sensors
+    w = _wheel_of(message_name)
+
+    def wheel(channel: int) -> np.ndarray:
+        if w is None:
+            raise DbcContractError(f"{message_name}.{signal_name}: per-wheel signal on a message without a "
+                                   f"_FL/_FR/_RL/_RR suffix")
+        return sensors[:, channel + w]
+
+    def noise(std) -> np.ndarray:
+        return rng.standard_normal(sensors.shape[0]) * std
+
+    if signal_name == "MOTOR_TORQUE":
+        v = wheel(S.TORQUE_FL)
+        return v + noise(cfg["torque_noise_rel"] * np.abs(v) + cfg["torque_noise_nm"])
+    if signal_name == "MOTOR_CURRENT":
+        v = wheel(S.TORQUE_FL) / vehicle[VP.MOTOR_KT]
+        return v + noise(cfg["current_noise_a"])
+    if signal_name == "WHEEL_SPEED":
+        return wheel(S.OMEGA_FL) + noise(cfg["wheel_speed_noise_rad_s"])
+    if signal_name == "FY":
+        v = wheel(S.FY_FL)
+        measured = v + noise(cfg["lateral_force_noise_rel"] * np.abs(v) + cfg["lateral_force_noise_n"])
+        return measured * (1.0 + options.force_gain_error)
+    if signal_name == "FZ":
+        v = wheel(S.FZ_FL)
+        return v + noise(cfg["vertical_force_noise_rel"] * np.abs(v) + cfg["vertical_force_noise_n"])
+    if signal_name == "STEER_WHEEL_ANGLE":  # noise at the road wheel, sent via the steering ratio
+        return (sensors[:, S.STEER] + noise(cfg["steer_noise_rad"])) * vehicle[VP.STEERING_RATIO]
+    if signal_name == "YAW_RATE":
+        return sensors[:, S.YAW_RATE] + options.gyro_bias_rad_s + noise(cfg["gyro_noise_rad_s"])
+    if signal_name == "LAT_ACCEL":
+        return sensors[:, S.AY] + noise(cfg["accel_noise_mps2"])
+    if signal_name == "LONG_ACCEL":
+        return sensors[:, S.AX] + noise(cfg["accel_noise_mps2"])
+    raise DbcContractError(f"{message_name}.{signal_name}: no simulated sensor for this signal")
+
+
+class Ecu:
+    """Sender of one DBC message."""
+
+    def __init__(self, message):
+        self.message = message
+        self.name = message.name
+        self.frame_id = message.frame_id
+        cycle = message.cycle_time
+        if not cycle:
+            raise DbcContractError(f"{message.name} (0x{message.frame_id:X}): no GenMsgCycleTime")
+        self.cycle_s = cycle / 1000.0
+        names = [s.name for s in message.signals]
+        for e2e in E2E_SIGNALS:
+            if e2e not in names:
+                raise DbcContractError(f"{message.name}: missing E2E signal {e2e}")
+        for sig in message.signals:
+            if sig.byte_order != "little_endian":
+                raise DbcContractError(f"{message.name}.{sig.name}: only Intel (little-endian) signals "
+                                       f"are supported")
+        if message.length > 8:
+            raise DbcContractError(f"{message.name}: length {message.length} > 8 (classic CAN only)")
+        self.data_signals = [s for s in message.signals if s.name not in E2E_SIGNALS]
+        self.counter = message.get_signal_by_name("COUNTER")
+        self.checksum = message.get_signal_by_name("CHECKSUM")
+        if self.checksum.start != 0 or self.checksum.length != 8 or self.counter.start != 8 \
+                or self.counter.length != 4:
+            raise DbcContractError(f"{message.name}: E2E Profile 2 needs CHECKSUM at bits 0..7 and COUNTER at "
+                                   f"bits 8..11")
+
+    def signal(self, name: str):
+        for s in self.data_signals:
+            if s.name == name:
+                return s
+        raise FaultSpecError(f"{self.name} has no signal {name!r}; signals: "
+                             f"{', '.join(s.name for s in self.data_signals)}")
+
+    def frames(self, sensors: np.ndarray, dt: float, duration_s: float, vehicle: Vehicle,
+               options: SensorOptions, faults: list[Fault], rng: np.random.Generator) -> list[can.Message]:
+        """All frames this ECU sends in [0, duration_s), fault windows applied."""
+        phase = rng.uniform(0.0, self.cycle_s)
+        sample_t = phase + self.cycle_s * np.arange(int(math.ceil((duration_s - phase) / self.cycle_s)))
+        sample_t = sample_t[sample_t < duration_s - 1e-12]
+        n = sample_t.shape[0]
+        steps = np.minimum((sample_t / dt + 1e-9).astype(np.int64), sensors.shape[0] - 1)
+        latency = vehicle.sensors["latency_s"] + rng.uniform(0.0, vehicle.sensors["latency_jitter_s"], n)
+        stamps = np.round(sample_t + latency, 6)
+        sampled = sensors[steps]
+        phys = np.empty((n, len(self.data_signals)))
+        for j, sig in enumerate(self.data_signals):
+            phys[:, j] = signal_source(self.name, sig.name, sampled, vehicle, options, rng) * _unit_factor(sig.unit)
+        mine = [f for f in faults if f.applies_to(self.name)]
+        windows = {id(f): (sample_t >= f.start_s) & (sample_t < f.end_s) for f in mine}
+        for f in mine:
+            inside = windows[id(f)]
+            if f.kind in ("bias", "gain"):
+                j = self.data_signals.index(self.signal(f.param("signal")))
+                value = float(f.param("value"))
+                phys[inside, j] = phys[inside, j] + value if f.kind == "bias" else phys[inside, j] * value
+            elif f.kind == "freeze" and inside.any():
+                cols = ([self.data_signals.index(self.signal(f.param("signal")))] if f.param("signal")
+                        else list(range(len(self.data_signals))))
+                first = int(np.argmax(inside))
+                phys[np.ix_(inside, cols)] = phys[first, cols]
+        word = np.zeros(n, dtype=np.uint64)
+        for j, sig in enumerate(self.data_signals):
+            word |= self._raw(sig, phys[:, j])
+        counter = np.arange(n, dtype=np.int64) % 16
+        for f in mine:
+            if f.kind == "stuck_counter":
+                inside = windows[id(f)]
+                if inside.any():
+                    counter[inside] = counter[int(np.argmax(inside))]
+        word |= counter.astype(np.uint64) << np.uint64(8)
+        payload = word.astype("<u8").view(np.uint8).reshape(n, 8)[:, : self.message.length]
+        keep = np.ones(n, dtype=bool)
+        corrupt = np.zeros(n, dtype=bool)
+        dlc = np.full(n, self.message.length, dtype=np.int64)
+        for f in mine:
+            inside = windows[id(f)]
+            if f.kind == "silence":
+                keep &= ~inside
+            elif f.kind == "drop":
+                keep &= ~(inside & (rng.random(n) < float(f.param("p"))))
+            elif f.kind == "bad_crc":
+                corrupt |= inside
+            elif f.kind == "wrong_dlc":
+                dlc[inside] = int(f.param("dlc"))
+        data_id = self.frame_id & 0xFF
+        out: list[can.Message] = []
+        for i in range(n):
+            if not keep[i]:
+                continue
+            row = bytearray(payload[i].tobytes())
+            crc = compute_profile2_crc(bytes(row), data_id)
+            row[0] = crc ^ 0xFF if corrupt[i] else crc
+            out.append(can.Message(timestamp=float(stamps[i]), arbitration_id=self.frame_id,
+                                   is_extended_id=False, data=bytes(row[: dlc[i]])))
+        for f in mine:
+            if f.kind == "flood":
+                out.extend(self._flood(f, out))
+        return out
+
+    def _raw(self, sig, values: np.ndarray) -> np.ndarray:
+        """Physical values -> raw bit field at the signal's position (DBC scaling, range-clipped)."""
+        lo = sig.minimum if sig.minimum is not None else -math.inf
+        hi = sig.maximum if sig.maximum is not None else math.inf
+        clipped = np.clip(np.nan_to_num(values, nan=0.0), lo, hi)
+        raw = np.round((clipped - sig.offset) / sig.scale).astype(np.int64)
+        raw_lo, raw_hi = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed \
+            else (0, (1 << sig.length) - 1)
+        raw = np.clip(raw, raw_lo, raw_hi)
+        mask = np.int64((1 << sig.length) - 1) if sig.length < 64 else np.int64(-1)
+        return (raw & mask).astype(np.uint64) << np.uint64(sig.start)
+
+    def _flood(self, fault: Fault, sent: list[can.Message]) -> list[can.Message]:
+        """Babbling burst: the most recent regular frame repeated at rate_hz inside the window."""
+        period = 1.0 / float(fault.param("rate_hz"))
+        if not sent:
+            return []
+        stamps = np.array([m.timestamp for m in sent])
+        last_t = stamps[-1]
+        t = max(fault.start_s, stamps[0])
+        end = min(fault.end_s, last_t + self.cycle_s)
+        extra = []
+        k = 0
+        while t < end:
+            idx = int(np.searchsorted(stamps, t, side="right")) - 1
+            if idx >= 0:
+                src = sent[idx]
+                extra.append(can.Message(timestamp=round(t, 6), arbitration_id=src.arbitration_id,
+                                         is_extended_id=False, data=src.data))
+            k += 1
+            t = max(fault.start_s, stamps[0]) + k * period
+        return extra
+
+
+def build_ecus(db) -> list[Ecu]:
+    """One ECU per DBC message, ordered by frame id."""
+    return [Ecu(m) for m in sorted(db.messages, key=lambda m: m.frame_id)]
+
+
+def check_faults(ecus: list[Ecu], faults: list[Fault]) -> None:
+    """Every fault must name a known ECU (and signal, where it takes one)."""
+    by_name = {e.name: e for e in ecus}
+    for f in faults:
+        if f.ecu != "*" and f.ecu not in by_name:
+            raise FaultSpecError(f"fault {f.kind!r}: unknown ECU {f.ecu!r}; known: {', '.join(by_name)}")
+        sig = f.params.get("signal")
+        if sig:
+            for e in ecus if f.ecu == "*" else [by_name[f.ecu]]:
+                e.signal(sig)
+
+
+def all_frames(ecus: list[Ecu], sensors: np.ndarray, dt: float, duration_s: float, vehicle: Vehicle,
+               options: SensorOptions, faults: list[Fault], rng: np.random.Generator) -> list[can.Message]:
+    """Frames of every ECU merged in time order (ties by frame id)."""
+    check_faults(ecus, faults)
+    frames: list[can.Message] = []
+    for ecu in ecus:
+        frames.extend(ecu.frames(sensors, dt, duration_s, vehicle, options, faults, rng))
+    frames.sort(key=lambda m: (m.timestamp, m.arbitration_id))
+    return frames

@@ -1,0 +1,330 @@
+"""Nonlinear two-track plant with four in-wheel motors (the ground truth), numba kernels.
+
+Bodies and axes: ISO (x forward, y left, z up, yaw anticlockwise positive), SI units, wheels ordered
+FL, FR, RL, RR. States (slots :class:`X`): body velocities v_x, v_y, yaw rate; wheel spin speeds
+(I_w omega_dot = T - r Fx); relaxed slip angles (first-order lateral relaxation, rate |v_x,wheel| / sigma_y);
+lagged longitudinal and front/rear lateral load transfer; pose (X, Y, heading) and travelled distance.
+Fixed-step RK4 with inputs held over the step; a discrete PI speed controller distributes drive torque to
+the four motors, optionally with a yaw moment from a left/right torque difference (paper eq (3)).
+"""
+from __future__ import annotations
+
+import math
+from enum import IntEnum, unique
+
+import numpy as np
+from numba import njit
+
+from .tires import cornering_stiffness, peak_friction, tire_forces
+from .vehicle import GRAVITY, VP
+
+
+@unique
+class X(IntEnum):
+    """Plant state slots."""
+
+    VX = 0  # body longitudinal velocity [m/s]
+    VY = 1  # body lateral velocity [m/s]
+    YAW_RATE = 2  # [rad/s]
+    OMEGA_FL = 3  # wheel spin speed [rad/s] (FL, FR, RL, RR in 3..6)
+    ALPHA_FL = 7  # relaxed slip angle [rad] (FL..RR in 7..10)
+    LOAD_LONG = 11  # longitudinal load transfer, front -> rear, whole car [N]
+    LOAD_LAT_F = 12  # front-axle lateral load transfer, left -> right [N]
+    LOAD_LAT_R = 13  # rear-axle lateral load transfer, left -> right [N]
+    POS_X = 14  # [m]
+    POS_Y = 15  # [m]
+    HEADING = 16  # [rad]
+    DISTANCE = 17  # travelled distance [m]
+
+
+N_X = 18
+
+
+@unique
+class S(IntEnum):
+    """Sensor-source channels recorded at every plant step (true values, before any sensor model)."""
+
+    TORQUE_FL = 0  # motor torque [N m] (FL..RR in 0..3)
+    OMEGA_FL = 4  # wheel speed [rad/s] (4..7)
+    FY_FL = 8  # tire-frame lateral force [N] (8..11)
+    FZ_FL = 12  # vertical load [N] (12..15)
+    STEER = 16  # road-wheel angle [rad]
+    YAW_RATE = 17  # [rad/s]
+    AY = 18  # lateral acceleration at the CG [m/s^2]
+    AX = 19  # longitudinal acceleration at the CG [m/s^2]
+
+
+N_S = 20
+
+
+@unique
+class TR(IntEnum):
+    """Truth columns (recorded every ``truth_every`` steps). Per-wheel blocks hold FL, FR, RL, RR."""
+
+    T = 0  # [s]
+    VX = 1  # [m/s]
+    VY = 2  # [m/s]
+    YAW_RATE = 3  # [rad/s]
+    BETA = 4  # sideslip atan(v_y / v_x) [rad]
+    AY = 5  # [m/s^2]
+    AX = 6  # [m/s^2]
+    STEER = 7  # road-wheel angle [rad]
+    CF = 8  # mean front cornering stiffness per tire [N/rad]
+    CR = 9  # mean rear cornering stiffness per tire [N/rad]
+    YAW_MOMENT = 10  # commanded direct yaw moment [N m]
+    POS_X = 11  # [m]
+    POS_Y = 12  # [m]
+    HEADING = 13  # [rad]
+    MU_FL = 14  # peak friction under each wheel [-] (14..17)
+    FX_FL = 18  # tire-frame longitudinal force [N] (18..21)
+    FY_FL = 22  # tire-frame lateral force [N] (22..25)
+    FZ_FL = 26  # vertical load [N] (26..29)
+    ALPHA_FL = 30  # kinematic slip angle [rad] (30..33)
+    KAPPA_FL = 34  # slip ratio [-] (34..37)
+    OMEGA_FL = 38  # wheel speed [rad/s] (38..41)
+    TORQUE_FL = 42  # motor torque [N m] (42..45)
+
+
+N_TR = 46
+
+
+@njit(cache=True)
+def _wheel_geometry(vp, xw, yw):
+    lf, lr, half = vp[VP.LF], vp[VP.LR], 0.5 * vp[VP.TRACK]
+    xw[0] = lf
+    xw[1] = lf
+    xw[2] = -lr
+    xw[3] = -lr
+    yw[0] = half
+    yw[1] = -half
+    yw[2] = half
+    yw[3] = -half
+
+
+@njit(cache=True)
+def wheel_loads(vp, x, fz):
+    """Vertical load per wheel [N] from the static split and the lagged load-transfer states."""
+    m, lf, lr = vp[VP.MASS], vp[VP.LF], vp[VP.LR]
+    wheelbase = lf + lr
+    front = m * GRAVITY * lr / wheelbase * 0.5 - 0.5 * x[X.LOAD_LONG]
+    rear = m * GRAVITY * lf / wheelbase * 0.5 + 0.5 * x[X.LOAD_LONG]
+    fz[0] = max(front - x[X.LOAD_LAT_F], 0.0)
+    fz[1] = max(front + x[X.LOAD_LAT_F], 0.0)
+    fz[2] = max(rear - x[X.LOAD_LAT_R], 0.0)
+    fz[3] = max(rear + x[X.LOAD_LAT_R], 0.0)
+
+
+@njit(cache=True)
+def resistance_force(vp, vx):
+    """Aero drag plus rolling resistance on the body [N], opposing v_x."""
+    aero = 0.5 * vp[VP.AIR_DENSITY] * vp[VP.DRAG_AREA] * vx * abs(vx)
+    rolling = vp[VP.ROLL_RES] * vp[VP.MASS] * GRAVITY * math.tanh(vx / 0.5)
+    return aero + rolling
+
+
+@njit(cache=True)
+def derivatives(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kappa, xw, yw):
+    """dx/dt of the two-track model; fills per-wheel force/slip arrays; returns (a_x, a_y) at the CG."""
+    m = vp[VP.MASS]
+    radius = vp[VP.WHEEL_RADIUS]
+    vx, vy, r = x[X.VX], x[X.VY], x[X.YAW_RATE]
+    wheel_loads(vp, x, fz)
+    sum_fx = 0.0
+    sum_fy = 0.0
+    sum_mz = 0.0
+    for w in range(4):
+        delta = steer if w < 2 else 0.0
+        c, s = math.cos(delta), math.sin(delta)
+        vwx = vx - r * yw[w]
+        vwy = vy + r * xw[w]
+        v_long = vwx * c + vwy * s
+        v_lat = -vwx * s + vwy * c
+        v_ref = max(abs(v_long), 1.0)
+        alpha_kin[w] = -math.atan(v_lat / v_ref)
+        kappa[w] = (x[X.OMEGA_FL + w] * radius - v_long) / v_ref
+        # first-order lateral relaxation: sigma_y d(alpha)/dt = |v| (alpha_kinematic - alpha)
+        dx[X.ALPHA_FL + w] = v_ref / vp[VP.RELAX_LENGTH] * (alpha_kin[w] - x[X.ALPHA_FL + w])
+        f_long, f_lat = tire_forces(vp, x[X.ALPHA_FL + w], kappa[w], fz[w], mu_w[w], k_w[w])
+        fx[w] = f_long
+        fy[w] = f_lat
+        fbx = f_long * c - f_lat * s
+        fby = f_long * s + f_lat * c
+        sum_fx += fbx
+        sum_fy += fby
+        sum_mz += xw[w] * fby - yw[w] * fbx
+        dx[X.OMEGA_FL + w] = (torque[w] - radius * f_long) / vp[VP.WHEEL_INERTIA]  # I_w w' = T - r Fx
+    ax = (sum_fx - resistance_force(vp, vx)) / m
+    ay = sum_fy / m
+    dx[X.VX] = ax + r * vy
+    dx[X.VY] = ay - r * vx
+    dx[X.YAW_RATE] = sum_mz / vp[VP.YAW_INERTIA]
+    tau = vp[VP.LOAD_TAU]
+    h = vp[VP.CG_HEIGHT]
+    share = vp[VP.ROLL_SHARE_FRONT]
+    dx[X.LOAD_LONG] = (m * ax * h / (vp[VP.LF] + vp[VP.LR]) - x[X.LOAD_LONG]) / tau
+    dx[X.LOAD_LAT_F] = (share * m * ay * h / vp[VP.TRACK] - x[X.LOAD_LAT_F]) / tau
+    dx[X.LOAD_LAT_R] = ((1.0 - share) * m * ay * h / vp[VP.TRACK] - x[X.LOAD_LAT_R]) / tau
+    psi = x[X.HEADING]
+    dx[X.POS_X] = vx * math.cos(psi) - vy * math.sin(psi)
+    dx[X.POS_Y] = vx * math.sin(psi) + vy * math.cos(psi)
+    dx[X.HEADING] = r
+    dx[X.DISTANCE] = math.sqrt(vx * vx + vy * vy)
+    return ax, ay
+
+
+@njit(cache=True)
+def _interp(knots, values, col, s):
+    n = knots.shape[0]
+    if s <= knots[0]:
+        return values[0, col]
+    for i in range(1, n):
+        if s <= knots[i]:
+            f = (s - knots[i - 1]) / (knots[i] - knots[i - 1])
+            return values[i - 1, col] + f * (values[i, col] - values[i - 1, col])
+    return values[n - 1, col]
+
+
+@njit(cache=True)
+def road_under_wheels(x, xw, road_s, road_mu, road_k, tire_k, mu_w, k_w):
+    """Friction and stiffness scales under each wheel: road tables by distance (columns left/right) times
+    the per-wheel tire stiffness scale of this instant."""
+    for w in range(4):
+        s = x[X.DISTANCE] + xw[w]
+        side = w % 2
+        mu_w[w] = _interp(road_s, road_mu, side, s)
+        k_w[w] = _interp(road_s, road_k, side, s) * tire_k[w]
+
+
+@njit(cache=True)
+def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_moment, tire_k, road_s, road_mu,
+              road_k, truth_every, record_sensors, sensors, truth):
+    """Integrate len(steer) RK4 steps of dt [s] from x0 and the controller state ctrl (both modified in
+    place, so a run can continue in chunks; ``first_step`` is the global index of steer[0]).
+
+    Inputs per step: road-wheel angle [rad], target speed [m/s] and its derivative [m/s^2], direct yaw
+    moment [N m], tire stiffness scale [n, 4]. Fills sensors[n, N_S] (if record_sensors) with the state at
+    each step's start, and truth[i // truth_every, N_TR] every truth_every steps.
+    """
+    n = steer.shape[0]
+    nx = x0.shape[0]
+    x = x0
+    k1 = np.empty(nx)
+    k2 = np.empty(nx)
+    k3 = np.empty(nx)
+    k4 = np.empty(nx)
+    xs = np.empty(nx)
+    fx = np.empty(4)
+    fy = np.empty(4)
+    fz = np.empty(4)
+    alpha = np.empty(4)
+    kappa = np.empty(4)
+    sfx = np.empty(4)
+    sfy = np.empty(4)
+    sfz = np.empty(4)
+    salpha = np.empty(4)
+    skappa = np.empty(4)
+    xw = np.empty(4)
+    yw = np.empty(4)
+    mu_w = np.empty(4)
+    k_w = np.empty(4)
+    torque = np.empty(4)
+    tire_k_now = np.empty(4)
+    _wheel_geometry(vp, xw, yw)
+    m = vp[VP.MASS]
+    radius = vp[VP.WHEEL_RADIUS]
+    t_max = vp[VP.MOTOR_MAX_TORQUE]
+    motor_gain = 1.0 - math.exp(-dt / vp[VP.MOTOR_TAU])
+    motor = ctrl[1:5]
+    for i in range(n):
+        for w in range(4):
+            tire_k_now[w] = tire_k[i, w]
+        road_under_wheels(x, xw, road_s, road_mu, road_k, tire_k_now, mu_w, k_w)
+        # speed controller (discrete PI + feed-forward), left/right split for the yaw moment (eq (3))
+        error = v_target[i] - x[X.VX]
+        accel_cmd = accel_ff[i] + vp[VP.SPEED_KP] * error + vp[VP.SPEED_KI] * ctrl[0]
+        drive = (m * accel_cmd + resistance_force(vp, x[X.VX])) * radius / 4.0
+        split = radius * yaw_moment[i] / (2.0 * vp[VP.TRACK])
+        saturated = False
+        for w in range(4):
+            cmd = drive + (split if w % 2 == 1 else -split)
+            if cmd > t_max:
+                cmd = t_max
+                saturated = True
+            elif cmd < -t_max:
+                cmd = -t_max
+                saturated = True
+            motor[w] += motor_gain * (cmd - motor[w])
+            torque[w] = motor[w]
+        if not saturated:
+            ctrl[0] += error * dt
+        delta = steer[i]
+        ax, ay = derivatives(vp, x, delta, torque, mu_w, k_w, k1, sfx, sfy, sfz, salpha, skappa, xw, yw)
+        if record_sensors:
+            for w in range(4):
+                sensors[first_step + i, S.TORQUE_FL + w] = torque[w]
+                sensors[first_step + i, S.OMEGA_FL + w] = x[X.OMEGA_FL + w]
+                sensors[first_step + i, S.FY_FL + w] = sfy[w]
+                sensors[first_step + i, S.FZ_FL + w] = sfz[w]
+            sensors[first_step + i, S.STEER] = delta
+            sensors[first_step + i, S.YAW_RATE] = x[X.YAW_RATE]
+            sensors[first_step + i, S.AY] = ay
+            sensors[first_step + i, S.AX] = ax
+        if (first_step + i) % truth_every == 0:
+            row = (first_step + i) // truth_every
+            truth[row, TR.T] = (first_step + i) * dt
+            truth[row, TR.VX] = x[X.VX]
+            truth[row, TR.VY] = x[X.VY]
+            truth[row, TR.YAW_RATE] = x[X.YAW_RATE]
+            truth[row, TR.BETA] = math.atan2(x[X.VY], x[X.VX])
+            truth[row, TR.AY] = ay
+            truth[row, TR.AX] = ax
+            truth[row, TR.STEER] = delta
+            truth[row, TR.YAW_MOMENT] = yaw_moment[i]
+            truth[row, TR.POS_X] = x[X.POS_X]
+            truth[row, TR.POS_Y] = x[X.POS_Y]
+            truth[row, TR.HEADING] = x[X.HEADING]
+            cf = 0.0
+            cr = 0.0
+            for w in range(4):
+                stiffness = cornering_stiffness(vp, sfz[w], k_w[w])
+                if w < 2:
+                    cf += 0.5 * stiffness
+                else:
+                    cr += 0.5 * stiffness
+                truth[row, TR.MU_FL + w] = peak_friction(vp, sfz[w], mu_w[w])
+                truth[row, TR.FX_FL + w] = sfx[w]
+                truth[row, TR.FY_FL + w] = sfy[w]
+                truth[row, TR.FZ_FL + w] = sfz[w]
+                truth[row, TR.ALPHA_FL + w] = salpha[w]
+                truth[row, TR.KAPPA_FL + w] = skappa[w]
+                truth[row, TR.OMEGA_FL + w] = x[X.OMEGA_FL + w]
+                truth[row, TR.TORQUE_FL + w] = torque[w]
+            truth[row, TR.CF] = cf
+            truth[row, TR.CR] = cr
+        # RK4, inputs held over the step
+        for j in range(nx):
+            xs[j] = x[j] + 0.5 * dt * k1[j]
+        derivatives(vp, xs, delta, torque, mu_w, k_w, k2, fx, fy, fz, alpha, kappa, xw, yw)
+        for j in range(nx):
+            xs[j] = x[j] + 0.5 * dt * k2[j]
+        derivatives(vp, xs, delta, torque, mu_w, k_w, k3, fx, fy, fz, alpha, kappa, xw, yw)
+        for j in range(nx):
+            xs[j] = x[j] + dt * k3[j]
+        derivatives(vp, xs, delta, torque, mu_w, k_w, k4, fx, fy, fz, alpha, kappa, xw, yw)
+        for j in range(nx):
+            x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+
+
+def initial_state(vp: np.ndarray, speed_mps: float) -> np.ndarray:
+    """Straight-ahead state at speed [m/s], wheels rolling freely."""
+    x0 = np.zeros(N_X)
+    x0[X.VX] = speed_mps
+    x0[X.OMEGA_FL:X.OMEGA_FL + 4] = speed_mps / vp[VP.WHEEL_RADIUS]
+    return x0
+
+
+def initial_controller(vp: np.ndarray, speed_mps: float) -> np.ndarray:
+    """Controller state [speed-error integral, motor torques FL..RR]: motors hold the initial speed."""
+    ctrl = np.zeros(5)
+    ctrl[1:5] = resistance_force(vp, speed_mps) * vp[VP.WHEEL_RADIUS] / 4.0
+    return ctrl
