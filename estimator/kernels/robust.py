@@ -1,20 +1,504 @@
-"""Beyond-the-paper joint filter (placeholder: the robust-estimator helper replaces this file)."""
+"""Beyond-the-paper default estimator (Mode.ROBUST): one joint square-root DD1 filter for beta, C_f, C_r.
+
+Why this design (chosen by measurement, see tests/test_accuracy.py and the report table in the docs):
+
+* The paper's 6-state observer (27)-(32) takes C_f, C_r from RLS on (13)/(14) as pseudo-measurements, and a
+  beta-aware RLS ``F_f = 2 C_f (delta - beta_hat - l_f gamma/v_x)`` would take beta from DD1: either way one
+  estimate feeds the other's bias through a loop the filter does not know about. Here a single DD1 filter
+  (Norgaard, Poulsen & Ravn 2000, square-root form, h = sqrt(3), Householder triangularisation) carries
+  beta, both stiffnesses and the gyro bias in one state, so their correlation is in its covariance and the
+  measured lateral forces inform all of them at once, through the linear tire model (6)/(7) with the
+  relaxation lag (23)/(24).
+* The state is the paper's observer (27) rearranged so that the tire lag acts on the slip angle (the
+  relaxation-length model: the carcass deflection lags, the force is the tire curve of the lagged slip):
+
+      x = [beta, gamma, alpha_f_lag, alpha_r_lag, ln C_f, ln C_r, gyro_bias]
+
+  - beta and gamma follow (1)/(2) driven by the MEASURED forces (no stiffness in them, so a wrong C cannot
+    pull beta):  d(beta)/dt = (F_y,f cos(delta) + F_x,f sin(delta) + F_y,r) / (m v_x) - gamma - beta a_x / v_x,
+    d(gamma)/dt = (l_f (F_y,f cos(delta) + F_x,f sin(delta)) - l_r F_y,r + M_z) / I_z  (M_z of (3));
+    carrying gamma as a state (instead of using the gyro directly) keeps the gyro noise out of the slip
+    angles, where it would act as errors-in-variables and bias C low (measured: -1.4 % on C_r);
+  - alpha_f_lag, alpha_r_lag follow (23) with tau = sigma_y / v_x, driven by the kinematic slip angles of
+    (6)/(7): alpha_f = delta - atan(beta + l_f gamma / v_x), alpha_r = -atan(beta - l_r gamma / v_x);
+  - ln C_f, ln C_r are the random walk replacing (30) (log: sigma points never go negative, and the walk is
+    relative, so the same tuning fits any car);
+  - the gyro bias b is a slow random walk.
+  Measurements (32): the gyro and the axle lateral forces in the wheel frame,
+  y = [gamma_meas, F_fl + F_fr, F_rl + F_rr], g(x) = [gamma + b, 2 C_f alpha_f_lag, 2 C_r alpha_r_lag]
+  (the lagged (6)/(7), i.e. (24) in steady form).
+  The per-axle sum is exactly 2 x (mean of the two tires' stiffness) x alpha, the convention of the truth.
+* Stiffness updates are gated on excitation (|delta| > P.GATE_STEER or |gamma| > P.GATE_YAW_RATE) and on
+  the axle's force sensors being valid: outside it the gain rows of ln C are zeroed (Joseph form, so the
+  covariance stays exact), so the values hold and never drift; their variance keeps growing by the random
+  walk (the road may change while driving straight), which is what makes the dry -> wet recovery fast.
+* Near the friction limit the linear tire model no longer holds: the force noise of an axle is inflated by
+  1 + (u / P.ROBUST_FRICTION_UTILISATION)^4 with u = max |F_y| / (mu F_z) of its tires (25), so the
+  filter trusts the near-linear part of every manoeuvre.
+* The published uncertainty is the filter's own: CF_STD = C_f sqrt(P_lnCf), BETA_STD = sqrt(P_beta).
+
+Params: the sensor noise the kinematics integrate is modelled, not tuned: P.DD1_R_YAW_RATE is the gyro noise
+std [rad/s], P.ROBUST_SPARE_0 the road-wheel steering-angle noise std [rad] (config key robust_spare_0),
+P.ROBUST_SPARE_1 the yaw-acceleration model-error density [rad/s/sqrt(s)] (robust_spare_1);
+P.ROBUST_SPARE_2..3 are unused.
+State region (state[ROBUST_STATE_OFFSET:][...]): see the _ST_* offsets below; the _W_* block is scratch.
+"""
+import math
+
 from numba import njit
+
+from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE
+
+_STEER_NOISE_SLOT = P.ROBUST_SPARE_0  # [rad]
+_Q_YAW_RATE_SLOT = P.ROBUST_SPARE_1  # [rad/s/sqrt(s)]
+
+N_X = 7  # filter states
+N_Y = 3  # measurements (gyro, front and rear axle lateral force)
+X_BETA = 0  # [rad] sideslip at the CG
+X_YAW_RATE = 1  # [rad/s]
+X_ALPHA_F = 2  # [rad] lagged front slip angle (23)
+X_ALPHA_R = 3  # [rad] lagged rear slip angle (23)
+X_LN_CF = 4  # [-] ln(C_f / (1 N/rad))
+X_LN_CR = 5  # [-] ln(C_r / (1 N/rad))
+X_GYRO_BIAS = 6  # [rad/s] yaw-rate sensor bias
+Y_GYRO = 0
+Y_FRONT = 1
+Y_REAR = 2
+
+DIVIDED_DIFFERENCE_STEP = math.sqrt(3.0)  # h of (44)/(48); sqrt(3) is optimal for Gaussian priors
+INVALID_FORCE_STD = 1.0e6  # [N] measurement std given to an axle whose force sensors are invalid
+
+# --- layout of the robust state region (relative to ROBUST_STATE_OFFSET) ---
+_ST_X = 0  # [N_X] state estimate
+_ST_S = _ST_X + N_X  # [N_X*N_X] lower-triangular square root of P, row-major
+_ST_INITIALISED = _ST_S + N_X * N_X  # [-] 1.0 once reset has run
+_ST_HAVE_PREV = _ST_INITIALISED + 1  # [-] 1.0 when the previous-cycle inputs below are usable
+_ST_PREV_VX = _ST_HAVE_PREV + 1  # [m/s]
+_ST_PREV_DELTA = _ST_PREV_VX + 1  # [rad] road-wheel angle
+_ST_PREV_YAW_ACCEL = _ST_PREV_DELTA + 1  # [rad/s^2] yaw moment of the forces / I_z
+_ST_PREV_LAT_ACCEL = _ST_PREV_YAW_ACCEL + 1  # [m/s^2] sum of lateral forces / m (or the IMU a_y)
+_ST_PREV_LONG_ACCEL = _ST_PREV_LAT_ACCEL + 1  # [m/s^2]
+_ST_SINCE_EXCITATION = _ST_PREV_LONG_ACCEL + 1  # [s] time since the last excited cycle
+_ST_END = _ST_SINCE_EXCITATION + 1
+# scratch (contents do not matter between cycles)
+_W_A = _ST_END  # [N_X * 2 N_X] matrix to triangularise
+_W_SYX = _W_A + N_X * 2 * N_X  # [N_Y * N_X] divided differences of g (48)
+_W_K = _W_SYX + N_Y * N_X  # [N_X * N_Y] gain (35)
+_W_PYI = _W_K + N_X * N_Y  # [N_Y * N_Y] inverse of P_y (47)
+_W_YSTD = _W_PYI + N_Y * N_Y  # [N_Y] measurement noise std
+_W_NU = _W_YSTD + N_Y  # [N_Y] innovation
+_W_XP = _W_NU + N_Y  # [N_X] perturbed state
+_W_FP = _W_SYX  # [N_X] f at +h (time update only: shares _W_SYX)
+_W_FM = _W_SYX + N_X  # [N_X] f at -h (time update only)
+_W_XBAR = _W_XP + N_X  # [N_X] a priori state (42)
+_W_V = _W_XBAR + N_X  # [2 N_X] Householder vector
+_W_END = _W_V + 2 * N_X
+assert _W_END <= ROBUST_STATE_SIZE
+
+
+@njit(cache=True)
+def _triangularise(buf, a0, rows, cols, v0):
+    """Householder: make the rows x cols matrix buf[a0:] (row-major) lower-triangular in place.
+
+    Orthogonal column operations keep A A^T, so afterwards A[:, :rows] is a square root S with S S^T = A A^T
+    (the triangularisation of (43)/(47)); the diagonal is made non-negative. v0 is a scratch vector [cols].
+    """
+    for i in range(rows):
+        norm2 = 0.0
+        for j in range(i, cols):
+            value = buf[a0 + i * cols + j]
+            norm2 += value * value
+        norm = math.sqrt(norm2)
+        if norm == 0.0:
+            continue
+        first = buf[a0 + i * cols + i]
+        alpha = -norm if first >= 0.0 else norm
+        vnorm2 = 0.0
+        for j in range(i, cols):
+            vj = buf[a0 + i * cols + j]
+            if j == i:
+                vj -= alpha
+            buf[v0 + j] = vj
+            vnorm2 += vj * vj
+        if vnorm2 > 0.0:
+            for r in range(i, rows):
+                dot = 0.0
+                for j in range(i, cols):
+                    dot += buf[a0 + r * cols + j] * buf[v0 + j]
+                scale = 2.0 * dot / vnorm2
+                for j in range(i, cols):
+                    buf[a0 + r * cols + j] -= scale * buf[v0 + j]
+        if buf[a0 + i * cols + i] < 0.0:
+            for r in range(i, rows):
+                buf[a0 + r * cols + i] = -buf[a0 + r * cols + i]
+        for j in range(i + 1, cols):
+            buf[a0 + i * cols + j] = 0.0
+
+
+@njit(cache=True)
+def _transition(params, buf, x0, out0, vx, delta, yaw_accel, lat_accel, long_accel, dt):
+    """x_{k+1} = f(x_k, u_k): the discretised model (33) of the state described in the module docstring.
+
+    u are the inputs at the middle of the step; beta and gamma take a midpoint (Euler on midpoint inputs) step.
+    """
+    beta = buf[x0 + X_BETA]
+    yaw_rate = buf[x0 + X_YAW_RATE]
+    # kinematics of (1)/(4) with the measured forces
+    beta_rate = lat_accel / vx - yaw_rate - beta * long_accel / vx
+    # slip angles of (6)/(7) (front axle velocity angle beta + l_f gamma / v_x), at the step's midpoint
+    beta_mid = beta + 0.5 * dt * beta_rate
+    yaw_mid = yaw_rate + 0.5 * dt * yaw_accel
+    alpha_front = delta - math.atan(beta_mid + params[P.LF] * yaw_mid / vx)
+    alpha_rear = -math.atan(beta_mid - params[P.LR] * yaw_mid / vx)
+    # relaxation (23) with tau = sigma_y / v_x, discretised exactly (zero-order hold)
+    lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
+    buf[out0 + X_BETA] = beta + dt * (lat_accel / vx - yaw_mid - beta * long_accel / vx)
+    buf[out0 + X_YAW_RATE] = yaw_rate + dt * yaw_accel  # (2)/(5) with the measured forces
+    buf[out0 + X_ALPHA_F] = buf[x0 + X_ALPHA_F] + lag_gain * (alpha_front - buf[x0 + X_ALPHA_F])
+    buf[out0 + X_ALPHA_R] = buf[x0 + X_ALPHA_R] + lag_gain * (alpha_rear - buf[x0 + X_ALPHA_R])
+    buf[out0 + X_LN_CF] = buf[x0 + X_LN_CF]  # random walk replacing (30)
+    buf[out0 + X_LN_CR] = buf[x0 + X_LN_CR]
+    buf[out0 + X_GYRO_BIAS] = buf[x0 + X_GYRO_BIAS]
+
+
+@njit(cache=True)
+def _observation(buf, x0):
+    """g(x) of (32): the gyro and the linear tire model (6)/(7) on the lagged slip angles [rad/s, N, N]."""
+    gyro = buf[x0 + X_YAW_RATE] + buf[x0 + X_GYRO_BIAS]
+    front = 2.0 * math.exp(buf[x0 + X_LN_CF]) * buf[x0 + X_ALPHA_F]
+    rear = 2.0 * math.exp(buf[x0 + X_LN_CR]) * buf[x0 + X_ALPHA_R]
+    return gyro, front, rear
+
+
+@njit(cache=True)
+def _set_diagonal_sqrt(state, stds):
+    base = ROBUST_STATE_OFFSET + _ST_S
+    for i in range(N_X):
+        for j in range(N_X):
+            state[base + i * N_X + j] = 0.0
+        state[base + i * N_X + i] = stds[i]
 
 
 @njit(cache=True)
 def robust_reset(params, state):
-    """Cold-start the robust filter's region of ``state``."""
-    return
+    """Cold-start the robust filter's region of ``state`` (beta 0, C_f = C_r = P.STIFFNESS_INIT)."""
+    r0 = ROBUST_STATE_OFFSET
+    for i in range(ROBUST_STATE_SIZE):
+        state[r0 + i] = 0.0
+    log_init = math.log(params[P.STIFFNESS_INIT])
+    state[r0 + _ST_X + X_LN_CF] = log_init
+    state[r0 + _ST_X + X_LN_CR] = log_init
+    beta_std = params[P.DD1_P0_BETA]
+    stiffness_std = params[P.ROBUST_P0_STIFFNESS_REL]
+    yaw_std = 10.0 * params[P.DD1_R_YAW_RATE]
+    stds = (beta_std, yaw_std, beta_std, beta_std, stiffness_std, stiffness_std, params[P.ROBUST_P0_GYRO_BIAS])
+    _set_diagonal_sqrt(state, stds)
+    state[r0 + _ST_INITIALISED] = 1.0
+    state[r0 + _ST_SINCE_EXCITATION] = 1.0e9
+
+
+@njit(cache=True)
+def _variance(state, i):
+    base = ROBUST_STATE_OFFSET + _ST_S + i * N_X
+    total = 0.0
+    for j in range(i + 1):
+        total += state[base + j] * state[base + j]
+    return total
+
+
+@njit(cache=True)
+def _write_outputs(params, state, outputs, front_ok, rear_ok, moving):
+    """CF, CR, their std and validity; BETA_RAW, BETA_STD, BETA_VALID from the filter state."""
+    r0 = ROBUST_STATE_OFFSET
+    front = math.exp(state[r0 + _ST_X + X_LN_CF])
+    rear = math.exp(state[r0 + _ST_X + X_LN_CR])
+    front_rel_std = math.sqrt(_variance(state, X_LN_CF))
+    rear_rel_std = math.sqrt(_variance(state, X_LN_CR))
+    beta_std = math.sqrt(_variance(state, X_BETA))
+    outputs[OUT.CF] = front
+    outputs[OUT.CR] = rear
+    outputs[OUT.CF_STD] = front * front_rel_std
+    outputs[OUT.CR_STD] = rear * rear_rel_std
+    excited = state[r0 + _ST_SINCE_EXCITATION] <= params[P.VALID_EXCITATION_HOLD]
+    rel_limit = params[P.VALID_STIFFNESS_REL_STD]
+    outputs[OUT.CF_VALID] = 1.0 if (moving and excited and front_ok and front_rel_std < rel_limit) else 0.0
+    outputs[OUT.CR_VALID] = 1.0 if (moving and excited and rear_ok and rear_rel_std < rel_limit) else 0.0
+    outputs[OUT.BETA_RAW] = state[r0 + _ST_X + X_BETA]
+    outputs[OUT.BETA_STD] = beta_std
+    outputs[OUT.BETA_VALID] = 1.0 if (moving and beta_std < params[P.VALID_BETA_STD]) else 0.0
 
 
 @njit(cache=True)
 def robust_update(params, inputs, state, outputs):
-    """One cycle of the robust filter (outputs VX, STEER_ANGLE, FX_*, YAW_MOMENT already filled)."""
-    return
+    """One cycle of the joint DD1 filter (outputs VX, STEER_ANGLE, FX_*, YAW_MOMENT already filled).
+
+    Time update (42)-(45) from the previous cycle's inputs, then the measurement update (34)-(40), (46)-(50)
+    with this cycle's axle lateral forces. Writes CF, CR, CF_STD, CR_STD, CF_VALID, CR_VALID, BETA_RAW,
+    BETA_STD, BETA_VALID.
+    """
+    r0 = ROBUST_STATE_OFFSET
+    if state[r0 + _ST_INITIALISED] != 1.0:
+        robust_reset(params, state)
+    nominal_dt = params[P.DT]
+    dt = min(max(inputs[IN.DT], 0.1 * nominal_dt), 10.0 * nominal_dt)
+    vx = outputs[OUT.VX]
+    delta = outputs[OUT.STEER_ANGLE]
+    gyro = inputs[IN.YAW_RATE]
+    imu_ok = inputs[IN.IMU_OK] == 1.0 and inputs[IN.STEERING_OK] == 1.0
+    front_ok = inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0
+    rear_ok = inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0
+    moving = vx >= params[P.MIN_SPEED] and imu_ok and math.isfinite(vx)
+    if not moving:
+        # hold: no prediction, no update, everything invalid; restart the kinematics when moving again
+        state[r0 + _ST_HAVE_PREV] = 0.0
+        state[r0 + _ST_SINCE_EXCITATION] += dt
+        _write_outputs(params, state, outputs, front_ok, rear_ok, False)
+        return
+
+    mass = params[P.MASS]
+    fy_front = inputs[IN.FY_FL] + inputs[IN.FY_FR]  # wheel frame
+    fy_rear = inputs[IN.FY_RL] + inputs[IN.FY_RR]
+    fx_front = outputs[OUT.FX_FL] + outputs[OUT.FX_FR]
+    front_body = fy_front * math.cos(delta) + fx_front * math.sin(delta)  # front axle force on the body, y
+    if front_ok and rear_ok:
+        lat_accel = (front_body + fy_rear) / mass  # (1)
+        yaw_accel = (params[P.LF] * front_body - params[P.LR] * fy_rear + outputs[OUT.YAW_MOMENT]) / \
+            params[P.YAW_INERTIA]  # (2)
+    else:
+        lat_accel = inputs[IN.LAT_ACCEL]
+        yaw_accel = 0.0  # the gyro alone carries gamma (see the yaw-rate process noise)
+
+    if state[r0 + _ST_HAVE_PREV] == 1.0:
+        # inputs at the midpoint of the step (mean of the previous and this cycle): second-order accurate
+        _time_update(params, state, 0.5 * (state[r0 + _ST_PREV_VX] + vx),
+                     0.5 * (state[r0 + _ST_PREV_DELTA] + delta), 0.5 * (state[r0 + _ST_PREV_YAW_ACCEL] + yaw_accel),
+                     0.5 * (state[r0 + _ST_PREV_LAT_ACCEL] + lat_accel),
+                     0.5 * (state[r0 + _ST_PREV_LONG_ACCEL] + inputs[IN.LONG_ACCEL]), dt, front_ok and rear_ok)
+        excited = abs(delta) > params[P.GATE_STEER] or \
+            abs(state[r0 + _ST_X + X_YAW_RATE]) > params[P.GATE_YAW_RATE]
+        if excited:
+            state[r0 + _ST_SINCE_EXCITATION] = 0.0
+        else:
+            state[r0 + _ST_SINCE_EXCITATION] += dt
+        _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok, rear_ok,
+                            excited and front_ok, excited and rear_ok)
+    else:
+        state[r0 + _ST_X + X_YAW_RATE] = gyro - state[r0 + _ST_X + X_GYRO_BIAS]
+    state[r0 + _ST_HAVE_PREV] = 1.0
+    state[r0 + _ST_PREV_VX] = vx
+    state[r0 + _ST_PREV_DELTA] = delta
+    state[r0 + _ST_PREV_YAW_ACCEL] = yaw_accel
+    state[r0 + _ST_PREV_LAT_ACCEL] = lat_accel
+    state[r0 + _ST_PREV_LONG_ACCEL] = inputs[IN.LONG_ACCEL]
+    _write_outputs(params, state, outputs, front_ok, rear_ok, True)
+
+
+@njit(cache=True)
+def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt, forces_ok):
+    """DD1 a priori step (42)-(45): x_bar = f(x_hat, u), S_bar = tria([S_xx_hat, S_v])."""
+    r0 = ROBUST_STATE_OFFSET
+    x0 = r0 + _ST_X
+    s0 = r0 + _ST_S
+    a0 = r0 + _W_A
+    xp = r0 + _W_XP
+    fp = r0 + _W_FP
+    fm = r0 + _W_FM
+    xbar = r0 + _W_XBAR
+    h = DIVIDED_DIFFERENCE_STEP
+    cols = 2 * N_X
+    _transition(params, state, x0, xbar, vx, delta, yaw_accel, lat_accel, long_accel, dt)  # (42)
+    for j in range(N_X):  # (44): column j from the j-th column of S_x
+        for i in range(N_X):
+            state[xp + i] = state[x0 + i] + h * state[s0 + i * N_X + j]
+        _transition(params, state, xp, fp, vx, delta, yaw_accel, lat_accel, long_accel, dt)
+        for i in range(N_X):
+            state[xp + i] = state[x0 + i] - h * state[s0 + i * N_X + j]
+        _transition(params, state, xp, fm, vx, delta, yaw_accel, lat_accel, long_accel, dt)
+        for i in range(N_X):
+            state[a0 + i * cols + j] = (state[fp + i] - state[fm + i]) / (2.0 * h)
+    # (45): additive process noise, S_v diagonal: model-error densities plus the sensor noise that the
+    # kinematics integrate (four tires of force noise) and that the steering puts into the front slip.
+    sqrt_dt = math.sqrt(dt)
+    mass = params[P.MASS]
+    rel = params[P.ROBUST_R_FORCE_REL]
+    tire_abs = params[P.ROBUST_R_FORCE_ABS]
+    axle_force_noise = math.sqrt(2.0) * tire_abs + rel * abs(lat_accel) * mass * 0.5  # [N] per axle
+    beta_rate_noise = math.sqrt(2.0) * axle_force_noise / (mass * vx)
+    beta_std = math.sqrt(params[P.ROBUST_Q_BETA] ** 2 * dt + (dt * beta_rate_noise) ** 2)
+    if forces_ok:
+        yaw_accel_noise = math.sqrt(params[P.LF] ** 2 + params[P.LR] ** 2) * axle_force_noise / \
+            params[P.YAW_INERTIA]
+        yaw_std = math.sqrt(params[_Q_YAW_RATE_SLOT] ** 2 * dt + (dt * yaw_accel_noise) ** 2)
+    else:  # no yaw moment known: gamma is a random walk the gyro measures
+        yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt
+    lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
+    front_slip_std = lag_gain * params[_STEER_NOISE_SLOT]
+    stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
+    stiffness_cap2 = params[P.ROBUST_P0_STIFFNESS_REL] ** 2
+    process_std = (beta_std, yaw_std, front_slip_std, 0.0,
+                   stiffness_walk if _variance(state, X_LN_CF) < stiffness_cap2 else 0.0,
+                   stiffness_walk if _variance(state, X_LN_CR) < stiffness_cap2 else 0.0,
+                   params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
+    for i in range(N_X):
+        for j in range(N_X):
+            state[a0 + i * cols + N_X + j] = process_std[i] if i == j else 0.0
+    _triangularise(state, a0, N_X, cols, r0 + _W_V)  # (43)
+    for i in range(N_X):
+        state[x0 + i] = state[xbar + i]
+        for j in range(N_X):
+            state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
+
+
+@njit(cache=True)
+def _axle_force_std(params, inputs, predicted, fl, fr, zl, zr):
+    """Measurement std of one axle's summed force [N], inflated near the friction limit (25).
+
+    The relative part scales with the PREDICTED force: weights from the noisy measurement itself would
+    favour the samples whose noise happened to shrink |F| and bias C low.
+    """
+    tire_std = params[P.ROBUST_R_FORCE_REL] * 0.5 * abs(predicted) + params[P.ROBUST_R_FORCE_ABS]
+    mu = params[P.FRICTION_COEFFICIENT]
+    floor = 100.0  # [N] vertical load below which a tire counts as fully used (wheel lift)
+    use_l = abs(inputs[fl]) / (mu * max(inputs[zl], floor))
+    use_r = abs(inputs[fr]) / (mu * max(inputs[zr], floor))
+    ratio = max(use_l, use_r) / params[P.ROBUST_FRICTION_UTILISATION]
+    inflation = 1.0 + ratio ** 4
+    return math.sqrt(2.0) * tire_std * inflation
+
+
+@njit(cache=True)
+def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok, rear_ok,
+                        update_front_stiffness, update_rear_stiffness):
+    """DD1 measurement step (46)-(50), (34), (35), (40) in square-root Joseph form with gated gain rows."""
+    r0 = ROBUST_STATE_OFFSET
+    x0 = r0 + _ST_X
+    s0 = r0 + _ST_S
+    a0 = r0 + _W_A
+    syx = r0 + _W_SYX
+    k0 = r0 + _W_K
+    pyi = r0 + _W_PYI
+    ystd = r0 + _W_YSTD
+    nu = r0 + _W_NU
+    xp = r0 + _W_XP
+    h = DIVIDED_DIFFERENCE_STEP
+    predicted_gyro, predicted_front, predicted_rear = _observation(state, x0)  # (46)
+    state[ystd + Y_GYRO] = params[P.DD1_R_YAW_RATE]
+    state[ystd + Y_FRONT] = _axle_force_std(params, inputs, predicted_front, IN.FY_FL, IN.FY_FR, IN.FZ_FL,
+                                            IN.FZ_FR) if front_ok else INVALID_FORCE_STD
+    state[ystd + Y_REAR] = _axle_force_std(params, inputs, predicted_rear, IN.FY_RL, IN.FY_RR, IN.FZ_RL,
+                                           IN.FZ_RR) if rear_ok else INVALID_FORCE_STD
+    state[nu + Y_GYRO] = gyro - predicted_gyro
+    state[nu + Y_FRONT] = fy_front - predicted_front if front_ok else 0.0
+    state[nu + Y_REAR] = fy_rear - predicted_rear if rear_ok else 0.0
+    for j in range(N_X):  # (48), both evaluations at the a priori x_bar (erratum of (48))
+        for i in range(N_X):
+            state[xp + i] = state[x0 + i] + h * state[s0 + i * N_X + j]
+        gyro_p, front_p, rear_p = _observation(state, xp)
+        for i in range(N_X):
+            state[xp + i] = state[x0 + i] - h * state[s0 + i * N_X + j]
+        gyro_m, front_m, rear_m = _observation(state, xp)
+        state[syx + Y_GYRO * N_X + j] = (gyro_p - gyro_m) / (2.0 * h)
+        state[syx + Y_FRONT * N_X + j] = (front_p - front_m) / (2.0 * h)
+        state[syx + Y_REAR * N_X + j] = (rear_p - rear_m) / (2.0 * h)
+    # (47): P_y = S_yx S_yx^T + S_w S_w^T (3 x 3 symmetric, inverted in closed form by cofactors)
+    p00 = state[ystd] ** 2
+    p11 = state[ystd + 1] ** 2
+    p22 = state[ystd + 2] ** 2
+    p01 = 0.0
+    p02 = 0.0
+    p12 = 0.0
+    for j in range(N_X):
+        a = state[syx + j]
+        b = state[syx + N_X + j]
+        c = state[syx + 2 * N_X + j]
+        p00 += a * a
+        p11 += b * b
+        p22 += c * c
+        p01 += a * b
+        p02 += a * c
+        p12 += b * c
+    c00 = p11 * p22 - p12 * p12
+    c01 = p02 * p12 - p01 * p22
+    c02 = p01 * p12 - p02 * p11
+    det = p00 * c00 + p01 * c01 + p02 * c02
+    state[pyi + 0] = c00 / det
+    state[pyi + 1] = c01 / det
+    state[pyi + 2] = c02 / det
+    state[pyi + 4] = (p00 * p22 - p02 * p02) / det
+    state[pyi + 5] = (p01 * p02 - p00 * p12) / det
+    state[pyi + 8] = (p00 * p11 - p01 * p01) / det
+    state[pyi + 3] = state[pyi + 1]
+    state[pyi + 6] = state[pyi + 2]
+    state[pyi + 7] = state[pyi + 5]
+    # (50) P_xy = S_x S_yx^T, then (35) K = P_xy P_y^-1
+    for i in range(N_X):
+        pxy0 = 0.0
+        pxy1 = 0.0
+        pxy2 = 0.0
+        for j in range(i + 1):
+            sij = state[s0 + i * N_X + j]
+            pxy0 += sij * state[syx + j]
+            pxy1 += sij * state[syx + N_X + j]
+            pxy2 += sij * state[syx + 2 * N_X + j]
+        for m in range(N_Y):
+            state[k0 + i * N_Y + m] = pxy0 * state[pyi + m] + pxy1 * state[pyi + N_Y + m] + \
+                pxy2 * state[pyi + 2 * N_Y + m]
+    # excitation gate: without it the stiffness rows of K are zero, the values hold
+    for m in range(N_Y):
+        if not update_front_stiffness:
+            state[k0 + X_LN_CF * N_Y + m] = 0.0
+        if not update_rear_stiffness:
+            state[k0 + X_LN_CR * N_Y + m] = 0.0
+    # (34)
+    for i in range(N_X):
+        for m in range(N_Y):
+            state[x0 + i] += state[k0 + i * N_Y + m] * state[nu + m]
+    log_min = math.log(params[P.STIFFNESS_MIN])
+    log_max = math.log(params[P.STIFFNESS_MAX])
+    state[x0 + X_LN_CF] = min(max(state[x0 + X_LN_CF], log_min), log_max)
+    state[x0 + X_LN_CR] = min(max(state[x0 + X_LN_CR], log_min), log_max)
+    # (40) in square-root Joseph form: S_hat = tria([S_bar - K S_yx, K S_w]) (valid for the gated K too)
+    cols = N_X + N_Y
+    for i in range(N_X):
+        for j in range(N_X):
+            total = state[s0 + i * N_X + j]
+            for m in range(N_Y):
+                total -= state[k0 + i * N_Y + m] * state[syx + m * N_X + j]
+            state[a0 + i * cols + j] = total
+        for m in range(N_Y):
+            state[a0 + i * cols + N_X + m] = state[k0 + i * N_Y + m] * state[ystd + m]
+    _triangularise(state, a0, N_X, cols, r0 + _W_V)
+    for i in range(N_X):
+        for j in range(N_X):
+            state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
 
 
 @njit(cache=True)
 def robust_restore(params, state, front_stiffness, rear_stiffness, front_variance, rear_variance):
-    """Use a persisted C_f, C_r [N/rad] with variances [(N/rad)^2] as the prior."""
-    return
+    """Use a persisted C_f, C_r [N/rad] with variances [(N/rad)^2] as the prior (cross-correlations cleared).
+
+    Non-finite values keep the current estimate; stiffness is clamped to [STIFFNESS_MIN, STIFFNESS_MAX] and
+    its relative std to at most ROBUST_P0_STIFFNESS_REL.
+    """
+    r0 = ROBUST_STATE_OFFSET
+    if state[r0 + _ST_INITIALISED] != 1.0:
+        robust_reset(params, state)
+    low = params[P.STIFFNESS_MIN]
+    high = params[P.STIFFNESS_MAX]
+    cap = params[P.ROBUST_P0_STIFFNESS_REL]
+    front = math.exp(state[r0 + _ST_X + X_LN_CF])
+    rear = math.exp(state[r0 + _ST_X + X_LN_CR])
+    front_rel = math.sqrt(_variance(state, X_LN_CF))
+    rear_rel = math.sqrt(_variance(state, X_LN_CR))
+    if math.isfinite(front_stiffness) and math.isfinite(front_variance) and front_variance >= 0.0:
+        front = min(max(front_stiffness, low), high)
+        front_rel = min(math.sqrt(front_variance) / front, cap)
+    if math.isfinite(rear_stiffness) and math.isfinite(rear_variance) and rear_variance >= 0.0:
+        rear = min(max(rear_stiffness, low), high)
+        rear_rel = min(math.sqrt(rear_variance) / rear, cap)
+    stds = (math.sqrt(_variance(state, X_BETA)), math.sqrt(_variance(state, X_YAW_RATE)),
+            math.sqrt(_variance(state, X_ALPHA_F)), math.sqrt(_variance(state, X_ALPHA_R)), front_rel, rear_rel,
+            math.sqrt(_variance(state, X_GYRO_BIAS)))
+    _set_diagonal_sqrt(state, stds)
+    state[r0 + _ST_X + X_LN_CF] = math.log(front)
+    state[r0 + _ST_X + X_LN_CR] = math.log(rear)

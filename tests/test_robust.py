@@ -1,0 +1,241 @@
+"""Unit tests of the robust joint DD1 filter (kernels/robust.py) on data from the exact linear model.
+
+The generator below is the linear bicycle (4)/(5) with the linear tires (6)/(7) and the relaxation lag
+(23), integrated with RK4 at 1 kHz and sampled at 100 Hz; the filter never sees its internals.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from estimator import config
+from estimator.kernels.robust import robust_reset, robust_restore, robust_update
+from estimator.kernels.slots import IN, N_INPUTS, N_OUTPUTS, N_STATE, OUT, P
+
+DEG = math.pi / 180.0
+
+# The robust-filter tuning this suite is written for (the values the default config is asked to carry):
+# kinematics trusted (small beta model error), the road-wheel steering noise and the yaw-acceleration
+# model error of the filter's process model.
+ROBUST_TUNING = {"robust_q_beta_rad": 0.0003, "robust_spare_0": 0.001, "robust_spare_1": 0.01}
+
+
+def robust_config(**vehicle):
+    """The default config in robust mode with ROBUST_TUNING, optional [vehicle] overrides."""
+    cfg = config.default().with_mode("robust").with_values("tuning", **ROBUST_TUNING)
+    return cfg.with_values("vehicle", **vehicle) if vehicle else cfg
+
+
+def linear_vehicle_run(params, *, speed_mps, front_stiffness, rear_stiffness, duration_s=12.0,
+                       steer_amplitude_rad=0.02, steer_start_s=3.0, steer_period_s=2.5, gyro_bias=0.0,
+                       force_noise_rel=0.0, force_noise_abs=0.0, gyro_noise=0.0, steer_noise=0.0,
+                       stiffness_step_time_s=None, stiffness_step_factor=1.0, seed=0):
+    """Simulate the exact linear model; return (inputs[n, N_INPUTS], outputs[n, N_OUTPUTS], truth dict)."""
+    rng = np.random.default_rng(seed)
+    m, lf, lr, iz = params[P.MASS], params[P.LF], params[P.LR], params[P.YAW_INERTIA]
+    sigma = params[P.RELAXATION_LENGTH]
+    dt_out = params[P.DT]
+    sub = 10
+    h = dt_out / sub
+    v = speed_mps
+    tau = sigma / v
+
+    def steer(t):
+        s = t - steer_start_s
+        if s < 0.0:
+            return 0.0
+        cycles = s / steer_period_s
+        if cycles < 2.0:  # two full sine periods: a double lane change
+            return steer_amplitude_rad * math.sin(2.0 * math.pi * cycles)
+        return 0.0
+
+    def stiffness(t):
+        factor = stiffness_step_factor if (stiffness_step_time_s is not None and t >= stiffness_step_time_s) else 1.0
+        return front_stiffness * factor, rear_stiffness * factor
+
+    def deriv(t, x):
+        beta, gamma, ff, fr = x
+        d = steer(t)
+        cf, cr = stiffness(t)
+        alpha_f = d - beta - lf * gamma / v  # (6)
+        alpha_r = -beta + lr * gamma / v  # (7)
+        return np.array([(ff + fr) / (m * v) - gamma,  # (4) small angles
+                         (lf * ff - lr * fr) / iz,  # (5)
+                         (2 * cf * alpha_f - ff) / tau,  # (24)
+                         (2 * cr * alpha_r - fr) / tau])
+
+    n = int(round(duration_s / dt_out))
+    inputs = np.zeros((n, N_INPUTS))
+    outputs = np.zeros((n, N_OUTPUTS))
+    truth = {k: np.zeros(n) for k in ("t", "beta", "gamma", "cf", "cr", "steer")}
+    x = np.zeros(4)
+    t = 0.0
+    for k in range(n):
+        if k > 0:
+            for _ in range(sub):
+                k1 = deriv(t, x)
+                k2 = deriv(t + h / 2, x + h / 2 * k1)
+                k3 = deriv(t + h / 2, x + h / 2 * k2)
+                k4 = deriv(t + h, x + h * k3)
+                x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                t += h
+        t = k * dt_out
+        beta, gamma, ff, fr = x
+        d = steer(t)
+        row = inputs[k]
+        row[IN.DT] = dt_out
+        for name in ("FL", "FR", "RL", "RR"):
+            force = (ff if name[0] == "F" else fr) / 2.0
+            noise = force_noise_rel * abs(force) + force_noise_abs
+            row[IN[f"FY_{name}"]] = force + noise * rng.standard_normal()
+            row[IN[f"FZ_{name}"]] = m * params[P.GRAVITY] * (lr if name[0] == "F" else lf) / (lf + lr) / 2.0
+            row[IN[f"TIRE_{name}_OK"]] = 1.0
+            row[IN[f"MOTOR_{name}_OK"]] = 1.0
+        row[IN.YAW_RATE] = gamma + gyro_bias + gyro_noise * rng.standard_normal()
+        row[IN.LAT_ACCEL] = (ff + fr) / m
+        row[IN.STEERING_OK] = 1.0
+        row[IN.IMU_OK] = 1.0
+        outputs[k, OUT.VX] = v
+        outputs[k, OUT.STEER_ANGLE] = d + steer_noise * rng.standard_normal()
+        cf, cr = stiffness(t)
+        truth["t"][k], truth["beta"][k], truth["gamma"][k] = t, beta, gamma
+        truth["cf"][k], truth["cr"][k], truth["steer"][k] = cf, cr, d
+    return inputs, outputs, truth
+
+
+def run_filter(params, inputs, outputs, state=None):
+    """Run robust_update over the rows; return the outputs matrix."""
+    if state is None:
+        state = np.zeros(N_STATE)
+        robust_reset(params, state)
+    result = outputs.copy()
+    for k in range(inputs.shape[0]):
+        robust_update(params, inputs[k], state, result[k])
+    return result
+
+
+@pytest.fixture(scope="module")
+def params():
+    return robust_config().to_params()
+
+
+@pytest.mark.parametrize("speed_kmh", [60.0, 120.0])
+def test_recovers_exact_stiffness_and_beta_without_noise(params, speed_kmh):
+    inputs, outputs, truth = linear_vehicle_run(params, speed_mps=speed_kmh / 3.6, front_stiffness=55000.0,
+                                                rear_stiffness=70000.0)
+    result = run_filter(params, inputs, outputs)
+    late = truth["t"] > 6.0
+    np.testing.assert_allclose(result[late, OUT.CF], 55000.0, rtol=0.01)
+    np.testing.assert_allclose(result[late, OUT.CR], 70000.0, rtol=0.01)
+    assert np.max(np.abs(result[late, OUT.BETA_RAW] - truth["beta"][late])) < 0.02 * DEG
+
+
+def test_noisy_sensors_and_gyro_bias(params):
+    inputs, outputs, truth = linear_vehicle_run(
+        params, speed_mps=25.0, front_stiffness=50000.0, rear_stiffness=80000.0, gyro_bias=0.003,
+        force_noise_rel=0.015, force_noise_abs=20.0, gyro_noise=0.005, steer_noise=0.001, seed=3)
+    result = run_filter(params, inputs, outputs)
+    late = truth["t"] > 5.0
+    cf_err = result[late, OUT.CF] / truth["cf"][late] - 1.0
+    cr_err = result[late, OUT.CR] / truth["cr"][late] - 1.0
+    assert abs(np.mean(cf_err)) < 0.04 and abs(np.mean(cr_err)) < 0.04
+    beta_err = result[late, OUT.BETA_RAW] - truth["beta"][late]
+    assert np.sqrt(np.mean(beta_err ** 2)) < 0.1 * DEG
+
+
+def test_uncertainty_is_honest(params):
+    """Published stds cover the errors: the normalised error squared averages near 1, not >> 1."""
+    inputs, outputs, truth = linear_vehicle_run(
+        params, speed_mps=25.0, front_stiffness=60000.0, rear_stiffness=60000.0,
+        force_noise_rel=0.015, force_noise_abs=20.0, gyro_noise=0.005, steer_noise=0.001, seed=5)
+    result = run_filter(params, inputs, outputs)
+    late = truth["t"] > 5.0
+    z_beta = (result[late, OUT.BETA_RAW] - truth["beta"][late]) / result[late, OUT.BETA_STD]
+    z_cf = (result[late, OUT.CF] - truth["cf"][late]) / result[late, OUT.CF_STD]
+    assert np.mean(z_beta ** 2) < 4.0
+    assert np.mean(z_cf ** 2) < 4.0
+
+
+def test_holds_without_excitation_and_flags_invalid(params):
+    inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
+                                                rear_stiffness=80000.0, duration_s=30.0,
+                                                force_noise_rel=0.015, force_noise_abs=20.0,
+                                                gyro_noise=0.005, steer_noise=0.001, seed=1)
+    result = run_filter(params, inputs, outputs)
+    straight = truth["t"] > 20.0  # manoeuvre over at 8 s, hold time over by 10 s
+    for slot in (OUT.CF, OUT.CR):
+        values = result[straight, slot]
+        assert np.ptp(values) == 0.0  # held exactly
+    assert not result[straight, OUT.CF_VALID].any() and not result[straight, OUT.CR_VALID].any()
+    excited = (truth["t"] > 6.0) & (truth["t"] < 8.0)
+    assert result[excited, OUT.CF_VALID].all() and result[excited, OUT.CR_VALID].all()
+
+
+def test_cold_start_is_invalid(params):
+    inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
+                                                rear_stiffness=80000.0, duration_s=2.0)
+    result = run_filter(params, inputs, outputs)
+    assert not result[:, OUT.CF_VALID].any() and not result[:, OUT.CR_VALID].any()
+    np.testing.assert_allclose(result[:, OUT.CF], params[P.STIFFNESS_INIT], rtol=1e-12)
+
+
+def test_tracks_a_stiffness_drop(params):
+    inputs, outputs, truth = linear_vehicle_run(
+        params, speed_mps=25.0, front_stiffness=60000.0, rear_stiffness=80000.0, duration_s=24.0,
+        stiffness_step_time_s=12.0, stiffness_step_factor=0.8, force_noise_rel=0.015, force_noise_abs=20.0,
+        gyro_noise=0.005, steer_noise=0.001, seed=2, steer_period_s=2.5)
+    # a second manoeuvre after the drop: steer again from 15 s
+    second, second_out, second_truth = linear_vehicle_run(
+        params, speed_mps=25.0, front_stiffness=48000.0, rear_stiffness=64000.0, duration_s=12.0,
+        steer_start_s=3.0, force_noise_rel=0.015, force_noise_abs=20.0, gyro_noise=0.005,
+        steer_noise=0.001, seed=4)
+    state = np.zeros(N_STATE)
+    robust_reset(params, state)
+    run_filter(params, inputs, outputs, state)
+    result = run_filter(params, second, second_out, state)
+    after = second_truth["t"] > 3.0 + 1.0  # 1 s after steering resumes
+    assert np.max(np.abs(result[after, OUT.CF] / 48000.0 - 1.0)) < 0.10
+    assert np.max(np.abs(result[after, OUT.CR] / 64000.0 - 1.0)) < 0.10
+
+
+def test_invalid_front_sensors_hold_front_stiffness(params):
+    inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
+                                                rear_stiffness=80000.0, force_noise_rel=0.015,
+                                                force_noise_abs=20.0, seed=6)
+    state = np.zeros(N_STATE)
+    robust_reset(params, state)
+    half = np.searchsorted(truth["t"], 6.0)
+    run_filter(params, inputs[:half], outputs[:half], state)
+    broken = inputs[half:].copy()
+    broken[:, IN.TIRE_FL_OK] = 0.0
+    broken[:, IN.FY_FL] = 0.0  # held garbage
+    result = run_filter(params, broken, outputs[half:], state)
+    assert np.ptp(result[:, OUT.CF]) == 0.0
+    assert not result[:, OUT.CF_VALID].any()
+
+
+def test_below_min_speed_holds_and_is_invalid(params):
+    inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
+                                                rear_stiffness=80000.0, duration_s=8.0)
+    state = np.zeros(N_STATE)
+    robust_reset(params, state)
+    run_filter(params, inputs, outputs, state)
+    slow = outputs.copy()
+    slow[:, OUT.VX] = 0.5 * params[P.MIN_SPEED]
+    result = run_filter(params, inputs, slow, state)
+    for slot in (OUT.CF, OUT.CR, OUT.BETA_RAW):
+        assert np.ptp(result[:, slot]) == 0.0
+    assert not result[:, OUT.CF_VALID].any() and not result[:, OUT.BETA_VALID].any()
+    assert np.all(np.isfinite(result))
+
+
+def test_restore_sets_the_prior(params):
+    state = np.zeros(N_STATE)
+    robust_reset(params, state)
+    robust_restore(params, state, 61000.0, 72000.0, 3000.0 ** 2, 4000.0 ** 2)
+    inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=61000.0,
+                                                rear_stiffness=72000.0, duration_s=0.05)
+    result = run_filter(params, inputs, outputs, state)
+    np.testing.assert_allclose(result[-1, OUT.CF], 61000.0)
+    np.testing.assert_allclose(result[-1, OUT.CF_STD], 3000.0, rtol=0.05)
+    np.testing.assert_allclose(result[-1, OUT.CR_STD], 4000.0, rtol=0.05)
