@@ -120,8 +120,11 @@ class Ecu:
                              f"{', '.join(s.name for s in self.data_signals)}")
 
     def frames(self, sensors: np.ndarray, dt: float, duration_s: float, vehicle: Vehicle,
-               options: SensorOptions, faults: list[Fault], rng: np.random.Generator) -> list[can.Message]:
-        """All frames this ECU sends in [0, duration_s), fault windows applied."""
+               options: SensorOptions, faults: list[Fault], seed: int) -> list[can.Message]:
+        """All frames this ECU sends in [0, duration_s), fault windows applied. Its noise comes from its own
+        stream (seed, frame id) and fault randomness from another, so a fault never changes other noise."""
+        rng = np.random.default_rng([seed, 1, self.frame_id])
+        fault_rng = np.random.default_rng([seed, 2, self.frame_id])
         phase = rng.uniform(0.0, self.cycle_s)
         sample_t = phase + self.cycle_s * np.arange(int(math.ceil((duration_s - phase) / self.cycle_s)))
         sample_t = sample_t[sample_t < duration_s - 1e-12]
@@ -165,7 +168,7 @@ class Ecu:
             if f.kind == "silence":
                 keep &= ~inside
             elif f.kind == "drop":
-                keep &= ~(inside & (rng.random(n) < float(f.param("p"))))
+                keep &= ~(inside & (fault_rng.random(n) < float(f.param("p"))))
             elif f.kind == "bad_crc":
                 corrupt |= inside
             elif f.kind == "wrong_dlc":
@@ -237,11 +240,11 @@ def check_faults(ecus: list[Ecu], faults: list[Fault]) -> None:
 
 
 def all_frames(ecus: list[Ecu], sensors: np.ndarray, dt: float, duration_s: float, vehicle: Vehicle,
-               options: SensorOptions, faults: list[Fault], rng: np.random.Generator) -> list[can.Message]:
+               options: SensorOptions, faults: list[Fault], seed: int) -> list[can.Message]:
     """Frames of every ECU merged in time order (ties by frame id)."""
     check_faults(ecus, faults)
     frames: list[can.Message] = []
     for ecu in ecus:
-        frames.extend(ecu.frames(sensors, dt, duration_s, vehicle, options, faults, rng))
+        frames.extend(ecu.frames(sensors, dt, duration_s, vehicle, options, faults, seed))
     frames.sort(key=lambda m: (m.timestamp, m.arbitration_id))
     return frames

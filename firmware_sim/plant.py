@@ -197,12 +197,14 @@ def road_under_wheels(x, xw, road_s, road_mu, road_k, tire_k, mu_w, k_w):
 
 @njit(cache=True)
 def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_moment, tire_k, road_s, road_mu,
-              road_k, truth_every, record_sensors, sensors, truth):
+              road_k, yaw_feedback_s, truth_every, record_sensors, sensors, truth):
     """Integrate len(steer) RK4 steps of dt [s] from x0 and the controller state ctrl (both modified in
     place, so a run can continue in chunks; ``first_step`` is the global index of steer[0]).
 
     Inputs per step: road-wheel angle [rad], target speed [m/s] and its derivative [m/s^2], direct yaw
-    moment [N m], tire stiffness scale [n, 4]. Fills sensors[n, N_S] (if record_sensors) with the state at
+    moment [N m], tire stiffness scale [n, 4]; a driver adds ``-yaw_feedback_s * yaw_rate`` to the steer
+    (counter-steer, 0 = open loop). Motor torques are limited per wheel to the tire's friction (ideal
+    traction control / ABS), so a wheel on ice neither spins up nor reverses. Fills sensors[n, N_S] (if record_sensors) with the state at
     each step's start, and truth[i // truth_every, N_TR] every truth_every steps.
     """
     n = steer.shape[0]
@@ -239,6 +241,7 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
         for w in range(4):
             tire_k_now[w] = tire_k[i, w]
         road_under_wheels(x, xw, road_s, road_mu, road_k, tire_k_now, mu_w, k_w)
+        wheel_loads(vp, x, fz)
         # speed controller (discrete PI + feed-forward), left/right split for the yaw moment (eq (3))
         error = v_target[i] - x[X.VX]
         accel_cmd = accel_ff[i] + vp[VP.SPEED_KP] * error + vp[VP.SPEED_KI] * ctrl[0]
@@ -247,17 +250,18 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
         saturated = False
         for w in range(4):
             cmd = drive + (split if w % 2 == 1 else -split)
-            if cmd > t_max:
-                cmd = t_max
+            limit = min(t_max, 0.9 * peak_friction(vp, fz[w], mu_w[w]) * fz[w] * radius)
+            if cmd > limit:
+                cmd = limit
                 saturated = True
-            elif cmd < -t_max:
-                cmd = -t_max
+            elif cmd < -limit:
+                cmd = -limit
                 saturated = True
             motor[w] += motor_gain * (cmd - motor[w])
             torque[w] = motor[w]
         if not saturated:
             ctrl[0] += error * dt
-        delta = steer[i]
+        delta = steer[i] - yaw_feedback_s * x[X.YAW_RATE]
         ax, ay = derivatives(vp, x, delta, torque, mu_w, k_w, k1, sfx, sfy, sfz, salpha, skappa, xw, yw)
         if record_sensors:
             for w in range(4):

@@ -48,6 +48,7 @@ class Plan:
     road_mu: np.ndarray  # [K, 2] left, right friction scale
     road_k: np.ndarray  # [K, 2] left, right stiffness scale
     faults: list = field(default_factory=list)
+    yaw_feedback_s: float = 0.0  # driver counter-steer on yaw rate [rad per rad/s]; 0 = open loop
 
     @property
     def dt(self) -> float:
@@ -253,15 +254,18 @@ def road_change(*, vehicle, speed, dt, duration_s, rng, ay_peak, ay_peak_wet, ay
     return _plan(t, speed, segments, road=_surface_steps(speed, changes))
 
 
-@register("mu_split", "straight braking onto a mu-split (left dry, right low-mu), no counter-steer", 80.0,
-          decel_mps2=3.0, low_surface="ice", start_s=1.0, brake_s=3.0)
-def mu_split(*, vehicle, speed, dt, duration_s, rng, decel_mps2, low_surface, start_s, brake_s):
+@register("mu_split", "straight braking on a mu-split (left dry, right low-mu); driver counter-steers on yaw "
+          "rate", 80.0, decel_mps2=3.0, low_surface="ice", start_s=1.0, brake_s=3.0, counter_steer_s=0.3)
+def mu_split(*, vehicle, speed, dt, duration_s, rng, decel_mps2, low_surface, start_s, brake_s,
+             counter_steer_s):
     t = _timeline(_duration(duration_s, start_s + brake_s + 1.0), dt)
     v_end = max(speed - decel_mps2 * brake_s, 3.0)
     v = np.interp(t, [0.0, start_s, start_s + (speed - v_end) / decel_mps2, t[-1] + 1.0],
                   [speed, speed, v_end, v_end])
     road = _surface_steps(speed, [(0.0, "dry"), (start_s - 0.5, ("dry", low_surface))], ramp_s=0.05)
-    return _plan(t, speed, [SteerSegment(np.zeros_like(t), 0.0, t[-1], amplitude=0.0)], v_target=v, road=road)
+    plan = _plan(t, speed, [SteerSegment(np.zeros_like(t), 0.0, t[-1], amplitude=0.0)], v_target=v, road=road)
+    plan.yaw_feedback_s = float(counter_steer_s)
+    return plan
 
 
 @register("paper_case", "paper's case: 90 km/h lane change, C_f 5600 -> 8000, C_r 18000 -> 8000 N/rad "

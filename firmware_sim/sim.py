@@ -103,7 +103,7 @@ class _PlantRun:
         p = self.plan
         run_plant(self.vp, p.dt, self.x, self.ctrl, i0, self.steer[i0:i1], p.v_target[i0:i1],
                   self.accel_ff[i0:i1], p.yaw_moment[i0:i1], p.tire_k[i0:i1], p.road_s, p.road_mu, p.road_k,
-                  self.truth_every, self.record, self.sensors, self.truth)
+                  p.yaw_feedback_s, self.truth_every, self.record, self.sensors, self.truth)
         self.done = i1
 
 
@@ -159,7 +159,7 @@ def simulate(scenario: str, *, speed_kmh: float | None = None, seed: int = 0,
     if abs(truth_every * TRUTH_RATE_HZ - plant_hz) > 1e-6:
         raise ScenarioError(f"plant_hz {plant_hz!r} must be a multiple of {TRUTH_RATE_HZ:g} Hz")
     veh = load_vehicle(vehicle)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng([seed, 0])  # scenario randomness; each ECU has its own stream
     dt = 1.0 / plant_hz
     plan = build_plan(scenario, veh, speed_kmh=speed_kmh, dt=dt, duration_s=duration_s, rng=rng, **params)
     fault_list: list[Fault] = [as_fault(f) for f in (*plan.faults, *faults)]
@@ -176,7 +176,7 @@ def simulate(scenario: str, *, speed_kmh: float | None = None, seed: int = 0,
     duration = run.n * dt
     ecus = build_ecus(load_vehicle_dbc())
     options = SensorOptions(gyro_bias_rad_s=gyro_bias_rad_s, force_gain_error=force_gain_error)
-    frames = all_frames(ecus, run.sensors, dt, duration, veh, options, fault_list, rng)
+    frames = all_frames(ecus, run.sensors, dt, duration, veh, options, fault_list, seed)
     return SimResult(frames=frames, truth=truth_dict(run.truth), scenario=scenario, seed=seed, vehicle=veh,
                      duration_s=duration, steer_amplitudes_rad=amplitudes)
 

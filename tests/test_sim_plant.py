@@ -1,0 +1,179 @@
+"""Plant physics sanity checks against independent references (linear bicycle model, tire finite
+differences, friction circle), and determinism."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import firmware_sim
+from firmware_sim import load_vehicle, simulate
+from firmware_sim.errors import ScenarioError, VehicleFileError
+from firmware_sim.scenarios import REGISTRY, SURFACES
+from firmware_sim.tires import lateral_force
+from firmware_sim.vehicle import VP
+
+KMH = 1 / 3.6
+WHEELS = ("fl", "fr", "rl", "rr")
+
+
+def fd_slope(vp, fz, friction_scale=1.0, stiffness_scale=1.0, h=1e-5):
+    """Central finite difference dFy/dalpha at alpha = 0 of the tire model [N/rad]."""
+    f = lateral_force(vp, [-h, h], fz, friction_scale, stiffness_scale)
+    return (f[1] - f[0]) / (2 * h)
+
+
+def test_default_vehicle_is_paper_table_1():
+    veh = load_vehicle()
+    assert veh[VP.MASS] == 1159.0 and veh[VP.LF] == 1.04 and veh[VP.LR] == 1.56
+    assert veh[VP.TRACK] == 1.5 and veh[VP.CG_HEIGHT] == 0.5 and veh[VP.YAW_INERTIA] == 1750.0
+    assert veh[VP.WHEEL_RADIUS] == 0.30 and veh[VP.WHEEL_INERTIA] == 1.2 and veh[VP.STEERING_RATIO] == 16.0
+
+
+def test_vehicle_files_use_the_estimator_vehicle_keys():
+    import tomllib
+    keys = {"mass_kg", "lf_m", "lr_m", "track_m", "cg_height_m", "yaw_inertia_kgm2", "wheel_radius_m",
+            "wheel_inertia_kgm2", "steering_ratio"}
+    for name in ("default", "heavy"):
+        path = Path(firmware_sim.__file__).parent / "vehicles" / f"{name}.toml"
+        assert set(tomllib.loads(path.read_text())["vehicle"]) == keys
+
+
+def test_bad_vehicle_file_names_the_key(tmp_path):
+    text = (Path(firmware_sim.__file__).parent / "vehicles" / "default.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("mass_kg = 1159.0", "mass_kg = -3.0"))
+    with pytest.raises(VehicleFileError, match="mass_kg"):
+        load_vehicle(bad)
+    bad.write_text(text.replace("lf_m = 1.04\n", ""))
+    with pytest.raises(VehicleFileError, match="lf_m"):
+        load_vehicle(bad)
+
+
+def test_static_cornering_stiffness_is_realistic():
+    veh = load_vehicle()
+    fz = veh.static_loads_n()
+    cf, cr = fd_slope(veh.params, fz[0]), fd_slope(veh.params, fz[2])
+    assert 30e3 < cr < cf < 80e3  # tens of kN/rad per tire, front (more load) stiffer
+    m, lf, lr = veh[VP.MASS], veh[VP.LF], veh[VP.LR]
+    assert lr * cr > lf * cf  # understeering car
+
+
+def test_truth_stiffness_is_the_tire_model_slope_at_current_load_and_road():
+    res = simulate("road_change", seed=1, sequence="dry,wet")
+    tr = res.truth
+    veh = res.vehicle
+    t = tr["t"]
+    dry = np.flatnonzero((t > 1.0) & (t < 5.0))[::25]
+    wet = np.flatnonzero(t > 10.0)[::25]
+    mu_wet, k_wet = SURFACES["wet"]
+    for rows, mu, k in ((dry, 1.0, 1.0), (wet, mu_wet, k_wet)):
+        for i in rows:
+            cf = 0.5 * (fd_slope(veh.params, tr["fz_fl_n"][i], mu, k) + fd_slope(veh.params, tr["fz_fr_n"][i], mu, k))
+            cr = 0.5 * (fd_slope(veh.params, tr["fz_rl_n"][i], mu, k) + fd_slope(veh.params, tr["fz_rr_n"][i], mu, k))
+            assert tr["cf_n_per_rad"][i] == pytest.approx(cf, rel=1e-4)
+            assert tr["cr_n_per_rad"][i] == pytest.approx(cr, rel=1e-4)
+    # wet: stiffness -20 % (at equal load), friction 0.6
+    assert np.mean(tr["cf_n_per_rad"][wet]) / np.mean(tr["cf_n_per_rad"][dry]) == pytest.approx(0.8, abs=0.02)
+    assert np.mean(tr["mu"][wet]) == pytest.approx(0.6, abs=0.02)
+
+
+def test_straight_zero_steer_has_no_lateral_motion():
+    tr = simulate("straight_cruise", duration_s=20.0).truth
+    for key in ("vy_mps", "yaw_rate_deg_s", "beta_deg", "ay_mps2", "y_m"):
+        assert np.max(np.abs(tr[key])) < 1e-9, key
+    for w in WHEELS:
+        assert np.max(np.abs(tr[f"fy_{w}_n"])) < 1e-6
+    assert tr["vx_mps"] == pytest.approx(100 * KMH, abs=0.05)  # speed controller holds the speed
+
+
+@pytest.mark.parametrize("speed_kmh", [60.0, 120.0])
+def test_small_ay_steady_cornering_matches_linear_bicycle_yaw_gain(speed_kmh):
+    res = simulate("step_steer", speed_kmh=speed_kmh, ay_target=1.0, hold_s=6.0)
+    tr = res.truth
+    veh = res.vehicle
+    last = slice(-100, None)  # the final second: steady state
+    delta = np.mean(tr["steer_rad"][last])
+    yaw = math.radians(np.mean(tr["yaw_rate_deg_s"][last]))
+    vx = np.mean(tr["vx_mps"][last])
+    cf, cr = np.mean(tr["cf_n_per_rad"][last]), np.mean(tr["cr_n_per_rad"][last])
+    m, lf, lr = veh[VP.MASS], veh[VP.LF], veh[VP.LR]
+    wheelbase = lf + lr
+    understeer = m / wheelbase * (lr / (2 * cf) - lf / (2 * cr))  # [rad s^2/m]
+    linear_gain = vx / (wheelbase + understeer * vx * vx)  # yaw rate / road-wheel angle
+    assert yaw / delta == pytest.approx(linear_gain, rel=0.03)
+    assert np.std(tr["yaw_rate_deg_s"][last]) < 0.01  # really steady
+
+
+def test_friction_limit_is_respected_in_hard_manoeuvres():
+    for scenario, kwargs in (("step_steer", {"ay_target": 11.0, "speed_kmh": 100.0}),
+                             ("mu_split", {}), ("lane_change", {"ay_peak": 8.0, "speed_kmh": 150.0})):
+        tr = simulate(scenario, **kwargs).truth
+        for w in WHEELS:
+            force = np.hypot(tr[f"fx_{w}_n"], tr[f"fy_{w}_n"])
+            assert np.all(force <= tr[f"mu_{w}"] * tr[f"fz_{w}_n"] * (1 + 1e-9) + 1e-9), (scenario, w)
+        ay = np.abs(tr["ay_mps2"])
+        assert ay.max() < 1.05 * 9.81 * tr["mu"].max()
+
+
+def test_lane_change_reaches_the_calibrated_peak_with_plausible_sideslip():
+    for speed in (60.0, 90.0, 150.0):
+        tr = simulate("lane_change", speed_kmh=speed, ay_peak=6.0).truth
+        assert np.max(np.abs(tr["ay_mps2"])) == pytest.approx(6.0, rel=0.02)
+        steer_start = tr["t"][np.argmax(np.abs(tr["steer_rad"]) > 1e-6)]
+        assert steer_start == pytest.approx(1.0, abs=0.02)
+    tr = simulate("lane_change", speed_kmh=150.0, ay_peak=8.0).truth
+    assert np.max(np.abs(tr["ay_mps2"])) == pytest.approx(8.0, rel=0.02)
+    assert 2.0 < np.max(np.abs(tr["beta_deg"])) < 5.0
+
+
+def test_lateral_load_transfer_and_relaxation_lag():
+    res = simulate("step_steer", speed_kmh=80.0, ay_target=5.0)
+    tr = res.truth
+    veh = res.vehicle
+    last = slice(-50, None)
+    ay = np.mean(tr["ay_mps2"][last])
+    transfer = (np.mean(tr["fz_fr_n"][last] + tr["fz_rr_n"][last] - tr["fz_fl_n"][last] - tr["fz_rl_n"][last])) / 2
+    # turning left loads the right (outer) wheels by m a_y h / track in total
+    assert transfer == pytest.approx(veh[VP.MASS] * ay * veh[VP.CG_HEIGHT] / veh[VP.TRACK], rel=0.03)
+    # the lateral force lags the steering (relaxation + yaw build-up): not at steady state 20 ms after ramp end
+    i_end = int(round((1.0 + 0.2) / 0.01))
+    assert abs(tr["fy_rl_n"][i_end + 2]) < 0.8 * abs(np.mean(tr["fy_rl_n"][last]))
+
+
+def test_paper_case_stiffness_ranges():
+    tr = simulate("paper_case").truth
+    t = tr["t"]
+    early, late = t < 1.0, t > t[-1] - 1.0
+    assert np.mean(tr["cf_n_per_rad"][early]) == pytest.approx(5600, rel=0.02)
+    assert np.mean(tr["cr_n_per_rad"][early]) == pytest.approx(18000, rel=0.02)
+    assert np.mean(tr["cf_n_per_rad"][late]) == pytest.approx(8000, rel=0.02)
+    assert np.mean(tr["cr_n_per_rad"][late]) == pytest.approx(8000, rel=0.02)
+
+
+def test_every_scenario_runs_and_is_finite():
+    for name in REGISTRY:
+        kwargs = {"duration_s": 5.0} if name == "straight_cruise" else {}
+        res = simulate(name, seed=3, **kwargs)
+        assert res.frames and REGISTRY[name].description
+        for key, col in res.truth.items():
+            assert np.all(np.isfinite(col)), (name, key)
+        assert res.truth["vx_mps"].min() > 1.0, name
+
+
+def test_heavy_vehicle_differs():
+    a = simulate("lane_change", speed_kmh=90.0).truth
+    b = simulate("lane_change", speed_kmh=90.0, vehicle="heavy").truth
+    assert np.mean(b["cf_n_per_rad"]) > 1.3 * np.mean(a["cf_n_per_rad"])
+    assert np.max(b["fz_fl_n"]) > np.max(a["fz_fl_n"])
+
+
+def test_bad_scenario_arguments():
+    with pytest.raises(ScenarioError, match="unknown scenario"):
+        simulate("no_such")
+    with pytest.raises(ScenarioError, match="ay_pek"):
+        simulate("lane_change", ay_pek=3.0)
+    with pytest.raises(ScenarioError, match="1 kHz"):
+        simulate("lane_change", plant_hz=500.0)
