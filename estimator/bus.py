@@ -1,7 +1,8 @@
 """The CAN link: python-can open with kernel filters, drain, send, and reconnect with backoff. Nothing numeric.
 
-Only the input IDs of ``vehicle.dbc`` pass the filters (kernel filters on SocketCAN; python-can filters them in
-software on other interfaces). Error frames are delivered by SocketCAN separately from the ID filters. When
+Only the input IDs of ``vehicle.dbc`` pass: on SocketCAN through kernel filters (CAN_RAW_FILTER), so unrelated
+traffic never wakes the process; error frames arrive separately (python-can enables CAN_RAW_ERR_FILTER). On
+other interfaces (the virtual test bus) the link applies the same rule itself: input IDs and error frames. When
 the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports the
 fault once, closes the bus and reopens it with exponential backoff until the interface is back.
 """
@@ -38,6 +39,8 @@ class CanLink:
         self.channel = channel
         self.filters = [{"can_id": frame_id, "can_mask": STANDARD_ID_MASK, "extended": False}
                         for frame_id in input_ids]
+        self._kernel_filters = interface == "socketcan"
+        self._input_ids = frozenset(input_ids)
         self.bitrate = bitrate
         self._backoff_min = backoff_min_s
         self._backoff_max = backoff_max_s
@@ -56,8 +59,9 @@ class CanLink:
 
     def open(self, *, required: bool = False) -> bool:
         """Open the bus; with required=True a failure raises BusError, else it is retried later."""
-        kwargs = {"interface": self.interface, "channel": self.channel, "can_filters": self.filters}
-        if self.interface == "socketcan":
+        kwargs = {"interface": self.interface, "channel": self.channel}
+        if self._kernel_filters:
+            kwargs["can_filters"] = self.filters
             kwargs["fd"] = True  # receive CAN FD frames too, so a wrong frame type is seen and counted
         elif self.bitrate and self.interface not in ("virtual",):
             kwargs["bitrate"] = self.bitrate
@@ -83,13 +87,17 @@ class CanLink:
         if bus is None:
             return 0
         count = 0
+        input_ids = None if self._kernel_filters else self._input_ids
         try:
             while count < limit:
                 message = bus.recv(0.0)
                 if message is None:
                     break
-                sink(message)
                 count += 1
+                if input_ids is not None and not message.is_error_frame and (
+                        message.is_extended_id or message.arbitration_id not in input_ids):
+                    continue  # what the kernel filter would have dropped
+                sink(message)
         except (can.CanError, OSError) as exc:
             self._fault("receive", exc)
         return count

@@ -72,6 +72,7 @@ class TRK(IntEnum):
     LAST_RX_T = 1  # [s] time of the last frame with a valid CRC (counter resync after silence)
     LAST_COUNTER = 2  # [-] last counter seen with a valid CRC (-1: resync)
     BAD_RUN = 3  # [-] consecutive rejected frames (saturates at the invalid limit)
+    SKIPPED = 4  # [-] frames rejected before the counter check (FD, DLC, CRC) since the last counter seen
 
 
 @unique
@@ -87,6 +88,13 @@ def _reject(m, reason, track, counters, bad_limit):
     counters[CNT.E2E_ERRORS] += 1
     counters[reason] += 1
     track[m, TRK.BAD_RUN] = min(track[m, TRK.BAD_RUN] + 1.0, bad_limit)
+
+
+@njit(cache=True)
+def _reject_unread(m, reason, track, counters, bad_limit):
+    """Reject a frame whose counter cannot be trusted: it still used up one counter value of the sender."""
+    _reject(m, reason, track, counters, bad_limit)
+    track[m, TRK.SKIPPED] += 1.0
 
 
 @njit(cache=True)
@@ -109,21 +117,25 @@ def _ingest(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_data, 
         tf = min(frame_t[i], t)
         data = frame_data[i]
         if flags & FLAG.FD:
-            _reject(m, CNT.FD_FRAMES, track, counters, bad_limit)
+            _reject_unread(m, CNT.FD_FRAMES, track, counters, bad_limit)
             continue
         if frame_dlc[i] != dec_msg[m, MSG.DLC]:
-            _reject(m, CNT.DLC_ERRORS, track, counters, bad_limit)
+            _reject_unread(m, CNT.DLC_ERRORS, track, counters, bad_limit)
             continue
         if e2e_crc(data, dec_msg[m, MSG.DATA_ID], crc_table) != data[0]:
-            _reject(m, CNT.CRC_ERRORS, track, counters, bad_limit)
+            _reject_unread(m, CNT.CRC_ERRORS, track, counters, bad_limit)
             continue
-        # counter: resync on the first frame after a silence longer than the timeout
+        # counter: +1 per frame, counting the unreadable frames since the last one; a repeat (stuck) or any
+        # other step (jump) is rejected. Resync on the first frame after a silence longer than the timeout.
         counter = data[1] & 0xF
         expected_ok = True
         if track[m, TRK.LAST_COUNTER] >= 0.0 and tf - track[m, TRK.LAST_RX_T] <= timeouts[m]:
-            expected_ok = (counter - int(track[m, TRK.LAST_COUNTER])) % COUNTER_MODULO == 1
+            step_expected = (1 + int(track[m, TRK.SKIPPED])) % COUNTER_MODULO
+            expected_ok = (counter - int(track[m, TRK.LAST_COUNTER])) % COUNTER_MODULO == step_expected \
+                and step_expected != 0
         track[m, TRK.LAST_COUNTER] = counter
         track[m, TRK.LAST_RX_T] = tf
+        track[m, TRK.SKIPPED] = 0.0
         if not expected_ok:
             _reject(m, CNT.COUNTER_ERRORS, track, counters, bad_limit)
             continue

@@ -1,0 +1,98 @@
+"""Config: the shipped example equals the defaults, validation gives one-line errors, check-config exits 2."""
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from estimator import config
+from estimator.errors import ConfigError
+from estimator.kernels.slots import Mode, P
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "estimator" / "data" / "estimator.toml"
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "estimator.toml"
+    path.write_text(text)
+    return path
+
+
+def test_example_config_equals_the_defaults():
+    assert config.EXAMPLE_CONFIG == EXAMPLE
+    assert config.load(EXAMPLE) == config.default()
+
+
+def test_example_config_lists_every_key_with_a_comment():
+    document = tomllib.loads(EXAMPLE.read_text())
+    lines = {line.split("=")[0].strip(): line for line in EXAMPLE.read_text().splitlines()
+             if "=" in line and not line.lstrip().startswith("#")}
+    for section in ("vehicle", "can", "estimator", "tuning"):
+        expected = [f.name for f in dataclasses.fields(getattr(config.default(), section))]
+        assert list(document[section]) == expected, section
+        for key in expected:
+            assert "#" in lines[key], f"[{section}] {key} has no comment"
+
+
+def test_params_carry_the_vehicle_and_mode():
+    cfg = config.load(EXAMPLE).with_mode("paper")
+    params = cfg.to_params()
+    assert params[P.MODE] == Mode.PAPER
+    assert params[P.DT] == pytest.approx(0.01)
+    assert params[P.MASS] == 1159.0 and params[P.TRACK] == 1.5 and params[P.STEERING_RATIO] == 16.0
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[vehicle]\nmass = 1200.0\n", "[vehicle] mass: unknown key"),
+    ("[vehicle]\nmass_kg = \"heavy\"\n", "[vehicle] mass_kg: expected a finite number, got 'heavy'"),
+    ("[vehicle]\nmass_kg = -5.0\n", "[vehicle] mass_kg: expected a number > 0, got -5.0"),
+    ("[vehicle]\nsteering_ratio = 0.5\n", "[vehicle] steering_ratio: expected >= 1"),
+    ("[estimator]\nrate_hz = 2000.0\n", "[estimator] rate_hz: expected 1 .. 1000 Hz, got 2000.0"),
+    ("[estimator]\nmode = \"magic\"\n", "[estimator] mode: expected one of paper, coupled, robust, got 'magic'"),
+    ("[estimator]\nbad_frames_to_invalid = 2.5\n", "[estimator] bad_frames_to_invalid: expected an integer"),
+    ("[can]\nbitrate = true\n", "[can] bitrate: expected a int, got True"),
+    ("[tuning]\nrls_forgetting = 0.0995\n", "[tuning] rls_forgetting: expected a forgetting factor in (0.9, 1]"),
+    ("[wheels]\ncount = 4\n", "[wheels]: unknown section"),
+    ("[vehicle\nmass_kg = 1.0\n", "not valid TOML"),
+])
+def test_bad_key_or_value_is_a_one_line_error_naming_it(tmp_path, text, message):
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        config.load(path)
+    assert message in str(info.value)
+    assert "\n" not in str(info.value)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read config"):
+        config.load(tmp_path / "absent.toml")
+
+
+def test_partial_file_keeps_the_other_defaults(tmp_path):
+    cfg = config.load(_write(tmp_path, "[estimator]\nrate_hz = 500\n"))
+    assert cfg.estimator.rate_hz == 500.0 and cfg.period_s == pytest.approx(0.002)
+    assert cfg.vehicle == config.default().vehicle
+
+
+def _check_config(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "estimator", "check-config", str(path)], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_check_config_prints_ok_for_the_example():
+    result = _check_config(EXAMPLE)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "OK"
+
+
+def test_check_config_bad_value_is_one_line_and_exit_2(tmp_path):
+    result = _check_config(_write(tmp_path, "[estimator]\ntimeout_factor = 0.5\n"))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "[estimator] timeout_factor: expected >= 1, got 0.5" in lines[0]
+    assert result.stdout == ""

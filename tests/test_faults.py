@@ -1,0 +1,454 @@
+"""The fault catalogue on python-can's virtual bus: each fault drives the real loop, and each test checks the
+EST_STATUS bits on the bus, the validity flags, and that every cycle still sent 3 healthy frames (no NaN)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from estimator import config
+from estimator.core import Estimator
+from estimator.kernels.slots import IN, OUT
+from framekit import ID, INPUT_NAMES, VEHICLE, InputFrames, cornering_values, straight_values, with_crc
+from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, status_of
+
+PAPER = config.default().with_mode("paper")  # validity logic of the paper mode: all three valid on this traffic
+WARM = 150  # cycles of clean cornering before a fault (all outputs valid by then in paper mode)
+
+
+def _car_with(fault, cfg=PAPER, **kwargs) -> VirtualCar:
+    """A car whose traffic is clean cornering, passed through fault(car, cycle, frames) -> frames."""
+    car = VirtualCar(cfg, **kwargs)
+
+    def traffic(cycle, t):
+        values = cornering_values(25.0, 40.0, cycle * cfg.period_s)
+        frames = [(name, values[name]) for name in INPUT_NAMES]
+        return fault(car, cycle, frames)
+    car.traffic = traffic
+    return car
+
+
+def _clean(car, frames):
+    return messages(car.kit.frame(name, values) for name, values in frames)
+
+
+def _replace(name, make):
+    """Fault: message `name` is built by make(car, values) -> can.Message or None (silent) in the fault window."""
+    def fault_in(window):
+        def fault(car, cycle, frames):
+            out = []
+            for message_name, values in frames:
+                if message_name == name and cycle in window:
+                    message = make(car, values)
+                    if message is not None:
+                        out.append(message)
+                else:
+                    out.extend(_clean(car, [(message_name, values)]))
+            return out
+        return fault
+    return fault_in
+
+
+def _valid_flags(record):
+    d = record.decoded
+    return d["EST_STIFFNESS"]["CF_VALID"], d["EST_STIFFNESS"]["CR_VALID"], d["EST_SIDESLIP"]["BETA_VALID"]
+
+
+def test_clean_traffic_has_no_status_bits():
+    records = _car_with(lambda car, cycle, frames: _clean(car, frames)).run(WARM + 50)
+    assert_healthy_outputs(records)
+    status = status_of(records[-1])
+    assert (status["TIMEOUT_MASK"], status["INVALID_MASK"], status["E2E_ERRORS"], status["BUS_ERRORS"],
+            status["BUS_FAULT"]) == (0, 0, 0, 0, 0)
+    assert _valid_flags(records[-1]) == (1, 1, 1)
+    assert status_of(records[0])["TIMEOUT_MASK"] == 0  # the first cycle already had every message
+
+
+def test_wrong_dlc_is_rejected_and_five_in_a_row_make_the_input_invalid():
+    def short(car, values):
+        _, data = car.kit.frame("IMU", values)
+        return can.Message(arbitration_id=ID["IMU"], data=data[:6], is_extended_id=False)
+    records = _car_with(_replace("IMU", short)(range(WARM, WARM + 8))).run(WARM + 40)
+    assert_healthy_outputs(records)
+    assert status_of(records[WARM])["E2E_ERRORS"] == 1
+    assert status_of(records[WARM])["INVALID_MASK"] == 0
+    assert status_of(records[WARM + 3])["INVALID_MASK"] == 0
+    assert status_of(records[WARM + 4])["INVALID_MASK"] == bit("IMU")  # the 5th bad frame in a row
+    assert _valid_flags(records[WARM + 6]) == (0, 0, 0)
+    assert status_of(records[WARM + 8])["INVALID_MASK"] == 0  # the first good frame clears it
+    assert status_of(records[WARM + 8])["TIMEOUT_MASK"] == 0
+    assert status_of(records[-1])["E2E_ERRORS"] == 8
+    assert records[-1].status["dlc_errors"] == 8
+
+
+def test_unknown_and_extended_ids_are_filtered_out():
+    def fault(car, cycle, frames):
+        extra = [can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False),
+                 can.Message(arbitration_id=ID["IMU"], data=bytes(8), is_extended_id=True),
+                 can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False)]
+        return _clean(car, frames) + extra
+    records = _car_with(fault).run(100)
+    assert_healthy_outputs(records)
+    status = status_of(records[-1])
+    assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
+    assert records[-1].status["accepted_frames"] == 100 * len(INPUT_NAMES)
+    assert records[-1].status["unknown_frames"] == 0  # never reached the estimator (the link filters)
+
+
+def test_unknown_ids_reaching_the_core_are_counted_and_ignored():
+    estimator = Estimator(PAPER)
+    kit = InputFrames()
+    for fid, data in kit.all(cornering_values(25.0, 40.0, 0.0)):
+        estimator.handle_frame(0.0, fid, data)
+    estimator.handle_frame(0.0, 0x555, bytes(8))
+    estimator.handle_frame(0.0, ID["IMU"], bytes(8), is_extended=True)
+    estimator.handle_frame(0.0, 0x1FFFFFFF, bytes(8), is_extended=True)
+    estimator.handle_frame(0.0, ID["IMU"], b"", is_remote=True)
+    estimator.run_cycle(0.0)
+    assert estimator.status["unknown_frames"] == 4
+    assert estimator.status["e2e_errors"] == 0 and estimator.status["timeout_mask"] == 0
+
+
+def test_can_fd_frame_on_an_input_id_is_rejected():
+    def fd(car, values):
+        _, data = car.kit.frame("STEERING", values)
+        return can.Message(arbitration_id=ID["STEERING"], data=data, is_extended_id=False, is_fd=True)
+    records = _car_with(_replace("STEERING", fd)(range(WARM, WARM + 2))).run(WARM + 20)
+    assert_healthy_outputs(records)
+    assert status_of(records[WARM + 1])["E2E_ERRORS"] == 2
+    assert status_of(records[WARM + 1])["INVALID_MASK"] == 0
+    assert status_of(records[WARM + 1])["TIMEOUT_MASK"] == 0  # 20 ms old: not yet timed out
+    assert records[-1].status["fd_frames"] == 2
+    # the two unreadable frames used up two counter values: the next classic frame is in sequence
+    assert records[-1].status["counter_errors"] == 0
+    assert status_of(records[-1])["E2E_ERRORS"] == 2
+    assert status_of(records[-1])["TIMEOUT_MASK"] == 0
+
+
+def test_error_frames_and_bus_off_are_counted_as_bus_errors():
+    def fault(car, cycle, frames):
+        extra = []
+        if cycle in (WARM, WARM + 1, WARM + 2):
+            extra.append(can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes(8)))  # controller
+        if cycle == WARM + 3:
+            extra.append(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))  # bus-off
+        return _clean(car, frames) + extra
+    records = _car_with(fault).run(WARM + 10)
+    assert_healthy_outputs(records)
+    assert status_of(records[WARM - 1])["BUS_ERRORS"] == 0
+    assert status_of(records[WARM + 2])["BUS_ERRORS"] == 3
+    assert status_of(records[-1])["BUS_ERRORS"] == 4
+    assert records[-1].status["bus_off"] == 1
+    assert (status_of(records[-1])["E2E_ERRORS"], status_of(records[-1])["TIMEOUT_MASK"]) == (0, 0)
+
+
+def test_bad_crc_is_rejected_counted_and_invalidates_after_five():
+    def bad_crc(car, values):
+        _, data = car.kit.frame("TIRE_FR", values)
+        return can.Message(arbitration_id=ID["TIRE_FR"], data=bytes([data[0] ^ 0x5A]) + data[1:],
+                           is_extended_id=False)
+    window = [WARM] + list(range(WARM + 10, WARM + 17))
+    records = _car_with(_replace("TIRE_FR", bad_crc)(window)).run(WARM + 40)
+    assert_healthy_outputs(records)
+    assert status_of(records[WARM])["E2E_ERRORS"] == 1
+    assert status_of(records[WARM + 1])["INVALID_MASK"] == 0
+    assert status_of(records[WARM + 1])["TIMEOUT_MASK"] == 0
+    assert status_of(records[WARM + 14])["INVALID_MASK"] == bit("TIRE_FR")
+    assert _valid_flags(records[WARM + 15]) == (0, 0, 0)
+    assert status_of(records[WARM + 18])["INVALID_MASK"] == 0
+    assert status_of(records[-1])["E2E_ERRORS"] == 8
+    assert records[-1].status["crc_errors"] == 8
+
+
+def test_stuck_counter_is_rejected_and_invalidates_after_five():
+    def stuck(car, values):
+        last = (car.kit.counters["IMU"] - 1) % 16  # repeat the last counter sent
+        return messages([car.kit.frame("IMU", values, counter=last)])[0]
+    records = _car_with(_replace("IMU", stuck)(range(WARM, WARM + 10))).run(WARM + 30)
+    assert_healthy_outputs(records)
+    assert status_of(records[WARM])["E2E_ERRORS"] == 1
+    assert status_of(records[WARM + 4])["INVALID_MASK"] == bit("IMU")
+    assert _valid_flags(records[WARM + 9]) == (0, 0, 0)
+    assert status_of(records[WARM + 10])["INVALID_MASK"] == 0
+    assert status_of(records[-1])["E2E_ERRORS"] == 10
+    assert records[-1].status["counter_errors"] == 10
+
+
+def test_counter_jump_rejects_one_frame_then_resyncs():
+    def jump(car, values):
+        car.kit.counters["STEERING"] = (car.kit.counters["STEERING"] + 4) % 16
+        return messages([car.kit.frame("STEERING", values)])[0]
+    records = _car_with(_replace("STEERING", jump)({WARM})).run(WARM + 20)
+    assert_healthy_outputs(records)
+    assert status_of(records[WARM])["E2E_ERRORS"] == 1
+    assert status_of(records[-1])["E2E_ERRORS"] == 1  # the next frame (+1 from the jumped one) is accepted
+    assert (status_of(records[-1])["INVALID_MASK"], status_of(records[-1])["TIMEOUT_MASK"]) == (0, 0)
+    assert records[-1].status["counter_errors"] == 1
+
+
+def test_out_of_range_lateral_force_rejects_the_frame():
+    def too_big(car, values):
+        values = dict(values, FY=16383.5)  # raw 0x7FFF: outside the DBC range [-16000, 16000] N
+        return messages([car.kit.frame("TIRE_RL", values)])[0]
+    records = _car_with(_replace("TIRE_RL", too_big)(range(WARM, WARM + 6))).run(WARM + 20)
+    assert_healthy_outputs(records)
+    assert status_of(records[WARM])["E2E_ERRORS"] == 1
+    assert status_of(records[WARM + 4])["INVALID_MASK"] == bit("TIRE_RL")
+    assert records[WARM + 3].inputs[IN.FY_RL] == pytest.approx(records[WARM - 1].inputs[IN.FY_RL])  # held
+    assert records[-1].status["range_errors"] == 6
+
+
+def test_out_of_range_torque_falls_back_to_current_and_keeps_the_frame():
+    def no_torque(car, values):
+        return messages([car.kit.frame("MOTOR_FL", dict(values, MOTOR_TORQUE=-3276.8))])[0]  # raw 0x8000
+    records = _car_with(_replace("MOTOR_FL", no_torque)(range(WARM, WARM + 20))).run(WARM + 25)
+    assert_healthy_outputs(records)
+    during, after = records[WARM + 10], records[-1]
+    assert during.inputs[IN.TORQUE_OK_FL] == 0.0 and during.inputs[IN.MOTOR_FL_OK] == 1.0
+    assert during.inputs[IN.TORQUE_OK_FR] == 1.0
+    assert (status_of(during)["INVALID_MASK"], status_of(during)["TIMEOUT_MASK"]) == (0, 0)
+    assert status_of(during)["E2E_ERRORS"] == 11
+    assert np.isfinite(during.outputs[OUT.FX_FL])
+    assert after.inputs[IN.TORQUE_OK_FL] == 1.0
+
+
+@pytest.mark.parametrize("name", INPUT_NAMES)
+def test_each_input_silent_times_out_then_comes_back(name):
+    records = _car_with(_replace(name, lambda car, values: None)(range(WARM, WARM + 10))).run(WARM + 20)
+    assert_healthy_outputs(records)
+    assert status_of(records[WARM + 1])["TIMEOUT_MASK"] == 0  # 20 ms old: still fresh
+    for k in range(WARM + 4, WARM + 10):
+        assert status_of(records[k])["TIMEOUT_MASK"] == bit(name), k
+    assert status_of(records[WARM + 10])["TIMEOUT_MASK"] == 0  # the first frame back resyncs the counter
+    assert status_of(records[-1])["E2E_ERRORS"] == 0
+    if name.startswith(("TIRE", "STEERING", "IMU")):  # needed by every output in paper mode
+        for k in range(WARM + 4, WARM + 10):
+            assert _valid_flags(records[k]) == (0, 0, 0), k
+            assert status_of(records[k])["CONVERGED"] == 0
+        held = [(r.decoded["EST_STIFFNESS"]["CF"], r.decoded["EST_STIFFNESS"]["CR"],
+                 r.decoded["EST_SIDESLIP"]["BETA"]) for r in records[WARM + 4:WARM + 10]]
+        assert len(set(held)) == 1, "outputs of invalid inputs must hold their value"
+
+
+def test_frozen_sensor_value_passes_e2e_and_stays_finite():
+    frozen = {}
+
+    def freeze(car, values):
+        frozen.setdefault("v", dict(values))
+        return messages([car.kit.frame("STEERING", frozen["v"])])[0]
+    records = _car_with(_replace("STEERING", freeze)(range(WARM, WARM + 200))).run(WARM + 200)
+    assert_healthy_outputs(records)
+    status = status_of(records[-1])
+    assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
+    assert records[-1].inputs[IN.STEER_WHEEL_ANGLE] == records[WARM + 1].inputs[IN.STEER_WHEEL_ANGLE]
+
+
+def test_ten_times_flood_keeps_one_output_per_cycle():
+    def flood(car, cycle, frames):
+        out = []
+        for _ in range(10):  # every message 10x per cycle, counters consecutive: a 1 kHz sender
+            out.extend(_clean(car, frames))
+        out.extend(can.Message(arbitration_id=0x600 + i, data=bytes(8), is_extended_id=False) for i in range(50))
+        return out
+    records = _car_with(flood).run(100)
+    assert_healthy_outputs(records)
+    status = status_of(records[-1])
+    assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
+    assert records[-1].status["accepted_frames"] == 100 * 10 * len(INPUT_NAMES)
+    assert records[-1].status["dropped_frames"] == 0
+
+
+def test_clock_jump_forward_reanchors_the_schedule():
+    def jump(car):
+        car.t += 5.0  # e.g. a suspend: the monotonic clock is far ahead of the schedule
+    car = _car_with(lambda car, cycle, frames: _clean(car, frames), events={WARM: jump})
+    records = car.run(WARM + 50)
+    assert_healthy_outputs(records)
+    assert car.daemon.clock_jumps == 1
+    assert status_of(records[-1])["OVERRUNS"] == 0  # not 500 missed deadlines
+    assert records[WARM].t - records[WARM - 1].t == pytest.approx(5.01)
+    assert (status_of(records[-1])["TIMEOUT_MASK"], status_of(records[-1])["E2E_ERRORS"]) == (0, 0)
+
+
+def test_clock_stepping_back_restarts_the_ages_and_a_silent_input_still_times_out():
+    estimator = Estimator(PAPER)
+    kit = InputFrames()
+    t = 50.0
+    for k in range(100):
+        t = 50.0 + k * 0.01
+        for fid, data in kit.all(cornering_values(25.0, 40.0, k * 0.01)):
+            if fid != ID["IMU"] or k < 98:
+                estimator.handle_frame(t, fid, data)
+        estimator.run_cycle(t)
+    t = 10.0  # the clock steps back 40 s
+    for k in range(10):
+        for fid, data in kit.all(cornering_values(25.0, 40.0, 1.0 + k * 0.01)):
+            if fid != ID["IMU"]:
+                estimator.handle_frame(t + k * 0.01, fid, data)
+        frames = estimator.run_cycle(t + k * 0.01)
+        assert np.all(np.isfinite(estimator.outputs)) and len(frames) == 3
+        if k == 0:
+            assert estimator.status["timeout_mask"] == 0  # ages restarted, nothing timed out by the jump
+    assert estimator.status["timeout_mask"] == bit("IMU")
+    assert estimator.status["clock_jumps"] == 1 and estimator.status["e2e_errors"] == 0
+
+
+def test_standstill_and_reversing_hold_and_flag_invalid():
+    def slow(car, cycle, frames):
+        if cycle >= WARM:
+            speed = 0.0 if cycle < WARM + 100 else -5.0
+            values = cornering_values(25.0, 40.0, cycle * 0.01)
+            for wheel in ("FL", "FR", "RL", "RR"):
+                values[f"MOTOR_{wheel}"]["WHEEL_SPEED"] = speed / 0.3
+            frames = [(name, values[name]) for name in INPUT_NAMES]
+        return _clean(car, frames)
+    records = _car_with(slow).run(WARM + 200)
+    assert_healthy_outputs(records)
+    for record in records[WARM + 5:]:
+        assert _valid_flags(record) == (0, 0, 0)
+        assert record.outputs[OUT.VX] <= 0.01
+    status = status_of(records[-1])
+    assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
+
+
+# ------------------------------------------------------------------ hypothesis fuzz: 10^4 cycles in all
+
+_input_ids = st.sampled_from(sorted(ID.values()))
+_random_frame = st.builds(
+    lambda fid, data, ext, fd, err, remote: (fid, data, ext, fd, err, remote),
+    st.one_of(_input_ids, st.integers(0, 0x7FF), st.integers(0, 0x1FFFFFFF)),
+    st.binary(min_size=0, max_size=8), st.booleans(), st.booleans(), st.booleans(), st.booleans())
+
+
+def _fuzz_message(fid, data, ext, fd, err, remote):
+    if fid > 0x7FF:
+        ext = True
+    if remote:
+        return can.Message(arbitration_id=fid, is_extended_id=ext, is_remote_frame=True, dlc=len(data))
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=ext, is_fd=fd, is_error_frame=err)
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(junk=st.lists(st.tuples(st.integers(0, 999), st.lists(_random_frame, min_size=1, max_size=20)),
+                     min_size=1, max_size=60),
+       crc_valid_junk=st.lists(st.tuples(st.integers(0, 999), st.sampled_from(INPUT_NAMES),
+                                         st.binary(min_size=8, max_size=8)), max_size=30))
+def test_fuzz_random_frames_among_valid_traffic_never_crash_or_emit_nan(junk, crc_valid_junk):
+    """1000 cycles per example x 10 examples: random IDs/DLCs/payloads/flags, plus random payloads with a
+    valid CRC on input IDs (so they get past the CRC into the counter and range checks)."""
+    by_cycle: dict[int, list[can.Message]] = {}
+    for cycle, frames in junk:
+        by_cycle.setdefault(cycle, []).extend(_fuzz_message(*f) for f in frames)
+    for cycle, name, payload in crc_valid_junk:
+        by_cycle.setdefault(cycle, []).append(can.Message(arbitration_id=ID[name], data=with_crc(ID[name], payload),
+                                                          is_extended_id=False))
+
+    def fault(car, cycle, frames):
+        return _clean(car, frames) + by_cycle.get(cycle, [])
+    car = _car_with(fault, cfg=config.default())
+    records = car.run(1000)
+    assert len(records) == 1000
+    assert_healthy_outputs(records)
+    assert car.daemon.cycle_exceptions == 0
+
+
+# ------------------------------------------------------------------ process-level faults
+
+def _estimator(*args, env=None, **kwargs):
+    return subprocess.Popen([sys.executable, "-m", "estimator", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, **(env or {})), **kwargs)
+
+
+def _prior(path: Path, front=41000.0, rear=52000.0):
+    path.write_text(json.dumps({"format": "ev-state-estimator/learned-stiffness", "version": 1,
+                                "saved_unix_s": 0.0, "front_stiffness_n_per_rad": front,
+                                "rear_stiffness_n_per_rad": rear, "front_variance_n2_per_rad2": 4.0e6,
+                                "rear_variance_n2_per_rad2": 9.0e6}))
+
+
+def _config_file(tmp_path: Path, state: Path, save_interval_s: float = 60.0) -> Path:
+    path = tmp_path / "estimator.toml"
+    path.write_text(f'[estimator]\nstate_file = "{state}"\nsave_interval_s = {save_interval_s}\n')
+    return path
+
+
+@pytest.mark.parametrize("content", ["{not json", json.dumps({"format": "someone-else", "version": 1}),
+                                     json.dumps({"format": "ev-state-estimator/learned-stiffness", "version": 1,
+                                                 "front_stiffness_n_per_rad": float("nan")})[:-1] + "}",
+                                     "\x00\xff" * 40])
+def test_corrupt_or_foreign_state_file_is_logged_and_ignored(tmp_path, content):
+    state = tmp_path / "state.json"
+    state.write_text(content, errors="surrogateescape")
+    process = _estimator("run", "--config", str(_config_file(tmp_path, state)), "--interface", "virtual",
+                         "--channel", "corrupt", "--cycles", "20")
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr
+    assert "ignoring saved state" in stderr and "starting fresh" in stderr
+    assert "Traceback" not in stderr
+
+
+def test_sigterm_during_state_writes_leaves_a_whole_file(tmp_path):
+    """Saving every 1 ms in the background while SIGTERM lands: the file is always complete, no temp left."""
+    state = tmp_path / "state.json"
+    _prior(state)
+    cfg = _config_file(tmp_path, state, save_interval_s=0.001)
+    for delay in (0.3, 0.55, 0.8):
+        process = _estimator("run", "--config", str(cfg), "--interface", "virtual", "--channel", "sigterm")
+        deadline = time.monotonic() + 60
+        while state.stat().st_mtime_ns == 0 or time.monotonic() < deadline:
+            if "ready" in _peek(state):
+                break
+            time.sleep(0.05)
+        time.sleep(delay)
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=60)
+        assert process.returncode == 0, stderr
+        document = json.loads(state.read_text())
+        assert document["front_stiffness_n_per_rad"] == pytest.approx(41000.0)
+        assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")], list(tmp_path.iterdir())
+
+
+def _peek(state: Path) -> str:
+    """'ready' once the daemon has rewritten the prior file at least once (saved_unix_s > 0)."""
+    try:
+        return "ready" if json.loads(state.read_text())["saved_unix_s"] > 0 else ""
+    except (OSError, ValueError, KeyError):
+        return ""
+
+
+def test_sigkill_during_state_writes_never_tears_the_file(tmp_path):
+    state = tmp_path / "state.json"
+    _prior(state)
+    cfg = _config_file(tmp_path, state, save_interval_s=0.001)
+    process = _estimator("run", "--config", str(cfg), "--interface", "virtual", "--channel", "sigkill")
+    deadline = time.monotonic() + 60
+    while not _peek(state) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.2)
+    process.kill()
+    process.communicate(timeout=60)
+    assert json.loads(state.read_text())["rear_stiffness_n_per_rad"] == pytest.approx(52000.0)
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("[estimator]\nrate_hz = 0.0\n", "[estimator] rate_hz: expected a number > 0, got 0.0"),
+    ("[can]\nport = 1\n", "[can] port: unknown key"),
+])
+def test_bad_config_key_or_value_exits_2_with_one_line(tmp_path, text, expected):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    process = _estimator("run", "--config", str(path), "--interface", "virtual")
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 2
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], stderr
