@@ -201,3 +201,18 @@ def test_bad_fault_specs_are_named():
     with pytest.raises(FaultSpecError, match="start-end"):
         parse_fault("silence:IMU:5")
     assert parse_fault("drop:TIRE_FL::p=0.25") == Fault("drop", "TIRE_FL", 0.0, math.inf, {"p": 0.25})
+
+
+def test_installed_dbc_route_and_no_estimator_import():
+    code = ("import sys, firmware_sim\n"
+            "from firmware_sim.dbc import installed_vehicle_dbc\n"
+            "firmware_sim.simulate('lane_change', duration_s=0.2)\n"
+            "p = installed_vehicle_dbc()\n"
+            "assert p is not None and p.read_bytes() == open(sys.argv[1], 'rb').read(), p\n"
+            "bad = [m for m in sys.modules if m == 'estimator' or m.startswith('estimator.')]\n"
+            "assert not bad, bad\n")
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-c", code, str(ROOT / "dbc" / "vehicle.dbc")], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
