@@ -288,6 +288,27 @@ def paper_case(*, vehicle, speed, dt, duration_s, rng, ay_peak, cf_start, cf_end
     return _plan(t, speed, [seg], tire_k=tire_k)
 
 
+@register("faulty_lane_change", "90 km/h lane change with a scripted set of ECU faults (see FAULT_SCRIPT)",
+          90.0, ay_peak=6.0)
+def faulty_lane_change(*, vehicle, speed, dt, duration_s, rng, ay_peak):
+    plan = lane_change(vehicle=vehicle, speed=speed, dt=dt, duration_s=duration_s, rng=rng, ay_peak=ay_peak,
+                       pre_straight_s=1.0, period_s=2.0, hold_s=0.5, settle_s=1.5, kind="double", surface="dry")
+    plan.faults = list(FAULT_SCRIPT)
+    return plan
+
+
+#: the faults of ``faulty_lane_change``: (kind, ECU, start, end, params) in scenario time [s]
+FAULT_SCRIPT = (
+    ("silence", "IMU", 2.0, 2.3, {}),
+    ("bad_crc", "TIRE_FL", 2.5, 2.7, {}),
+    ("stuck_counter", "STEERING", 3.0, 3.2, {}),
+    ("wrong_dlc", "MOTOR_RR", 3.5, 3.6, {"dlc": 6}),
+    ("freeze", "TIRE_RL", 4.0, 4.3, {}),
+    ("drop", "TIRE_FR", 4.5, 5.5, {"p": 0.3}),
+    ("flood", "MOTOR_FL", 5.0, 5.05, {"rate_hz": 4000.0}),
+)
+
+
 def linear_steer_gain(vehicle: Vehicle, speed: float) -> float:
     """Steady-state a_y per road-wheel angle of the linear bicycle model at static loads [m/s^2/rad]."""
     from .tires import cornering_stiffness

@@ -162,7 +162,8 @@ def simulate(scenario: str, *, speed_kmh: float | None = None, seed: int = 0,
     rng = np.random.default_rng([seed, 0])  # scenario randomness; each ECU has its own stream
     dt = 1.0 / plant_hz
     plan = build_plan(scenario, veh, speed_kmh=speed_kmh, dt=dt, duration_s=duration_s, rng=rng, **params)
-    fault_list: list[Fault] = [as_fault(f) for f in (*plan.faults, *faults)]
+    fault_list: list[Fault] = [f if isinstance(f, Fault) else Fault(*f) for f in plan.faults]
+    fault_list += [as_fault(f) for f in faults]
     amplitudes = calibrate_steering(veh, plan, truth_every)
     steer = np.zeros_like(plan.t)
     for amp, seg in zip(amplitudes, plan.segments):

@@ -101,6 +101,11 @@ class Vehicle:
         return float(self.params[slot])
 
     @property
+    def estimator_vehicle(self) -> dict[str, float]:
+        """The ``[vehicle]`` table (the estimator's own keys), e.g. for ``config.default_params(**...)``."""
+        return {key: float(self.params[slot]) for key, slot in _TABLES["vehicle"].items()}
+
+    @property
     def wheelbase_m(self) -> float:
         return self[VP.LF] + self[VP.LR]
 

@@ -216,3 +216,13 @@ def test_installed_dbc_route_and_no_estimator_import():
     proc = subprocess.run([sys.executable, "-c", code, str(ROOT / "dbc" / "vehicle.dbc")], capture_output=True,
                           text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_scripted_faults_of_the_faulty_lane_change():
+    res = simulate("faulty_lane_change", seed=1)
+    _, inside, outside = _window(res.frames, "IMU", 2.0, 2.3)
+    assert not inside and outside
+    _, inside, outside = _window(res.frames, "TIRE_FL", 2.5, 2.7)
+    assert inside and not any(crc_ok(m) for m in inside) and all(crc_ok(m) for m in outside)
+    _, inside, _ = _window(res.frames, "MOTOR_RR", 3.5, 3.6)
+    assert inside and all(len(m.data) == 6 for m in inside)

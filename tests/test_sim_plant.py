@@ -177,3 +177,29 @@ def test_bad_scenario_arguments():
         simulate("lane_change", ay_pek=3.0)
     with pytest.raises(ScenarioError, match="1 kHz"):
         simulate("lane_change", plant_hz=500.0)
+
+
+def test_tire_load_sensitivity_and_combined_slip():
+    from firmware_sim.tires import tire_forces
+    vp = load_vehicle().params
+    k = [fd_slope(vp, fz) for fz in (1000.0, 3000.0, 6000.0)]
+    assert k[0] < k[1] < k[2] and k[0] / 1000.0 > k[1] / 3000.0 > k[2] / 6000.0  # degressive with load
+    fx0, fy0 = tire_forces(vp, 0.03, 0.0, 3000.0, 1.0, 1.0)
+    fx1, fy1 = tire_forces(vp, 0.03, 0.05, 3000.0, 1.0, 1.0)
+    assert fx0 == 0.0 and fx1 > 0 and 0 < fy1 < fy0  # driving slip takes lateral grip away
+    peak = max(abs(tire_forces(vp, a, 0.0, 3000.0, 1.0, 1.0)[1]) for a in np.linspace(0, 0.4, 200))
+    assert peak == pytest.approx(3000.0 * vp[VP.MU], rel=0.01)  # D = mu Fz at the nominal load
+
+
+def test_direct_yaw_moment_from_left_right_torque_split():
+    plain = simulate("step_steer", ay_target=3.0)
+    dyc = simulate("step_steer", ay_target=3.0, yaw_moment_nm=400.0)
+    tr = dyc.truth
+    last = slice(-50, None)
+    veh = dyc.vehicle
+    diff = np.mean(tr["torque_fr_nm"][last] - tr["torque_fl_nm"][last])
+    assert diff == pytest.approx(2 * veh[VP.WHEEL_RADIUS] * 400.0 / (2 * veh[VP.TRACK]), rel=0.02)
+    # eq (3): M_z = (d/2)(Fx_fr + Fx_rr - Fx_fl - Fx_rl), positive (left) helps the left turn: less steer
+    fx = {w: np.mean(tr[f"fx_{w}_n"][last]) for w in WHEELS}
+    assert veh[VP.TRACK] / 2 * (fx["fr"] + fx["rr"] - fx["fl"] - fx["rl"]) == pytest.approx(400.0, rel=0.05)
+    assert dyc.steer_amplitudes_rad[0] < plain.steer_amplitudes_rad[0]
