@@ -1,8 +1,7 @@
 """Accuracy of the estimates against firmware_sim ground truth.
 
-Everything is evaluated on the truth's time grid (100 Hz), with the estimate a consumer would hold at each
-truth sample (the last published value at or before it: zero-order hold). The windows are defined from the
-truth only, and their definitions are written into the report:
+Every published estimate is compared with the truth at its own instant (the 100 Hz truth interpolated
+linearly). The windows are defined from the truth only, and their definitions are written into the report:
 
 * excited: ``|a_y| > 0.5 m/s^2`` or ``|delta_f| > 0.005 rad``, and ``v_x`` above 3 m/s;
 * excitation start: the first excited sample ("steering starts");
@@ -12,8 +11,8 @@ truth only, and their definitions are written into the report:
 * straight sections: runs of at least 1 s with no excitation within 0.5 s of them.
 
 Errors: ``e_beta = beta_est - beta_true`` [deg]; ``e_C = (C_est - C_true) / C_true`` [%].
-Convergence time: from a reference instant, the time until ``|e_C|`` enters 10 % and stays there until the
-next stiffness change (or the end of the run). Drift: the largest change of the estimate within a straight
+Convergence time: from a reference instant, the time until ``|e_C|`` enters 10 % and stays there for 1 s
+(or until the next stiffness change or the end of the run, if sooner). Drift: the largest change of the estimate within a straight
 section, relative to its value at the section's start [%].
 """
 from __future__ import annotations
@@ -36,6 +35,7 @@ SETTLE_S = 1.0  # [s] after the excitation starts (and resumes after a change)
 STRAIGHT_MARGIN_S = 0.5  # [s] no excitation this close to a straight section
 STRAIGHT_MIN_S = 1.0  # [s]
 CONVERGED_PCT = 10.0  # [%]
+CONVERGED_HOLD_S = 1.0  # [s] the error must stay within CONVERGED_PCT this long (or until the next change)
 # a stiffness change: mu moving (a road change), or a jump of the true stiffness within one truth sample
 MU_STEP = 0.05  # [-] total change of mu
 STIFFNESS_STEP_REL = 0.02  # [-] per truth sample
@@ -52,8 +52,9 @@ WINDOW_DEFINITIONS = {
     "stiffness_change": f"start of a change of mu by more than {MU_STEP} (a step or a ramp), or a jump of "
                         f"|delta C_true| / C_true > {STIFFNESS_STEP_REL} within one truth sample; changes closer "
                         f"than {EVENT_MERGE_S} s are one",
-    "convergence": f"time from the reference until |e_C| <= {CONVERGED_PCT} % and stays so until the next change "
-                   "or the end; reference = excitation start, or the change and the resumed excitation after it",
+    "convergence": f"time from the reference until |e_C| <= {CONVERGED_PCT} % and stays so for {CONVERGED_HOLD_S} s "
+                   "(or until the next change or the end, if sooner); reference = excitation start, or the change "
+                   "and the resumed excitation after it",
     "straight": f"runs of >= {STRAIGHT_MIN_S} s with no excited sample within {STRAIGHT_MARGIN_S} s; drift = max "
                 "|C_est(t) - C_est(t0)| / C_est(t0) inside the run [%]",
 }
@@ -165,14 +166,6 @@ def _dilate(mask: np.ndarray, samples: int) -> np.ndarray:
     return np.convolve(mask.astype(np.float64), kernel, mode="same") > 0.5
 
 
-def _hold(est_t: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Zero-order hold of an estimate series onto times t (NaN before the first estimate)."""
-    index = np.searchsorted(est_t, t + 1e-9, side="right") - 1
-    held = np.asarray(values, dtype=np.float64)[np.clip(index, 0, None)]
-    held[index < 0] = np.nan
-    return held
-
-
 def stiffness_changes(truth: dict[str, np.ndarray]) -> list[float]:
     """Start times [s] of road / stiffness changes in the truth (see WINDOW_DEFINITIONS['stiffness_change'])."""
     t = truth["t"]
@@ -211,25 +204,55 @@ def _round(value: float | None, digits: int = 4) -> float | None:
 
 
 def _convergence_time(t: np.ndarray, within: np.ndarray, start: int, stop: int) -> float | None:
-    """Seconds from t[start] until `within` holds for good on [start, stop); None if it never does."""
+    """Seconds from t[start] until `within` holds for CONVERGED_HOLD_S (or up to `stop`); None if never."""
     segment = within[start:stop]
-    if segment.size == 0 or not segment[-1]:
+    if segment.size == 0:
         return None
+    times = t[start:stop]
     outside = np.flatnonzero(~segment)
-    first_good = start if outside.size == 0 else start + int(outside[-1]) + 1
-    return float(t[first_good] - t[start])
+    candidates = np.flatnonzero(segment)
+    # the first sample outside at or after each candidate (segment.size: none before `stop`)
+    next_outside = np.append(outside, segment.size)[np.searchsorted(outside, candidates)]
+    end_time = np.where(next_outside < segment.size, times[np.minimum(next_outside, segment.size - 1)], np.inf)
+    holds = (end_time - times[candidates] >= CONVERGED_HOLD_S - 1e-9) | (next_outside == segment.size)
+    if not holds.any():
+        return None
+    return float(times[candidates[np.argmax(holds)]] - times[0])
+
+
+def truth_at(truth: dict[str, np.ndarray], t: np.ndarray) -> dict[str, np.ndarray]:
+    """Every truth column linearly interpolated at times t [s] (the truth is smooth at 100 Hz)."""
+    t_truth = np.asarray(truth["t"], dtype=np.float64)
+    sampled = {name: np.interp(t, t_truth, np.asarray(values, dtype=np.float64))
+               for name, values in truth.items() if name != "t" and np.ndim(values) == 1
+               and np.shape(values)[0] == t_truth.shape[0]}
+    if "ay_mps2" not in sampled and {"vy_mps", "vx_mps", "yaw_rate_deg_s"} <= set(truth):
+        sampled["ay_mps2"] = np.interp(t, t_truth, _lateral_accel(truth))
+    sampled["t"] = np.asarray(t, dtype=np.float64)
+    return sampled
 
 
 def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
-    """All accuracy figures of one run (a JSON-ready dict; units in the key names)."""
-    t = np.asarray(truth["t"], dtype=np.float64)
+    """All accuracy figures of one run (a JSON-ready dict; units in the key names).
+
+    Every published estimate inside the truth's time span is compared with the truth at its own instant.
+    """
+    t_truth = np.asarray(truth["t"], dtype=np.float64)
+    inside = (est.t >= t_truth[0] - 1e-9) & (est.t <= t_truth[-1] + 1e-9)
+    if not inside.any():
+        raise EstimatorError("the estimates do not overlap the truth in time")
+    t = est.t[inside]
+    sampled = truth_at(truth, t)
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.01
-    vx = truth.get("vx_mps", np.full(t.shape, np.inf))
-    steer = truth.get("steer_rad", np.zeros(t.shape))
+    vx = sampled.get("vx_mps", np.full(t.shape, np.inf))
+    steer = sampled.get("steer_rad", np.zeros(t.shape))
+    ay = sampled.get("ay_mps2", np.zeros(t.shape))
     moving = vx > MIN_SPEED_MPS
-    excited = ((np.abs(_lateral_accel(truth)) > EXCITED_LAT_ACCEL_MPS2) | (np.abs(steer) > EXCITED_STEER_RAD)) & moving
-    has_estimate = t >= est.t[0] - 1e-9
-    report: dict = {"windows": dict(WINDOW_DEFINITIONS), "duration_s": _round(float(t[-1] - t[0]), 3)}
+    excited = ((np.abs(ay) > EXCITED_LAT_ACCEL_MPS2) | (np.abs(steer) > EXCITED_STEER_RAD)) & moving
+    values = {name: np.asarray(getattr(est, name))[inside] for name in
+              ("beta_deg", "beta_raw_deg", "cf", "cr", "cf_valid", "cr_valid", "beta_valid")}
+    report: dict = {"windows": dict(WINDOW_DEFINITIONS), "duration_s": _round(float(t_truth[-1] - t_truth[0]), 3),
+                    "estimates": int(t.size)}
     excited_idx = np.flatnonzero(excited)
     if excited_idx.size == 0:
         report["excitation_start_s"] = None
@@ -241,20 +264,20 @@ def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
     settled = t >= excitation_start + SETTLE_S
 
     # beta over the excited windows
-    beta_true = truth["beta_deg"]
-    beta_mask = excited & settled & has_estimate
+    beta_true = sampled["beta_deg"]
+    beta_mask = excited & settled
     beta = {}
-    for name, series in (("", est.beta_deg), ("raw_", est.beta_raw_deg)):
-        error = _hold(est.t, series, t)[beta_mask] - beta_true[beta_mask]
+    for name, series in (("", values["beta_deg"]), ("raw_", values["beta_raw_deg"])):
+        error = series[beta_mask] - beta_true[beta_mask]
         beta[f"{name}rms_deg"] = _round(float(np.sqrt(np.mean(error ** 2))) if error.size else None)
         beta[f"{name}max_deg"] = _round(float(np.max(np.abs(error))) if error.size else None)
     beta["samples"] = int(beta_mask.sum())
-    beta["valid_fraction"] = _round(float(np.mean(_hold(est.t, est.beta_valid, t)[beta_mask] > 0.5))
+    beta["valid_fraction"] = _round(float(np.mean(values["beta_valid"][beta_mask]))
                                     if beta_mask.any() else None, 3)
     report["beta"] = beta
 
     # stiffness: changes, recovery periods, errors, convergence
-    events = stiffness_changes(truth)
+    events = stiffness_changes(sampled)
     report["stiffness_changes_s"] = [_round(e, 3) for e in events]
     recovery = np.zeros(t.shape, dtype=bool)
     resumes: list[float | None] = []
@@ -263,19 +286,18 @@ def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
         resume = float(t[after[0]]) if after.size else None
         resumes.append(resume)
         recovery |= (t >= event) & (t < (resume + SETTLE_S if resume is not None else math.inf))
-    stiffness_mask = settled & moving & has_estimate & ~recovery
+    stiffness_mask = settled & moving & ~recovery
     boundaries = [excitation_start] + events
     convergence = []
-    for axle, values, valid, column in (("cf", est.cf, est.cf_valid, "cf_n_per_rad"),
-                                        ("cr", est.cr, est.cr_valid, "cr_n_per_rad")):
-        c_true = truth[column]
-        c_est = _hold(est.t, values, t)
+    for axle, column in (("cf", "cf_n_per_rad"), ("cr", "cr_n_per_rad")):
+        c_true = sampled[column]
+        c_est = values[axle]
         error_pct = 100.0 * (c_est - c_true) / c_true
         stats = _error_stats(error_pct[stiffness_mask])
         report[axle] = {
             "bias_pct": _round(stats["bias"], 3), "mean_abs_pct": _round(stats["mean_abs"], 3),
             "max_abs_pct": _round(stats["max_abs"], 3), "samples": int(stiffness_mask.sum()),
-            "valid_fraction": _round(float(np.mean(_hold(est.t, valid, t)[stiffness_mask] > 0.5))
+            "valid_fraction": _round(float(np.mean(values[f"{axle}_valid"][stiffness_mask]))
                                      if stiffness_mask.any() else None, 3),
         }
         within = np.abs(np.nan_to_num(error_pct, nan=np.inf)) <= CONVERGED_PCT
@@ -300,13 +322,13 @@ def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
 
     # drift over straight sections
     near_excitation = _dilate(excited | ~moving, int(round(STRAIGHT_MARGIN_S / dt)))
-    sections = [(a, b) for a, b in _runs(~near_excitation & has_estimate) if (b - a) * dt >= STRAIGHT_MIN_S]
+    sections = [(a, b) for a, b in _runs(~near_excitation) if (b - a) * dt >= STRAIGHT_MIN_S - 1e-9]
     drift = {"sections_s": [[_round(float(t[a]), 3), _round(float(t[b - 1]), 3)] for a, b in sections]}
-    for axle, values in (("cf", est.cf), ("cr", est.cr)):
+    for axle in ("cf", "cr"):
         worst = None
         for a, b in sections:
-            held = _hold(est.t, values, t[a:b])
-            change = 100.0 * np.max(np.abs(held - held[0])) / abs(held[0]) if held[0] else math.inf
+            section = values[axle][a:b]
+            change = 100.0 * np.max(np.abs(section - section[0])) / abs(section[0]) if section[0] else math.inf
             worst = change if worst is None else max(worst, change)
         drift[f"{axle}_pct"] = _round(worst, 3)
     report["drift"] = drift

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator.metrics import Estimates, _hold
+from estimator.metrics import Estimates
 
 
 def _pyplot():
@@ -68,8 +68,8 @@ def plot_run(path: str | Path, truth: dict[str, np.ndarray] | None, est: Estimat
         ax = axes[4]
         for label, values, column, color in (("C_f", est.cf, "cf_n_per_rad", "tab:green"),
                                              ("C_r", est.cr, "cr_n_per_rad", "tab:purple")):
-            c_est = _hold(est.t, values, t)
-            ax.plot(t, 100.0 * (c_est - truth[column]) / truth[column], color=color, lw=1.0, label=label)
+            c_true = np.interp(est.t, t, truth[column])
+            ax.plot(est.t, 100.0 * (values - c_true) / c_true, color=color, lw=1.0, label=label)
         ax.axhline(0.0, color="k", lw=0.5)
         for level in (-10.0, 10.0):
             ax.axhline(level, color="grey", lw=0.5, ls="--")

@@ -161,7 +161,7 @@ def test_drift_of_a_pure_ramp():
     assert report["drift"]["cf_pct"] == pytest.approx(0.5 * (8.0 - metrics.STRAIGHT_MARGIN_S - DT), abs=0.02)
 
 
-def test_zero_order_hold_of_a_slower_estimate_stream():
+def test_a_slower_estimate_stream_is_evaluated_at_its_own_instants():
     truth = _truth()
     t_est = truth["t"][::10]  # 10 Hz estimates
     out = np.zeros((t_est.size, N_OUTPUTS))
@@ -223,3 +223,15 @@ def test_a_ramped_road_change_is_one_change_at_its_start():
     truth["mu"] = 1.0 - 0.01 * ramp  # too small to be a road change
     truth["cf_n_per_rad"] = np.full_like(t, 40000.0)
     assert metrics.stiffness_changes(truth) == []
+
+
+def test_convergence_needs_the_error_to_stay_within_10_percent_for_a_second():
+    truth = _truth(duration=20.0, steer_from=2.0, steer_to=15.0)
+    t = truth["t"]
+    rel = np.full_like(t, 0.3)
+    rel[t >= 3.0] = 0.0  # enters at 3.0 s ...
+    rel[(t >= 3.5) & (t < 3.6)] = 0.2  # ... leaves for 0.1 s after 0.5 s: not converged yet
+    rel[(t >= 8.0) & (t < 8.2)] = 0.2  # a later excursion, 4.4 s after converging: does not undo it
+    report = metrics.evaluate(truth, _estimates(truth, cf=truth["cf_n_per_rad"] * (1 + rel)))
+    (cf_start,) = [c for c in report["convergence"] if c["axle"] == "cf"]
+    assert cf_start["after_event_s"] == pytest.approx(3.6 - report["excitation_start_s"], abs=1e-6)

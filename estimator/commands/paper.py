@@ -207,17 +207,16 @@ def markdown_table(table: dict, model: dict) -> str:
 def _figures(out: Path, keep: dict, truths: dict) -> list[str]:
     """Figures analogous to the paper's Figs 7-14 and 23-24 (seed 0)."""
     from estimator import plot as plotting
-    from estimator.metrics import _hold
 
     written = []
     styles = {"paper": {"color": "tab:red", "lw": 1.1}, "coupled": {"color": "tab:orange", "lw": 1.0, "ls": "--"},
               "robust": {"color": "tab:blue", "lw": 1.2}}
     truth = truths["paper_case"]
-    t = truth["t"]
+    t = keep["paper_case"]["paper"].t  # every mode publishes on the same cycle grid
     for axle, column, first in (("cf", "cf_n_per_rad", 7), ("cr", "cr_n_per_rad", 11)):
         label = "C_f" if axle == "cf" else "C_r"
-        true = truth[column]
-        estimate = {m: _hold(keep["paper_case"][m].t, getattr(keep["paper_case"][m], axle), t) for m in MODES}
+        true = np.interp(t, truth["t"], truth[column])
+        estimate = {m: getattr(keep["paper_case"][m], axle) for m in MODES}
         panels = [
             (f"fig{first:02d}_{axle}_estimation.png", f"Fig {first} analogue: {label} estimation (paper's case)",
              {"ylabel": f"{label} [N/rad per tire]", "lines": [(t, true, "truth", {"color": "k", "lw": 1.8})]
@@ -232,6 +231,7 @@ def _figures(out: Path, keep: dict, truths: dict) -> list[str]:
         for name, title, panel in panels:
             plotting.plot_lines(out / name, [panel], title=title)
             written.append(name)
+    t = truth["t"]
     plotting.plot_lines(out / "fig10_yaw_rate.png", [
         {"ylabel": "yaw rate γ [deg/s]", "lines": [(t, truth["yaw_rate_deg_s"], "truth", {"color": "k"})]},
         {"ylabel": "road-wheel angle δ_f [deg]", "lines": [(t, np.degrees(truth["steer_rad"]), "truth", {"color": "k"})]}],
