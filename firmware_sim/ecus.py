@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import can
 import numpy as np
@@ -240,11 +241,14 @@ def check_faults(ecus: list[Ecu], faults: list[Fault]) -> None:
 
 
 def all_frames(ecus: list[Ecu], sensors: np.ndarray, dt: float, duration_s: float, vehicle: Vehicle,
-               options: SensorOptions, faults: list[Fault], seed: int) -> list[can.Message]:
-    """Frames of every ECU merged in time order (ties by frame id)."""
+               options: SensorOptions, faults: list[Fault], seed: int,
+               progress: Callable[[float], None] | None = None) -> list[can.Message]:
+    """Frames of every ECU merged in time order (ties by frame id); ``progress(fraction)`` per ECU."""
     check_faults(ecus, faults)
     frames: list[can.Message] = []
-    for ecu in ecus:
+    for k, ecu in enumerate(ecus):
         frames.extend(ecu.frames(sensors, dt, duration_s, vehicle, options, faults, seed))
+        if progress is not None:
+            progress((k + 1) / len(ecus))
     frames.sort(key=lambda m: (m.timestamp, m.arbitration_id))
     return frames

@@ -170,14 +170,16 @@ def simulate(scenario: str, *, speed_kmh: float | None = None, seed: int = 0,
         steer += amp * seg.shape
     run = _PlantRun(veh, plan, steer, truth_every, record=True)
     chunk = max(int(plant_hz), 1)
+    plant_share = 0.3  # of the wall time, roughly: the rest is building frames
     while run.done < run.n:
         run.advance(chunk)
         if progress is not None:
-            progress(run.done / run.n)
+            progress(plant_share * run.done / run.n)
     duration = run.n * dt
     ecus = build_ecus(load_vehicle_dbc())
     options = SensorOptions(gyro_bias_rad_s=gyro_bias_rad_s, force_gain_error=force_gain_error)
-    frames = all_frames(ecus, run.sensors, dt, duration, veh, options, fault_list, seed)
+    frames = all_frames(ecus, run.sensors, dt, duration, veh, options, fault_list, seed,
+                        None if progress is None else lambda f: progress(plant_share + (1 - plant_share) * f))
     return SimResult(frames=frames, truth=truth_dict(run.truth), scenario=scenario, seed=seed, vehicle=veh,
                      duration_s=duration, steer_amplitudes_rad=amplitudes)
 

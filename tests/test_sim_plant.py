@@ -57,8 +57,7 @@ def test_static_cornering_stiffness_is_realistic():
     fz = veh.static_loads_n()
     cf, cr = fd_slope(veh.params, fz[0]), fd_slope(veh.params, fz[2])
     assert 30e3 < cr < cf < 80e3  # tens of kN/rad per tire, front (more load) stiffer
-    m, lf, lr = veh[VP.MASS], veh[VP.LF], veh[VP.LR]
-    assert lr * cr > lf * cf  # understeering car
+    assert veh[VP.LR] * cr > veh[VP.LF] * cf  # understeering car
 
 
 def test_truth_stiffness_is_the_tire_model_slope_at_current_load_and_road():
