@@ -51,8 +51,10 @@ from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STAT
 
 _STEER_NOISE_SLOT = P.ROBUST_SPARE_0  # [rad]
 _Q_YAW_RATE_SLOT = P.ROBUST_SPARE_1  # [rad/s/sqrt(s)]
+_CURVATURE_INIT_SLOT = P.ROBUST_SPARE_2  # [-]
+_CURVATURE_STD_SLOT = P.ROBUST_SPARE_3  # [-]
 
-N_X = 7  # filter states
+N_X = 8  # filter states
 N_Y = 3  # measurements (gyro, front and rear axle lateral force)
 X_BETA = 0  # [rad] sideslip at the CG
 X_YAW_RATE = 1  # [rad/s]
@@ -61,12 +63,15 @@ X_ALPHA_R = 3  # [rad] lagged rear slip angle (23)
 X_LN_CF = 4  # [-] ln(C_f / (1 N/rad))
 X_LN_CR = 5  # [-] ln(C_r / (1 N/rad))
 X_GYRO_BIAS = 6  # [rad/s] yaw-rate sensor bias
+X_CURVATURE = 7  # [-] s of the tire curve F = 2 C alpha (1 - s (2 C alpha / F_z,axle)^2), both axles
 Y_GYRO = 0
 Y_FRONT = 1
 Y_REAR = 2
 
 DIVIDED_DIFFERENCE_STEP = math.sqrt(3.0)  # h of (44)/(48); sqrt(3) is optimal for Gaussian priors
 INVALID_FORCE_STD = 1.0e6  # [N] measurement std given to an axle whose force sensors are invalid
+CURVATURE_MAX = 2.0  # [-] upper clamp of the tire-curve curvature s (s = 0.22 / mu^2 reaches it at mu 0.33)
+AXLE_LOAD_FLOOR = 500.0  # [N] the axle load used in the tire curve never goes below this
 
 # --- layout of the robust state region (relative to ROBUST_STATE_OFFSET) ---
 _ST_X = 0  # [N_X] state estimate
@@ -79,20 +84,21 @@ _ST_PREV_YAW_ACCEL = _ST_PREV_DELTA + 1  # [rad/s^2] yaw moment of the forces / 
 _ST_PREV_LAT_ACCEL = _ST_PREV_YAW_ACCEL + 1  # [m/s^2] sum of lateral forces / m (or the IMU a_y)
 _ST_PREV_LONG_ACCEL = _ST_PREV_LAT_ACCEL + 1  # [m/s^2]
 _ST_SINCE_EXCITATION = _ST_PREV_LONG_ACCEL + 1  # [s] time since the last excited cycle
-_ST_END = _ST_SINCE_EXCITATION + 1
+_ST_FZ_FRONT = _ST_SINCE_EXCITATION + 1  # [N] axle vertical load of this cycle (for g(x))
+_ST_FZ_REAR = _ST_FZ_FRONT + 1  # [N]
+_ST_END = _ST_FZ_REAR + 1
 # scratch (contents do not matter between cycles)
-_W_A = _ST_END  # [N_X * 2 N_X] matrix to triangularise
-_W_SYX = _W_A + N_X * 2 * N_X  # [N_Y * N_X] divided differences of g (48)
-_W_K = _W_SYX + N_Y * N_X  # [N_X * N_Y] gain (35)
-_W_PYI = _W_K + N_X * N_Y  # [N_Y * N_Y] inverse of P_y (47)
+_W_A = _ST_END  # [N_X * (N_X + N_Y)] matrix to triangularise
+_W_SYX = _W_A + N_X * (N_X + N_Y)  # [N_Y * N_X] divided differences of g (48)
+_W_PYI = _W_SYX + N_Y * N_X  # [N_Y * N_Y] inverse of P_y (47)
 _W_YSTD = _W_PYI + N_Y * N_Y  # [N_Y] measurement noise std
 _W_NU = _W_YSTD + N_Y  # [N_Y] innovation
 _W_XP = _W_NU + N_Y  # [N_X] perturbed state
 _W_FP = _W_SYX  # [N_X] f at +h (time update only: shares _W_SYX)
 _W_FM = _W_SYX + N_X  # [N_X] f at -h (time update only)
 _W_XBAR = _W_XP + N_X  # [N_X] a priori state (42)
-_W_V = _W_XBAR + N_X  # [2 N_X] Householder vector
-_W_END = _W_V + 2 * N_X
+_W_V = _W_XBAR + N_X  # [N_X + N_Y] Householder vector
+_W_END = _W_V + N_X + N_Y
 assert _W_END <= ROBUST_STATE_SIZE
 
 
@@ -159,14 +165,28 @@ def _transition(params, buf, x0, out0, vx, delta, yaw_accel, lat_accel, long_acc
     buf[out0 + X_LN_CF] = buf[x0 + X_LN_CF]  # random walk replacing (30)
     buf[out0 + X_LN_CR] = buf[x0 + X_LN_CR]
     buf[out0 + X_GYRO_BIAS] = buf[x0 + X_GYRO_BIAS]
+    buf[out0 + X_CURVATURE] = buf[x0 + X_CURVATURE]
 
 
 @njit(cache=True)
-def _observation(buf, x0):
-    """g(x) of (32): the gyro and the linear tire model (6)/(7) on the lagged slip angles [rad/s, N, N]."""
+def _tire_curve(stiffness, slip, curvature, axle_load):
+    """Axle lateral force [N]: the linear (6)/(7), 2 C alpha, bent by the cubic term of a smooth tire curve.
+
+    F = 2 C alpha (1 - s w^2), w = 2 C alpha / F_z,axle: the first two Taylor terms of any odd saturating
+    curve (the magic formula gives s ~ 0.22 / mu^2 for every shape factor); C stays the slope at alpha = 0.
+    """
+    linear = 2.0 * stiffness * slip
+    w = linear / axle_load
+    return linear * (1.0 - curvature * w * w)
+
+
+@njit(cache=True)
+def _observation(buf, x0, front_load, rear_load):
+    """g(x) of (32): the gyro and the tire model on the lagged slip angles [rad/s, N, N]."""
     gyro = buf[x0 + X_YAW_RATE] + buf[x0 + X_GYRO_BIAS]
-    front = 2.0 * math.exp(buf[x0 + X_LN_CF]) * buf[x0 + X_ALPHA_F]
-    rear = 2.0 * math.exp(buf[x0 + X_LN_CR]) * buf[x0 + X_ALPHA_R]
+    curvature = buf[x0 + X_CURVATURE]
+    front = _tire_curve(math.exp(buf[x0 + X_LN_CF]), buf[x0 + X_ALPHA_F], curvature, front_load)
+    rear = _tire_curve(math.exp(buf[x0 + X_LN_CR]), buf[x0 + X_ALPHA_R], curvature, rear_load)
     return gyro, front, rear
 
 
@@ -191,7 +211,9 @@ def robust_reset(params, state):
     beta_std = params[P.DD1_P0_BETA]
     stiffness_std = params[P.ROBUST_P0_STIFFNESS_REL]
     yaw_std = 10.0 * params[P.DD1_R_YAW_RATE]
-    stds = (beta_std, yaw_std, beta_std, beta_std, stiffness_std, stiffness_std, params[P.ROBUST_P0_GYRO_BIAS])
+    state[r0 + _ST_X + X_CURVATURE] = params[_CURVATURE_INIT_SLOT]
+    stds = (beta_std, yaw_std, beta_std, beta_std, stiffness_std, stiffness_std, params[P.ROBUST_P0_GYRO_BIAS],
+            params[_CURVATURE_STD_SLOT])
     _set_diagonal_sqrt(state, stds)
     state[r0 + _ST_INITIALISED] = 1.0
     state[r0 + _ST_SINCE_EXCITATION] = 1.0e9
@@ -259,6 +281,8 @@ def robust_update(params, inputs, state, outputs):
     fy_front = inputs[IN.FY_FL] + inputs[IN.FY_FR]  # wheel frame
     fy_rear = inputs[IN.FY_RL] + inputs[IN.FY_RR]
     fx_front = outputs[OUT.FX_FL] + outputs[OUT.FX_FR]
+    state[r0 + _ST_FZ_FRONT] = max(inputs[IN.FZ_FL] + inputs[IN.FZ_FR], AXLE_LOAD_FLOOR)
+    state[r0 + _ST_FZ_REAR] = max(inputs[IN.FZ_RL] + inputs[IN.FZ_RR], AXLE_LOAD_FLOOR)
     front_body = fy_front * math.cos(delta) + fx_front * math.sin(delta)  # front axle force on the body, y
     if front_ok and rear_ok:
         lat_accel = (front_body + fy_rear) / mass  # (1)
@@ -305,7 +329,7 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
     fm = r0 + _W_FM
     xbar = r0 + _W_XBAR
     h = DIVIDED_DIFFERENCE_STEP
-    cols = 2 * N_X
+    cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added by rank-one updates
     _transition(params, state, x0, xbar, vx, delta, yaw_accel, lat_accel, long_accel, dt)  # (42)
     for j in range(N_X):  # (44): column j from the j-th column of S_x
         for i in range(N_X):
@@ -316,6 +340,11 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
         _transition(params, state, xp, fm, vx, delta, yaw_accel, lat_accel, long_accel, dt)
         for i in range(N_X):
             state[a0 + i * cols + j] = (state[fp + i] - state[fm + i]) / (2.0 * h)
+    _triangularise(state, a0, N_X, cols, r0 + _W_V)
+    for i in range(N_X):
+        state[x0 + i] = state[xbar + i]
+        for j in range(N_X):
+            state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
     # (45): additive process noise, S_v diagonal: model-error densities plus the sensor noise that the
     # kinematics integrate (four tires of force noise) and that the steering puts into the front slip.
     sqrt_dt = math.sqrt(dt)
@@ -332,21 +361,42 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
     else:  # no yaw moment known: gamma is a random walk the gyro measures
         yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt
     lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
-    front_slip_std = lag_gain * params[_STEER_NOISE_SLOT]
     stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
     stiffness_cap2 = params[P.ROBUST_P0_STIFFNESS_REL] ** 2
-    process_std = (beta_std, yaw_std, front_slip_std, 0.0,
-                   stiffness_walk if _variance(state, X_LN_CF) < stiffness_cap2 else 0.0,
-                   stiffness_walk if _variance(state, X_LN_CR) < stiffness_cap2 else 0.0,
-                   params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
+    curvature_cap2 = params[_CURVATURE_STD_SLOT] ** 2
+    _add_process_noise(state, X_BETA, beta_std)
+    _add_process_noise(state, X_YAW_RATE, yaw_std)
+    _add_process_noise(state, X_ALPHA_F, lag_gain * params[_STEER_NOISE_SLOT])
+    if _variance(state, X_LN_CF) < stiffness_cap2:
+        _add_process_noise(state, X_LN_CF, stiffness_walk)
+    if _variance(state, X_LN_CR) < stiffness_cap2:
+        _add_process_noise(state, X_LN_CR, stiffness_walk)
+    _add_process_noise(state, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
+    if _variance(state, X_CURVATURE) < curvature_cap2:
+        _add_process_noise(state, X_CURVATURE, stiffness_walk * params[_CURVATURE_STD_SLOT])
+
+
+@njit(cache=True)
+def _add_process_noise(state, index, std):
+    """S S^T + std^2 e_i e_i^T by Givens rotations on the lower-triangular S (the S_v block of (43))."""
+    if std <= 0.0:
+        return
+    s0 = ROBUST_STATE_OFFSET + _ST_S
+    x = ROBUST_STATE_OFFSET + _W_V  # the appended column std * e_index, rotated into S column by column
     for i in range(N_X):
-        for j in range(N_X):
-            state[a0 + i * cols + N_X + j] = process_std[i] if i == j else 0.0
-    _triangularise(state, a0, N_X, cols, r0 + _W_V)  # (43)
-    for i in range(N_X):
-        state[x0 + i] = state[xbar + i]
-        for j in range(N_X):
-            state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
+        state[x + i] = std if i == index else 0.0
+    for k in range(index, N_X):
+        diag = state[s0 + k * N_X + k]
+        radius = math.sqrt(diag * diag + state[x + k] * state[x + k])
+        if radius == 0.0:
+            continue
+        c = diag / radius
+        sn = state[x + k] / radius
+        state[s0 + k * N_X + k] = radius
+        for i in range(k + 1, N_X):
+            sik = state[s0 + i * N_X + k]
+            state[s0 + i * N_X + k] = c * sik + sn * state[x + i]
+            state[x + i] = -sn * sik + c * state[x + i]
 
 
 @njit(cache=True)
@@ -375,13 +425,15 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
     s0 = r0 + _ST_S
     a0 = r0 + _W_A
     syx = r0 + _W_SYX
-    k0 = r0 + _W_K
     pyi = r0 + _W_PYI
     ystd = r0 + _W_YSTD
     nu = r0 + _W_NU
     xp = r0 + _W_XP
+    cols = N_X + N_Y  # A = [S_bar - K S_yx, K S_w]; K is kept in its last N_Y columns until then
     h = DIVIDED_DIFFERENCE_STEP
-    predicted_gyro, predicted_front, predicted_rear = _observation(state, x0)  # (46)
+    front_load = state[r0 + _ST_FZ_FRONT]
+    rear_load = state[r0 + _ST_FZ_REAR]
+    predicted_gyro, predicted_front, predicted_rear = _observation(state, x0, front_load, rear_load)  # (46)
     state[ystd + Y_GYRO] = params[P.DD1_R_YAW_RATE]
     state[ystd + Y_FRONT] = _axle_force_std(params, inputs, predicted_front, IN.FY_FL, IN.FY_FR, IN.FZ_FL,
                                             IN.FZ_FR) if front_ok else INVALID_FORCE_STD
@@ -393,10 +445,10 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
     for j in range(N_X):  # (48), both evaluations at the a priori x_bar (erratum of (48))
         for i in range(N_X):
             state[xp + i] = state[x0 + i] + h * state[s0 + i * N_X + j]
-        gyro_p, front_p, rear_p = _observation(state, xp)
+        gyro_p, front_p, rear_p = _observation(state, xp, front_load, rear_load)
         for i in range(N_X):
             state[xp + i] = state[x0 + i] - h * state[s0 + i * N_X + j]
-        gyro_m, front_m, rear_m = _observation(state, xp)
+        gyro_m, front_m, rear_m = _observation(state, xp, front_load, rear_load)
         state[syx + Y_GYRO * N_X + j] = (gyro_p - gyro_m) / (2.0 * h)
         state[syx + Y_FRONT * N_X + j] = (front_p - front_m) / (2.0 * h)
         state[syx + Y_REAR * N_X + j] = (rear_p - rear_m) / (2.0 * h)
@@ -430,7 +482,7 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
     state[pyi + 3] = state[pyi + 1]
     state[pyi + 6] = state[pyi + 2]
     state[pyi + 7] = state[pyi + 5]
-    # (50) P_xy = S_x S_yx^T, then (35) K = P_xy P_y^-1
+    # (50) P_xy = S_x S_yx^T, then (35) K = P_xy P_y^-1, into the last N_Y columns of A
     for i in range(N_X):
         pxy0 = 0.0
         pxy1 = 0.0
@@ -441,32 +493,34 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
             pxy1 += sij * state[syx + N_X + j]
             pxy2 += sij * state[syx + 2 * N_X + j]
         for m in range(N_Y):
-            state[k0 + i * N_Y + m] = pxy0 * state[pyi + m] + pxy1 * state[pyi + N_Y + m] + \
+            state[a0 + i * cols + N_X + m] = pxy0 * state[pyi + m] + pxy1 * state[pyi + N_Y + m] + \
                 pxy2 * state[pyi + 2 * N_Y + m]
-    # excitation gate: without it the stiffness rows of K are zero, the values hold
+    # excitation gate: without it the stiffness (and curvature) rows of K are zero, the values hold
     for m in range(N_Y):
         if not update_front_stiffness:
-            state[k0 + X_LN_CF * N_Y + m] = 0.0
+            state[a0 + X_LN_CF * cols + N_X + m] = 0.0
         if not update_rear_stiffness:
-            state[k0 + X_LN_CR * N_Y + m] = 0.0
+            state[a0 + X_LN_CR * cols + N_X + m] = 0.0
+        if not (update_front_stiffness or update_rear_stiffness):
+            state[a0 + X_CURVATURE * cols + N_X + m] = 0.0
     # (34)
     for i in range(N_X):
         for m in range(N_Y):
-            state[x0 + i] += state[k0 + i * N_Y + m] * state[nu + m]
+            state[x0 + i] += state[a0 + i * cols + N_X + m] * state[nu + m]
     log_min = math.log(params[P.STIFFNESS_MIN])
     log_max = math.log(params[P.STIFFNESS_MAX])
     state[x0 + X_LN_CF] = min(max(state[x0 + X_LN_CF], log_min), log_max)
     state[x0 + X_LN_CR] = min(max(state[x0 + X_LN_CR], log_min), log_max)
+    state[x0 + X_CURVATURE] = min(max(state[x0 + X_CURVATURE], 0.0), CURVATURE_MAX)
     # (40) in square-root Joseph form: S_hat = tria([S_bar - K S_yx, K S_w]) (valid for the gated K too)
-    cols = N_X + N_Y
     for i in range(N_X):
         for j in range(N_X):
             total = state[s0 + i * N_X + j]
             for m in range(N_Y):
-                total -= state[k0 + i * N_Y + m] * state[syx + m * N_X + j]
+                total -= state[a0 + i * cols + N_X + m] * state[syx + m * N_X + j]
             state[a0 + i * cols + j] = total
         for m in range(N_Y):
-            state[a0 + i * cols + N_X + m] = state[k0 + i * N_Y + m] * state[ystd + m]
+            state[a0 + i * cols + N_X + m] *= state[ystd + m]
     _triangularise(state, a0, N_X, cols, r0 + _W_V)
     for i in range(N_X):
         for j in range(N_X):
@@ -498,7 +552,7 @@ def robust_restore(params, state, front_stiffness, rear_stiffness, front_varianc
         rear_rel = min(math.sqrt(rear_variance) / rear, cap)
     stds = (math.sqrt(_variance(state, X_BETA)), math.sqrt(_variance(state, X_YAW_RATE)),
             math.sqrt(_variance(state, X_ALPHA_F)), math.sqrt(_variance(state, X_ALPHA_R)), front_rel, rear_rel,
-            math.sqrt(_variance(state, X_GYRO_BIAS)))
+            math.sqrt(_variance(state, X_GYRO_BIAS)), math.sqrt(_variance(state, X_CURVATURE)))
     _set_diagonal_sqrt(state, stds)
     state[r0 + _ST_X + X_LN_CF] = math.log(front)
     state[r0 + _ST_X + X_LN_CR] = math.log(rear)
