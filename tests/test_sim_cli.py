@@ -105,3 +105,13 @@ def test_progress_bar_appears_only_after_a_second():
     assert bar.bar is not None
     bar(1.0)
     bar.close()
+
+
+@pytest.mark.skipif(__import__("shutil").which("log2asc") is None, reason="can-utils not installed")
+def test_can_utils_parses_every_frame_of_a_shipped_log():
+    """log2asc shares canplayer's candump -L parser: every line must come out as a frame."""
+    path = DATA / "lane_change_90.log"
+    proc = subprocess.run(["log2asc", "-I", str(path), "vcan0"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    frames = [ln for ln in proc.stdout.splitlines() if " Rx " in ln]
+    assert len(frames) == len(path.read_text().splitlines())
