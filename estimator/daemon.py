@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 STATUS_INTERVAL_S = 1.0  # [s] sd_notify STATUS= and debug log period
 CLOCK_JUMP_PERIODS = 50  # a schedule this many periods behind (and at least 1 s) is a clock jump
 PR_SET_TIMERSLACK = 29  # prctl(2)
+LOGGED_EXCEPTIONS = 20  # exceptions logged with a traceback before only every 1000th is
 
 
 def reduce_timer_slack() -> None:
@@ -38,9 +39,17 @@ def reduce_timer_slack() -> None:
         pass
 
 
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT set stop (the loop finishes its cycle, saves and exits 0)."""
+    def handler(_signum, _frame):
+        stop.set()  # nothing else: a handler must not take locks (logging) the interrupted code may hold
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
 def _describe(message) -> str:
     if message is None:
-        return "no frame"
+        return "no single frame"
     return (f"frame 0x{message.arbitration_id:X} dlc={len(message.data)} data={bytes(message.data).hex()}"
             f"{' extended' if message.is_extended_id else ''}{' fd' if message.is_fd else ''}"
             f"{' error' if message.is_error_frame else ''}")
@@ -51,7 +60,7 @@ class Daemon:
 
     def __init__(self, config: Config, estimator: Estimator, link: CanLink, notifier: Notifier, *,
                  state_file: Path | None = None, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep):
+                 sleep: Callable[[float], None] = time.sleep, stop: threading.Event | None = None):
         self.config = config
         self.estimator = estimator
         self.link = link
@@ -60,9 +69,8 @@ class Daemon:
         self.period = config.period_s
         self._clock = clock
         self._sleep = sleep
-        self._stop = threading.Event()
+        self._stop = stop if stop is not None else threading.Event()
         self._saver: threading.Thread | None = None
-        self._current_message = None
         self.cycles = 0
         self.overruns = 0
         self.clock_jumps = 0
@@ -75,8 +83,7 @@ class Daemon:
         self._stop.set()
 
     def install_signal_handlers(self) -> None:
-        signal.signal(signal.SIGTERM, self.request_stop)
-        signal.signal(signal.SIGINT, self.request_stop)
+        install_stop_handlers(self._stop)
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_cycles: int | None = None) -> int:
@@ -90,10 +97,12 @@ class Daemon:
         overruns_at_ping, cycles_at_ping = 0, 0
 
         def sink(message, estimator=estimator):
-            self._current_message = message
-            estimator.handle_frame(now, message.arbitration_id, message.data, is_extended=message.is_extended_id,
-                                   is_fd=message.is_fd, is_error=message.is_error_frame,
-                                   is_remote=message.is_remote_frame)
+            try:
+                estimator.handle_frame(now, message.arbitration_id, message.data,
+                                       is_extended=message.is_extended_id, is_fd=message.is_fd,
+                                       is_error=message.is_error_frame, is_remote=message.is_remote_frame)
+            except Exception:  # noqa: BLE001 - one unreadable frame must not cost the cycle
+                self._failed(f"frame in cycle {self.cycles}", message)
 
         while not self._stop.is_set() and (max_cycles is None or self.cycles < max_cycles):
             now = clock()
@@ -142,17 +151,21 @@ class Daemon:
         """A full cycle ran: frames were drained, the kernel stepped and outputs were produced."""
         return self.cycles > 0 and self.cycle_exceptions < self.cycles
 
+    def _failed(self, what: str, message) -> None:
+        """Log an exception with the frame that caused it (the first ones in full, then every 1000th)."""
+        self.cycle_exceptions += 1
+        if self.cycle_exceptions <= LOGGED_EXCEPTIONS or self.cycle_exceptions % 1000 == 0:
+            log.exception("%s failed (%s); continuing [%d so far]", what, _describe(message),
+                          self.cycle_exceptions)
+
     def _cycle(self, now: float, sink) -> None:
         estimator, link = self.estimator, self.link
         link.poll()
-        self._current_message = None
         try:
             link.drain(sink, QUEUE_CAPACITY)
-            self._current_message = None
             frames = estimator.run_cycle(now)
-        except Exception:  # noqa: BLE001 - nothing may stop the loop; the frame is in the log
-            self.cycle_exceptions += 1
-            log.exception("cycle %d failed (%s); continuing", self.cycles, _describe(self._current_message))
+        except Exception:  # noqa: BLE001 - nothing may stop the loop
+            self._failed(f"cycle {self.cycles}", None)
             return
         if link.send(frames):
             estimator.status_sent()

@@ -1,7 +1,8 @@
 """A tiny sd_notify(3): datagrams to ``$NOTIFY_SOCKET`` (a path, or ``@name`` in the abstract namespace).
 
-Without ``$NOTIFY_SOCKET`` (not started by systemd) every call is a no-op. Send errors are logged once and
-never raised: the service manager going away must not stop the estimator.
+Without ``$NOTIFY_SOCKET`` (not started by systemd) every call is a no-op. Sends never block (a datagram the
+manager's full queue cannot take is dropped; the next watchdog ping follows half a period later). Send errors
+are logged once and never raised: the service manager going away must not stop the estimator.
 """
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ class Notifier:
         if address:
             self._address = b"\0" + address[1:].encode() if address.startswith("@") else address
             self._socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            # never block the loop: a full receive queue (the manager busy) drops the datagram instead
+            self._socket.setblocking(False)
         self.watchdog_interval_s = _watchdog_interval(environ)
 
     @property

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -369,6 +370,24 @@ def _estimator(*args, env=None, **kwargs):
                             stderr=subprocess.PIPE, text=True, env=dict(os.environ, **(env or {})), **kwargs)
 
 
+def notify_socket(tmp_path: Path) -> tuple[socket.socket, str]:
+    """A real sd_notify datagram socket, as systemd would pass in $NOTIFY_SOCKET."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    path = str(tmp_path / "notify.sock")
+    sock.bind(path)
+    sock.settimeout(90)
+    return sock, path
+
+
+def wait_for(sock: socket.socket, key: str) -> list[str]:
+    """Datagrams until one carries key (raises socket.timeout after the socket's timeout)."""
+    seen = []
+    while True:
+        seen.append(sock.recv(4096).decode())
+        if key in seen[-1].splitlines() or any(line.startswith(key) for line in seen[-1].splitlines()):
+            return seen
+
+
 def _prior(path: Path, front=41000.0, rear=52000.0):
     path.write_text(json.dumps({"format": "ev-state-estimator/learned-stiffness", "version": 1,
                                 "saved_unix_s": 0.0, "front_stiffness_n_per_rad": front,
@@ -402,38 +421,30 @@ def test_sigterm_during_state_writes_leaves_a_whole_file(tmp_path):
     state = tmp_path / "state.json"
     _prior(state)
     cfg = _config_file(tmp_path, state, save_interval_s=0.001)
-    for delay in (0.3, 0.55, 0.8):
-        process = _estimator("run", "--config", str(cfg), "--interface", "virtual", "--channel", "sigterm")
-        deadline = time.monotonic() + 60
-        while state.stat().st_mtime_ns == 0 or time.monotonic() < deadline:
-            if "ready" in _peek(state):
-                break
-            time.sleep(0.05)
+    sock, address = notify_socket(tmp_path)
+    for delay in (0.0, 0.13, 0.31):
+        process = _estimator("run", "--config", str(cfg), "--interface", "virtual", "--channel", "sigterm",
+                             env={"NOTIFY_SOCKET": address})
+        wait_for(sock, "READY=1")
         time.sleep(delay)
         process.send_signal(signal.SIGTERM)
         _, stderr = process.communicate(timeout=60)
         assert process.returncode == 0, stderr
+        assert "STOPPING=1" in "".join(wait_for(sock, "STOPPING=1"))
         document = json.loads(state.read_text())
+        assert document["saved_unix_s"] > 0.0  # rewritten by the daemon, not the prior written above
         assert document["front_stiffness_n_per_rad"] == pytest.approx(41000.0)
         assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")], list(tmp_path.iterdir())
-
-
-def _peek(state: Path) -> str:
-    """'ready' once the daemon has rewritten the prior file at least once (saved_unix_s > 0)."""
-    try:
-        return "ready" if json.loads(state.read_text())["saved_unix_s"] > 0 else ""
-    except (OSError, ValueError, KeyError):
-        return ""
 
 
 def test_sigkill_during_state_writes_never_tears_the_file(tmp_path):
     state = tmp_path / "state.json"
     _prior(state)
     cfg = _config_file(tmp_path, state, save_interval_s=0.001)
-    process = _estimator("run", "--config", str(cfg), "--interface", "virtual", "--channel", "sigkill")
-    deadline = time.monotonic() + 60
-    while not _peek(state) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    sock, address = notify_socket(tmp_path)
+    process = _estimator("run", "--config", str(cfg), "--interface", "virtual", "--channel", "sigkill",
+                         env={"NOTIFY_SOCKET": address})
+    wait_for(sock, "READY=1")
     time.sleep(0.2)
     process.kill()
     process.communicate(timeout=60)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 
 import can
 
@@ -11,7 +12,7 @@ from estimator import persistence
 from estimator.bus import CanLink
 from estimator.codec import load_codec
 from estimator.core import Estimator
-from estimator.daemon import Daemon, reduce_timer_slack
+from estimator.daemon import Daemon, install_stop_handlers, reduce_timer_slack
 from estimator.errors import BusError
 from estimator.sdnotify import Notifier
 
@@ -40,6 +41,8 @@ def build_config(args: argparse.Namespace) -> config_module.Config:
 
 
 def run(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    install_stop_handlers(stop)  # before the slow start-up, so an early SIGTERM still exits cleanly
     cfg = build_config(args)
     codec = load_codec()
     Estimator(cfg, codec).run_cycle(0.0)  # warm-up: load the compiled kernels before the first real cycle
@@ -61,8 +64,7 @@ def run(args: argparse.Namespace) -> int:
             raise
         log.warning("%s; the loop starts anyway and retries", exc)
     reduce_timer_slack()
-    daemon = Daemon(cfg, estimator, link, Notifier(), state_file=state_file)
-    daemon.install_signal_handlers()
+    daemon = Daemon(cfg, estimator, link, Notifier(), state_file=state_file, stop=stop)
     log.info("running %s mode at %.0f Hz on %s:%s", cfg.estimator.mode, cfg.estimator.rate_hz, cfg.can.interface,
              cfg.can.channel)
     return daemon.run(max_cycles=args.cycles)

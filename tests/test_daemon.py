@@ -1,0 +1,252 @@
+"""The real loop: python-can virtual bus, real sd_notify datagrams, persistence, reconnect, SIGTERM."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from estimator import config, persistence
+from estimator.bus import CanLink
+from estimator.codec import load_codec
+from estimator.commands import run as run_command
+from estimator.core import Estimator
+from estimator.daemon import Daemon
+from estimator.sdnotify import Notifier
+from framekit import ESTIMATOR, InputFrames, cornering_values, output_crc_ok
+from loopkit import VirtualCar, assert_healthy_outputs, messages, status_of
+from test_faults import _estimator, _prior, notify_socket, wait_for
+
+CODEC = load_codec()
+
+
+def _datagrams(sock: socket.socket) -> list[str]:
+    sock.settimeout(0.0)
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(4096).decode())
+        except BlockingIOError:
+            return out
+
+
+def test_real_time_loop_sends_every_cycle_and_speaks_sd_notify(tmp_path):
+    sock, address = notify_socket(tmp_path)
+    cfg = config.default()
+    Estimator(cfg).run_cycle(0.0)  # load (or compile) the kernels first, as `estimator run` does
+    channel = "daemon-realtime"
+    car = can.Bus(interface="virtual", channel=channel)
+    link = CanLink("virtual", channel, CODEC.input_ids)
+    link.open(required=True)
+    notifier = Notifier({"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "200000"})
+    daemon = Daemon(cfg, Estimator(cfg), link, notifier)
+    loop = threading.Thread(target=daemon.run)
+    kit = InputFrames()
+    received, notes = [], []
+    start = time.monotonic()
+    loop.start()
+    try:
+        k = 0
+        while time.monotonic() - start < 1.5:
+            notes += _datagrams(sock)
+            for message in messages(kit.all(cornering_values(25.0, 40.0, k * 0.01))):
+                car.send(message)
+            k += 1
+            while (message := car.recv(0.0)) is not None:
+                received.append(message)
+            time.sleep(max(0.0, start + k * 0.01 - time.monotonic()))
+    finally:
+        daemon.request_stop()
+        loop.join(timeout=10)
+    elapsed = time.monotonic() - start
+    while (message := car.recv(0.0)) is not None:
+        received.append(message)
+    car.shutdown()
+    notes += _datagrams(sock)
+    assert not loop.is_alive()
+
+    assert notes[0].startswith("READY=1\nSTATUS=mode=robust cycles=1 ")
+    assert sum(n == "WATCHDOG=1" for n in notes) >= 4  # every 0.1 s for 1.5 s, on a loaded shared machine
+    assert any(n.startswith("STATUS=") for n in notes[1:])
+    assert notes[-1].startswith("STOPPING=1\nSTATUS=")
+    stiffness = [m for m in received if m.arbitration_id == 768]
+    rate = len(stiffness) / elapsed
+    assert 70.0 <= rate <= 105.0, rate  # 100 Hz; generous for the shared test machine
+    counters = [m.data[1] & 0xF for m in stiffness]
+    assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:]))
+    assert all(output_crc_ok(m.arbitration_id, bytes(m.data)) for m in received)
+    assert not daemon.cycle_exceptions
+    last_status = ESTIMATOR.decode_message(770, [m for m in received if m.arbitration_id == 770][-1].data)
+    assert last_status["TIMEOUT_MASK"] == 0 and last_status["E2E_ERRORS"] == 0
+
+
+def test_abstract_namespace_notify_socket():
+    name = f"estimator-test-{os.getpid()}"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind("\0" + name)
+    sock.settimeout(5)
+    notifier = Notifier({"NOTIFY_SOCKET": "@" + name})
+    assert notifier.ready("two\nlines")
+    assert sock.recv(4096) == b"READY=1\nSTATUS=two lines"
+    notifier.close()
+    sock.close()
+
+
+def test_notifier_without_socket_is_a_no_op():
+    notifier = Notifier({})
+    assert not notifier.enabled and not notifier.ready("x") and notifier.watchdog_interval_s is None
+    assert Notifier({"WATCHDOG_USEC": "3000000"}).watchdog_interval_s == pytest.approx(1.5)
+    assert Notifier({"WATCHDOG_USEC": "3000000", "WATCHDOG_PID": "1"}).watchdog_interval_s is None
+
+
+class _SlowClock:
+    """A simulated clock on which every reading costs `cost` seconds: cycles longer than the period."""
+
+    def __init__(self, car: VirtualCar, cost: float):
+        self.car, self.cost = car, cost
+
+    def __call__(self):
+        self.car.t += self.cost
+        return self.car.t
+
+
+@pytest.mark.parametrize("cost, pings", [(0.0, True), (0.006, False)])
+def test_watchdog_only_while_deadlines_are_kept(tmp_path, cost, pings):
+    sock, address = notify_socket(tmp_path)
+    car = VirtualCar(environ={"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "100000"})
+    car.daemon._clock = _SlowClock(car, cost)
+    notes = []
+
+    def traffic(cycle, t):  # read the datagrams as they come, like systemd (the socket queue holds 10)
+        notes.extend(_datagrams(sock))
+        return car.cornering(cycle, t)
+    car.traffic = traffic
+    records = car.run(200)
+    notes += _datagrams(sock)
+    assert notes[0].startswith("READY=1")
+    watchdogs = notes.count("WATCHDOG=1")  # the simulated 200 cycles span >= 2 s: >= 20 intervals of 50 ms
+    assert watchdogs >= 20 if pings else watchdogs <= 1  # slow: at most the ping after the first cycle
+    last = [r for r in records if r.frames][-1]  # an overrun cycle does not sleep: frames collect later
+    assert (status_of(last)["OVERRUNS"] > 50) is (not pings)
+    assert car.estimator.status["overruns"] == car.daemon.overruns
+
+
+def test_interface_vanishing_flags_bus_fault_and_the_loop_reconnects():
+    def vanish(car):
+        car.link._bus.shutdown()  # the interface goes away under the open socket: recv/send now fail
+
+    car = VirtualCar(events={100: vanish})
+    records = car.run(200)
+    down = [k for k, r in enumerate(records) if not r.frames]
+    assert down and down[0] >= 100 and len(down) <= 10, down  # reopened after the backoff (50 ms)
+    back = down[-1] + 1
+    assert status_of(records[back])["BUS_FAULT"] == 1  # reported in the first status frame after the fault
+    assert status_of(records[back])["BUS_ERRORS"] >= 1
+    assert status_of(records[-1])["BUS_FAULT"] == 0
+    assert_healthy_outputs(records[back + 1:])
+    assert car.link.faults == 1 and not car.daemon.cycle_exceptions
+
+
+def test_interface_that_cannot_be_opened_keeps_the_loop_running():
+    cfg = config.default()
+    link = CanLink("socketcan", "nosuchcan9", CODEC.input_ids)  # no such interface (or no AF_CAN at all)
+    assert not link.open()
+    estimator = Estimator(cfg)
+    daemon = Daemon(cfg, estimator, link, Notifier({}), clock=time.monotonic, sleep=time.sleep)
+    assert daemon.run(max_cycles=5) == 0
+    assert estimator.status["bus_fault"] and estimator.status["cycles"] == 5
+
+
+def test_exception_in_a_cycle_is_logged_with_the_frame_and_the_loop_goes_on(caplog):
+    """A frame no CAN controller can produce (a 65-bit ID from a broken driver) raises inside the cycle."""
+    def traffic(cycle, t):
+        frames = car.cornering(cycle, t)
+        if cycle == 50:
+            frames.append(can.Message(arbitration_id=2 ** 64 + 0x140, data=bytes(8), is_error_frame=True))
+        return frames
+    car = VirtualCar()
+    car.traffic = traffic
+    records = car.run(100)
+    assert car.daemon.cycle_exceptions == 1
+    assert "frame in cycle 50 failed (frame 0x10000000000000140 dlc=8 data=0000000000000000 extended error)" \
+        in caplog.text
+    assert_healthy_outputs(records)  # the cycle still ran and sent its frames
+    assert status_of(records[-1])["E2E_ERRORS"] == 0 and status_of(records[-1])["TIMEOUT_MASK"] == 0
+
+
+# ------------------------------------------------------------------ persistence
+
+def test_persistence_round_trip_is_atomic_and_validated(tmp_path, caplog):
+    cfg = config.default()
+    path = tmp_path / "sub" / "state.json"
+    learned = persistence.LearnedStiffness(41000.0, 52000.0, 4.0e6, 9.0e6)
+    persistence.save(path, learned)
+    assert persistence.load(path, cfg) == learned
+    assert [p.name for p in path.parent.iterdir()] == ["state.json"]
+    document = json.loads(path.read_text())
+    document["front_stiffness_n_per_rad"] = 1.0e9  # outside the configured clamp
+    path.write_text(json.dumps(document))
+    assert persistence.load(path, cfg) is None
+    assert "outside the configured" in caplog.text
+    assert persistence.load(tmp_path / "absent.json", cfg) is None
+
+
+def test_state_path_prefers_config_then_state_directory(tmp_path):
+    cfg = config.default()
+    assert persistence.state_path(cfg, {}) is None
+    assert persistence.state_path(cfg, {"STATE_DIRECTORY": "/var/lib/estimator"}) == \
+        Path("/var/lib/estimator/estimator-state.json")
+    custom = cfg.with_values("estimator", state_file=str(tmp_path / "x.json"))
+    assert persistence.state_path(custom, {"STATE_DIRECTORY": "/var/lib/estimator"}) == tmp_path / "x.json"
+
+
+def test_restored_prior_is_on_the_bus_from_the_first_frame_with_inflated_variance(tmp_path):
+    """`estimator run` in this process on a virtual channel: the first EST_STIFFNESS carries the prior."""
+    state = tmp_path / "state.json"
+    _prior(state, front=41000.0, rear=52000.0)  # variances 4e6, 9e6 (std 2000, 3000)
+    (tmp_path / "c.toml").write_text(f'[estimator]\nstate_file = "{state}"\nprior_variance_inflation = 4.0\n')
+    listener = can.Bus(interface="virtual", channel="restore-check")
+    handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    try:
+        args = argparse.Namespace(config=str(tmp_path / "c.toml"), interface="virtual", channel="restore-check",
+                                  mode=None, cycles=3)
+        assert run_command.run(args) == 0
+    finally:
+        signal.signal(signal.SIGTERM, handlers[0])
+        signal.signal(signal.SIGINT, handlers[1])
+    first = None
+    while (message := listener.recv(0.0)) is not None:
+        if message.arbitration_id == 768 and first is None:
+            first = ESTIMATOR.decode_message(768, message.data)
+    listener.shutdown()
+    assert first["CF"] == pytest.approx(41000.0) and first["CR"] == pytest.approx(52000.0)
+    assert first["CF_STD"] == pytest.approx(math.sqrt(4.0 * 4.0e6), abs=400)  # inflated x4, 400 N/rad steps
+    assert first["CR_STD"] == pytest.approx(math.sqrt(4.0 * 9.0e6), abs=400)
+    assert json.loads(state.read_text())["saved_unix_s"] > 0.0  # saved again on the way out
+
+
+def test_sigterm_on_a_real_subprocess_exits_0_after_stopping_and_saving(tmp_path):
+    sock, address = notify_socket(tmp_path)
+    state_dir = tmp_path / "state"
+    state_dir.mkdir()
+    _prior(state_dir / "estimator-state.json")
+    process = _estimator("run", "--interface", "virtual", "--channel", "sigterm-real",
+                         env={"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "400000",
+                              "STATE_DIRECTORY": str(state_dir)})
+    notes = wait_for(sock, "READY=1")
+    notes += wait_for(sock, "WATCHDOG=1")
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=60)
+    notes += wait_for(sock, "STOPPING=1")
+    assert process.returncode == 0, stderr
+    assert notes[0].startswith("READY=1\nSTATUS=mode=robust")
+    assert json.loads((state_dir / "estimator-state.json").read_text())["saved_unix_s"] > 0.0
+    assert "stopping after" in stderr and "Traceback" not in stderr
