@@ -125,6 +125,8 @@ def calibrate_steering(vehicle: Vehicle, plan: Plan, truth_every: int, iteration
     for seg in plan.segments:
         if seg.amplitude is not None:
             amp = seg.amplitude
+        elif seg.t0 >= plan.t[-1]:  # the run ends before this segment starts
+            amp = 0.0
         else:
             amp = min(seg.target_ay / gain, MAX_STEER_RAD)
             last_step = min(int(seg.t1 / plan.dt) + 1, plan.t.shape[0])

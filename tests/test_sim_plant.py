@@ -202,3 +202,16 @@ def test_direct_yaw_moment_from_left_right_torque_split():
     fx = {w: np.mean(tr[f"fx_{w}_n"][last]) for w in WHEELS}
     assert veh[VP.TRACK] / 2 * (fx["fr"] + fx["rr"] - fx["fl"] - fx["rl"]) == pytest.approx(400.0, rel=0.05)
     assert dyc.steer_amplitudes_rad[0] < plain.steer_amplitudes_rad[0]
+
+
+def test_rk4_at_1khz_is_converged():
+    a = simulate("lane_change", speed_kmh=120.0).truth
+    b = simulate("lane_change", speed_kmh=120.0, plant_hz=4000.0).truth
+    assert np.max(np.abs(a["yaw_rate_deg_s"] - b["yaw_rate_deg_s"])) < 0.05  # of a ~15 deg/s peak
+    assert np.max(np.abs(a["beta_deg"] - b["beta_deg"])) < 0.01
+    assert np.max(np.abs(a["fy_fl_n"] - b["fy_fl_n"])) < 20.0
+
+
+def test_short_run_ends_before_the_manoeuvre():
+    res = simulate("lane_change", duration_s=0.5)
+    assert res.steer_amplitudes_rad == [0.0] and np.all(res.truth["steer_rad"] == 0.0)
