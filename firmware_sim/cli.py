@@ -91,7 +91,11 @@ def cmd_run(args) -> int:
     result = _simulate(args)
     print(f"sending {len(result.frames)} frames of {args.scenario} ({result.duration_s:.1f} s) on "
           f"{args.interface}:{args.channel}", file=sys.stderr)
-    with can.Bus(interface=args.interface, channel=args.channel) as bus:
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise SimError(f"cannot open {args.interface}:{args.channel}: {exc}") from exc
+    with bus:
         try:
             for _ in range(args.repeat):
                 run_live(bus, result, realtime=not args.fast)
