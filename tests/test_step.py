@@ -278,3 +278,22 @@ def test_random_bounded_inputs_for_1e5_steps_keep_everything_finite_and_p_positi
         np.linalg.cholesky(p * np.outer(scale_p, scale_p))  # the correlation matrix is numerically PD too
         assert out[-1, OUT.RESETS] == 0.0
         assert np.all(out[:, OUT.CF] >= params[P.STIFFNESS_MIN]) and np.all(out[:, OUT.CF] <= params[P.STIFFNESS_MAX])
+
+
+def test_a_motor_that_comes_back_restarts_its_observer_without_a_kick():
+    """Wheel speed jumping from a timed-out (held 0) value to 90 rad/s is not read as a huge acceleration."""
+    params = config.default_params(Mode.PAPER)
+    state = step.new_state(params)
+    row = np.zeros(N_INPUTS)
+    row[IN.DT] = DT
+    row[IN.FZ_FL:IN.FZ_RR + 1] = 4000.0
+    row[IN.TORQUE_OK_FL:IN.TORQUE_OK_RR + 1] = 1.0
+    out = np.zeros(N_OUTPUTS)
+    for _ in range(5):  # no motor message yet
+        step.cycle_step(params, row, state, out)
+    row[IN.MOTOR_FL_OK:IN.MOTOR_RR_OK + 1] = 1.0
+    row[IN.WHEEL_SPEED_FL:IN.WHEEL_SPEED_RR + 1] = 90.0
+    row[IN.MOTOR_TORQUE_FL:IN.MOTOR_TORQUE_RR + 1] = 60.0
+    for _ in range(3):
+        step.cycle_step(params, row, state, out)
+        np.testing.assert_allclose(out[OUT.FX_FL:OUT.FX_RR + 1], 60.0 / params[P.WHEEL_RADIUS], rtol=1e-9)

@@ -90,25 +90,34 @@ def _dd1_loop(params, inputs, ys, dt, x, sqrt_cov, sq, sr, compound, syx, gain, 
                  point, value, innovation)
 
 
-def _median_time(fn, repeats: int) -> float:
+def _median_time(fn, repeats: int, setup=None) -> float:
+    """Median wall time [s] of fn() over repeats (short samples, so a preempted one is an outlier)."""
     samples = []
     for _ in range(repeats):
+        if setup is not None:
+            setup()
         t0 = time.perf_counter()
         fn()
         samples.append(time.perf_counter() - t0)
     return float(np.median(samples))
 
 
-def dd1_numba_us(params, n: int, repeats: int) -> float:
-    inputs, ys = _measurement_sequence(n)
+def dd1_numba_us(params, chunk: int, repeats: int) -> float:
+    """Median us per DD1 step, timed over chunks of ``chunk`` steps of a jitted loop."""
+    inputs, ys = _measurement_sequence(chunk)
     buffers = (np.zeros((NX, 2 * NX)), np.zeros((NY, NX)), np.zeros((NX, NY)), np.zeros(NX), np.zeros(NX),
                np.zeros(NY))
+    x, s = _X0.copy(), _S0.copy()
+
+    def setup():
+        x[:] = _X0
+        s[:] = _S0
 
     def once():
-        _dd1_loop(params, inputs, ys, 0.01, _X0.copy(), _S0.copy(), _SQ, _SR, *buffers)
+        _dd1_loop(params, inputs, ys, 0.01, x, s, _SQ, _SR, *buffers)
 
     once()  # compile / load
-    return _median_time(once, repeats) / n * 1e6
+    return _median_time(once, repeats, setup) / chunk * 1e6
 
 
 def dd1_numpy_us(params, n: int) -> float:
@@ -174,6 +183,7 @@ def _cycle_rows(params, n: int) -> np.ndarray:
 
 
 def cycle_step_us(params, n: int, repeats: int) -> float:
+    """Median us per cycle_step called from Python, timed over chunks of n calls."""
     rows = _cycle_rows(params, n)
     state = step.new_state(params)
     out = np.zeros(N_OUTPUTS)
@@ -217,8 +227,8 @@ def run(quick: bool = False) -> dict[str, float]:
     figures["cached_first_call_s"] = float(np.median([startup_s(None) for _ in range(repeats)]))
     figures["cached_first_call_without_scipy_s"] = float(np.median([startup_s(None, hide_scipy=True)
                                                                     for _ in range(repeats)]))
-    figures["dd1_step_us"] = dd1_numba_us(params, 2_000 if quick else 20_000, 3 if quick else 9)
-    figures["cycle_step_us"] = cycle_step_us(params, 2_000 if quick else 20_000, 3 if quick else 7)
+    figures["dd1_step_us"] = dd1_numba_us(params, 1_000, 11 if quick else 51)
+    figures["cycle_step_us"] = cycle_step_us(params, 1_000, 5 if quick else 21)
     figures["dd1_numpy_step_us"] = dd1_numpy_us(params, 100 if quick else 1_000)
     figures["ukf_filterpy_step_us"] = ukf_filterpy_us(params, 100 if quick else 1_000)
     figures["batch_1h_s"] = batch_s(params, 360_000, 1 if quick else 3)

@@ -26,7 +26,6 @@ def _block(size: int) -> int:
 
 # --- scalars ---
 RESETS = _block(1)  # [-] times a non-finite filter state was found and reset
-INITIALISED = _block(1)  # [-] 1.0 after the first cycle primed the force observers
 FRONT_EXCITATION_AGE = _block(1)  # [s] time since the front stiffness last had excitation
 REAR_EXCITATION_AGE = _block(1)  # [s] time since the rear stiffness last had excitation
 CF_EVER_VALID = _block(1)  # [-] C_f has been valid since the last reset
@@ -35,6 +34,7 @@ CR_EVER_VALID = _block(1)  # [-] C_r has been valid since the last reset
 HELD = _block(N_OUTPUTS)
 # --- longitudinal force observer (22), per wheel FL, FR, RL, RR: Tustin low-pass memories ---
 OBSERVER = _block(2 * N_WHEELS)  # [torque LPF memory N m, wheel-speed LPF memory rad/s] per wheel
+OBSERVER_PRIMED = _block(N_WHEELS)  # [-] 1.0 while the wheel's observer runs on valid motor data
 # --- RLS (18)-(21) ---
 RLS_FRONT = _block(2)  # [theta = C_f N/rad, P (N/rad)^2] on (13)
 RLS_REAR = _block(2)  # [theta = C_r N/rad, P (N/rad)^2] on (14)

@@ -189,19 +189,20 @@ def _preprocess(params, inputs, state, outputs, dt):
     outputs[OUT.STEER_ANGLE] = steer
     observer = state[L.OBSERVER:L.OBSERVER + 8]
     cutoff = params[P.FORCE_OBSERVER_CUTOFF]
-    first = state[L.INITIALISED] < 0.5
     for w in range(4):
         if inputs[_IN_TORQUE_OK + w] > 0.5:
             torque = inputs[_IN_TORQUE + w]
         else:
             torque = inputs[_IN_CURRENT + w] * params[P.MOTOR_TORQUE_CONSTANT]
-        if first:
+        motor_ok = inputs[_IN_MOTOR_OK + w] > 0.5
+        if motor_ok and state[L.OBSERVER_PRIMED + w] < 0.5:
+            # first valid data (cold start, or back after a timeout): start at steady state, no derivative kick
             force_observer_prime(observer, w, torque, inputs[_IN_SPEED + w], cutoff, dt)
+        state[L.OBSERVER_PRIMED + w] = 1.0 if motor_ok else 0.0
         force = force_observer_step(observer, w, torque, inputs[_IN_SPEED + w], radius,
                                     params[P.WHEEL_INERTIA], cutoff, dt)
         outputs[_OUT_FX + w] = friction_circle_clamp(force, inputs[_IN_FY + w], inputs[_IN_FZ + w],
                                                      params[P.FRICTION_COEFFICIENT])  # (25)
-    state[L.INITIALISED] = 1.0
     outputs[OUT.YAW_MOMENT] = yaw_moment(outputs[OUT.FX_FL], outputs[OUT.FX_FR], outputs[OUT.FX_RL],
                                          outputs[OUT.FX_RR], steer, params[P.TRACK])
     return n_speed > 0
