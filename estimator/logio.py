@@ -204,6 +204,11 @@ def _read_candump(text: str, out: _Collector) -> None:
         except ValueError as exc:
             out.problem(index + 1, "truncated" if index == unterminated else "corrupt", f"{exc}: {line[:80]!r}")
             continue
+        if index == unterminated and can_id in out.expected_dlc and dlc != out.expected_dlc[can_id] \
+                and not flags & (FLAG_ERROR | FLAG_REMOTE):
+            out.problem(index + 1, "truncated", f"the file ends inside this frame ({dlc} of "
+                        f"{out.expected_dlc[can_id]} data bytes): {line[:80]!r}")
+            continue
         out.frame(index + 1, timestamp, can_id, payload, dlc, flags, channel)
 
 

@@ -205,3 +205,12 @@ def test_frames_from_messages_match_the_file_reader(tmp_path, frames):
     np.testing.assert_array_equal(from_messages.ids, from_file.ids)
     np.testing.assert_allclose(from_messages.timestamps, from_file.timestamps, atol=1e-6)
     assert from_messages.channel == "can0"
+
+
+def test_a_frame_cut_by_the_end_of_the_file_is_truncated_not_wrong_dlc(tmp_path, frames):
+    path = _candump(tmp_path, frames)
+    text = path.read_text()
+    path.write_text(text[: len(text) - 9])  # "\n", " R" and 6 hex digits gone: 5 bytes left
+    log = logio.read_log(path, expected_dlc={0x110: 8, 0x120: 8, 0x130: 8})
+    assert len(log) == 59
+    assert [(p.line, p.kind) for p in log.problems] == [(60, "truncated")]

@@ -1,0 +1,211 @@
+"""`estimator replay` over the shipped firmware_sim logs: accuracy against truth, output frames, determinism,
+bad input. Thresholds are those of the beyond-the-paper issue (default `robust` mode)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pytest
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+from estimator import config, logio, metrics
+from estimator.cli import main
+from estimator.replay import replay
+
+DATA = Path(__file__).parent / "data"
+REPO = Path(__file__).parent.parent
+ESTIMATOR_DBC = REPO / "dbc" / "estimator.dbc"
+
+
+def _run(stem, mode="robust", **kwargs):
+    return replay(DATA / f"{stem}.log", config.default().with_mode(mode), truth=DATA / f"{stem}.truth.csv", **kwargs)
+
+
+@pytest.fixture(scope="module")
+def robust_reports():
+    stems = ("lane_change_60", "lane_change_90", "lane_change_150", "lane_change_90_ay8",
+             "lane_change_90_straight5", "road_change_90")
+    return {stem: _run(stem).report["metrics"] for stem in stems}
+
+
+def _model_bias(truth, wheelbase_m=1.04 + 1.56):
+    """Least-squares bias [%] of (13)/(14) on the noise-free truth (independent of the estimator's code)."""
+    t = truth["t"]
+    excited = (np.abs(truth["ay_mps2"]) > 0.5) | (np.abs(truth["steer_rad"]) > 0.005)
+    window = excited & (t >= t[np.flatnonzero(excited)[0]] + 1.0)
+    delta = truth["steer_rad"][window]
+    regressor = wheelbase_m * np.radians(truth["yaw_rate_deg_s"][window]) / truth["vx_mps"][window]
+    front = (truth["fy_fl_n"] + truth["fy_fr_n"])[window]
+    rear = (truth["fy_rl_n"] + truth["fy_rr_n"])[window]
+    cf = np.sum(front * delta) / (2 * np.sum(delta ** 2))
+    cr = np.sum(rear * regressor) / (2 * np.sum(regressor ** 2))
+    return (100 * (cf / truth["cf_n_per_rad"][window].mean() - 1), 100 * (cr / truth["cr_n_per_rad"][window].mean() - 1))
+
+
+# ---------------------------------------------------------------- accuracy of the default mode (7.md)
+
+@pytest.mark.parametrize("stem", ["lane_change_60", "lane_change_90", "lane_change_150", "lane_change_90_straight5"])
+def test_default_mode_lane_change_thresholds(robust_reports, stem):
+    m = robust_reports[stem]
+    for axle in ("cf", "cr"):
+        assert abs(m[axle]["bias_pct"]) <= 4.0, (axle, m[axle])
+        assert m[axle]["mean_abs_pct"] <= 5.0, (axle, m[axle])
+        assert m[axle]["max_abs_pct"] <= 15.0, (axle, m[axle])
+    assert m["beta"]["rms_deg"] <= 0.10, m["beta"]
+    assert m["beta"]["max_deg"] <= 0.25, m["beta"]
+
+
+def test_default_mode_at_8_mps2(robust_reports):
+    m = robust_reports["lane_change_90_ay8"]
+    for axle in ("cf", "cr"):
+        assert abs(m[axle]["bias_pct"]) <= 5.0, (axle, m[axle])
+        assert m[axle]["max_abs_pct"] <= 25.0, (axle, m[axle])
+    assert m["beta"]["rms_deg"] <= 0.16, m["beta"]
+    assert m["beta"]["max_deg"] <= 0.4, m["beta"]
+
+
+def test_default_mode_recovers_from_the_wet_road_within_a_second(robust_reports):
+    m = robust_reports["road_change_90"]
+    changes = [c for c in m["convergence"] if c["event"] == "change"]
+    assert {c["axle"] for c in changes} == {"cf", "cr"}, m["convergence"]
+    for c in changes:
+        assert c["after_excitation_s"] is not None and c["after_excitation_s"] <= 1.0, c
+
+
+def test_default_mode_does_not_drift_on_the_straight(robust_reports):
+    m = robust_reports["lane_change_90_straight5"]
+    first = m["drift"]["sections_s"][0]
+    assert first[0] < 0.5 and first[1] > 4.0, m["drift"]  # the 5 s straight before the manoeuvre
+    assert m["drift"]["cf_pct"] < 5.0 and m["drift"]["cr_pct"] < 5.0, m["drift"]
+
+
+# ---------------------------------------------------------------- the paper's bias pattern
+
+def test_paper_mode_shows_the_analytic_bias_pattern():
+    slow = _run("lane_change_60", "paper").report["metrics"]
+    fast = _run("lane_change_150", "paper").report["metrics"]
+    # the simplified models themselves, on the truth: under-estimation at 60 km/h, over-estimation at 150
+    slow_model = _model_bias(metrics.load_truth(DATA / "lane_change_60.truth.csv"))
+    fast_model = _model_bias(metrics.load_truth(DATA / "lane_change_150.truth.csv"))
+    assert slow_model[0] < -20 and slow_model[1] < -20 and fast_model[0] > 20 and fast_model[1] > 50
+    assert slow["cf"]["bias_pct"] < -20.0 and slow["cr"]["bias_pct"] < -20.0
+    assert fast["cf"]["bias_pct"] > 20.0 and fast["cr"]["bias_pct"] > 50.0
+    # and the paper mode lands near what the models predict (RLS with forgetting vs one batch LS)
+    for report, model in ((slow, slow_model), (fast, fast_model)):
+        assert report["cf"]["bias_pct"] == pytest.approx(model[0], abs=0.5 * abs(model[0]))
+        assert report["cr"]["bias_pct"] == pytest.approx(model[1], abs=0.5 * abs(model[1]))
+
+
+# ---------------------------------------------------------------- the output log
+
+@pytest.fixture(scope="module")
+def output_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay") / "out.log"
+    result = _run("road_change_90", output=path)
+    return path, result
+
+
+def test_output_decodes_with_cantools_with_counters_and_crcs(output_log):
+    path, result = output_log
+    decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(ESTIMATOR_DBC)],
+                             stdin=path.open(), capture_output=True, text=True, check=True, timeout=120).stdout
+    lines = decoded.splitlines()
+    assert len(lines) == 3 * result.cycles
+    names = [line.split(" :: ")[1].split("(")[0] for line in lines]
+    assert names[:3] == ["EST_STIFFNESS", "EST_SIDESLIP", "EST_STATUS"] and set(names) == set(names[:3])
+    assert "Unknown" not in decoded
+    frames = logio.read_log(path)
+    assert frames.channel == "vcan0" and not frames.problems
+    db = cantools.database.load_file(str(ESTIMATOR_DBC))
+    for message in db.messages:
+        rows = frames.data[frames.ids == message.frame_id]
+        counters = rows[:, 1] & 0x0F
+        assert np.array_equal(counters, np.arange(rows.shape[0]) % 16), message.name
+        crcs = [compute_profile2_crc(bytes(row), message.frame_id & 0xFF) for row in rows]
+        assert np.array_equal(rows[:, 0], crcs), message.name
+    # the output is on the input's clock: one cycle per 10 ms from the first input frame
+    inputs = logio.read_log(DATA / "road_change_90.log")
+    stamps = np.unique(frames.timestamps)
+    assert stamps[0] == pytest.approx(inputs.timestamps[0], abs=1e-6)
+    np.testing.assert_allclose(np.diff(stamps), 0.01, atol=2e-6)
+
+
+def test_published_values_decode_to_the_estimates(output_log):
+    path, result = output_log
+    frames = logio.read_log(path)
+    decoded = metrics.Estimates.from_frames(frames.timestamps, frames.ids, frames.data)
+    direct = result.estimates()
+    np.testing.assert_allclose(decoded.cf, np.clip(direct.cf, 0, 130000), atol=1.0 + 1e-9)
+    np.testing.assert_allclose(decoded.beta_deg, direct.beta_deg, atol=0.0005 + 1e-9)
+    assert np.array_equal(decoded.cr_valid, direct.cr_valid)
+
+
+def test_two_replays_are_byte_identical(tmp_path):
+    first, second = tmp_path / "a.log", tmp_path / "b.log"
+    _run("lane_change_90", output=first)
+    _run("lane_change_90", output=second)
+    assert first.read_bytes() == second.read_bytes()
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".log.gz"])
+def test_other_formats_replay_to_the_same_output(tmp_path, suffix):
+    import can
+
+    converted = tmp_path / f"in{suffix}"
+    with can.Logger(str(converted)) as writer:
+        for msg in can.LogReader(str(DATA / "lane_change_60.log")):
+            writer.on_message_received(msg)
+    reference = replay(DATA / "lane_change_60.log", config.default())
+    other = replay(converted, config.default())
+    assert np.array_equal(other.out_data, reference.out_data)
+    # python-can's BLF round trip does not keep the sub-second start time: the same clock, shifted as a whole
+    shift = other.out_timestamps - reference.out_timestamps
+    np.testing.assert_allclose(shift, shift[0], atol=1e-6)
+    assert abs(shift[0]) < 1.0
+
+
+# ---------------------------------------------------------------- the command and bad input
+
+def test_cli_writes_output_report_and_plot(tmp_path, capsys):
+    out, report, plot = tmp_path / "out.log", tmp_path / "r.json", tmp_path / "p.png"
+    code = main(["replay", str(DATA / "lane_change_90.log"), "--mode", "paper", "--output", str(out),
+                 "--truth", str(DATA / "lane_change_90.truth.csv"), "--report", str(report), "--plot", str(plot)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "lane_change_90.log: 6500 frames -> 650 cycles" in printed and "beta RMS" in printed
+    data = json.loads(report.read_text())
+    assert data["mode"] == "paper" and data["frames"] == 6500 and data["cycles"] == 650
+    assert "0.5 m/s^2" in data["metrics"]["windows"]["excited"]
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and plot.stat().st_size > 20_000
+    assert out.stat().st_size > 0
+
+
+def test_bad_frames_are_reported_counted_and_replay_goes_on(tmp_path, capsys, caplog):
+    lines = (DATA / "lane_change_90.log").read_text().splitlines(keepends=True)
+    lines[99] = "(0.99) vcan0 1Z0#00\n"  # line 100: corrupt
+    stamp, channel, frame = lines[199].split()[:3]  # line 200: an input frame cut to 4 bytes
+    lines[199] = f"{stamp} {channel} {frame[:4 + 8]}\n"
+    text = "".join(lines)
+    bad = tmp_path / "bad.log"
+    bad.write_text(text[: len(text) - 9])  # the last line is truncated
+    report = tmp_path / "r.json"
+    code = main(["replay", str(bad), "--output", str(tmp_path / "out.log"), "--report", str(report)])
+    assert code == 0
+    data = json.loads(report.read_text())
+    assert data["problems"] == {"corrupt": 1, "truncated": 1, "wrong_dlc": 1}
+    assert [p.split(": ")[0].rsplit(":", 1)[1] for p in data["first_problems"]] == ["100", "200", "6500"]
+    assert "bad.log:100: corrupt" in caplog.text and "bad.log:200: wrong dlc" in caplog.text
+    assert data["status"]["dlc_errors"] == 1  # the estimator rejected the short frame, as on the bus
+    assert "1 corrupt, 1 truncated, 1 wrong dlc" in capsys.readouterr().out
+
+
+def test_unreadable_input_exits_non_zero_with_a_clear_message(tmp_path, capsys):
+    missing = tmp_path / "missing.log"
+    assert main(["replay", str(missing), "--output", str(tmp_path / "out.log")]) == 1
+    assert "missing.log: cannot read log" in capsys.readouterr().err
+    garbage = tmp_path / "garbage.log"
+    garbage.write_bytes(bytes(range(256)) * 8)
+    assert main(["replay", str(garbage), "--output", str(tmp_path / "out.log")]) == 1
+    assert "garbage.log: unreadable: no CAN frame" in capsys.readouterr().err
