@@ -229,20 +229,23 @@ def log_kernel(period, timestamps, ids, dlcs, flags, data,
     n_out = out_data.shape[1]
     t0 = timestamps[0]
     start = 0
+    timeout_mask, invalid_mask = 0, 0
     for k in range(outputs_matrix.shape[0]):
         t = t0 + k * period
         stop = start
         while stop < n and timestamps[stop] <= t + 1e-9:
             stop += 1
-        cycle_kernel(t, stop - start, timestamps[start:stop], ids[start:stop], dlcs[start:stop], flags[start:stop],
-                     data[start:stop], id_to_input, dec_msg, dec_sig, dec_scale, enc_msg, enc_sig, enc_scale,
-                     crc_table, timeouts, bad_limit, params, inputs, state, outputs,
-                     track, counters, clock, out_counters, held_raw, sources, values, in_range, out_data[k])
+        timeout_mask, invalid_mask = cycle_kernel(
+            t, stop - start, timestamps[start:stop], ids[start:stop], dlcs[start:stop], flags[start:stop],
+            data[start:stop], id_to_input, dec_msg, dec_sig, dec_scale, enc_msg, enc_sig, enc_scale, crc_table,
+            timeouts, bad_limit, params, inputs, state, outputs,
+            track, counters, clock, out_counters, held_raw, sources, values, in_range, out_data[k])
         for j in range(n_out):
             out_t[k * n_out + j] = t
             out_ids[k * n_out + j] = enc_msg[j, MSG.FRAME_ID]
         outputs_matrix[k] = outputs
         start = stop
+    return timeout_mask, invalid_mask
 
 
 class Estimator:
@@ -327,7 +330,8 @@ class Estimator:
 
         timestamps [s] float64[n], ids int[n], dlcs int[n], data uint8[n, 8], flags int[n] (FLAG bits) or None.
         Returns (out_timestamps [s] float64[3m], out_ids int64[3m], out_data uint8[3m, 8],
-        outputs_matrix float64[m, N_OUTPUTS]) for m cycles spanning the log.
+        outputs_matrix float64[m, N_OUTPUTS]) for the m cycles t0 + k * period, k = 0 .. m-1, that cover the log
+        (t0 = the first timestamp). The estimator's state and counters carry on afterwards.
         """
         timestamps = np.ascontiguousarray(timestamps, dtype=np.float64)
         n = timestamps.shape[0]
@@ -343,14 +347,14 @@ class Estimator:
                            f"data {data.shape} (expected ({n}, 8))")
         flags = np.zeros(n, dtype=np.int64) if flags is None else np.ascontiguousarray(flags, dtype=np.int64)
         period = self.config.period_s
-        cycles = int(math.floor((timestamps[-1] - timestamps[0]) / period + 1e-9)) + 1
+        cycles = int(math.ceil((timestamps[-1] - timestamps[0]) / period - 1e-9)) + 1  # the last covers the end
         c = self.codec
         n_out = len(c.output_ids)
         out_t = np.zeros(cycles * n_out)
         out_ids = np.zeros(cycles * n_out, dtype=np.int64)
         out_data = np.zeros((cycles, n_out, FRAME_LENGTH), dtype=np.uint8)
         outputs_matrix = np.zeros((cycles, N_OUTPUTS))
-        log_kernel(period, timestamps, ids, dlcs, flags, data,
+        self._timeout_mask, self._invalid_mask = log_kernel(period, timestamps, ids, dlcs, flags, data,
                    c.id_to_input, c.dec_msg, c.dec_sig, c.dec_scale, c.enc_msg, c.enc_sig, c.enc_scale, c.crc_table,
                    self._timeouts, self._bad_limit, self.params, self.inputs, self.state, self.outputs,
                    self._track, self._counters, self._clock, self._out_counters, self._held_raw, self._sources,

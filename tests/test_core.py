@@ -1,0 +1,168 @@
+"""Estimator core: frames in -> one jitted cycle -> EST_* frames out; run_log is the same path as run_cycle."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimator import config
+from estimator.core import QUEUE_CAPACITY, Estimator
+from estimator.kernels.slots import IN, OUT, Mode
+from framekit import ID, INPUT_NAMES, ESTIMATOR, InputFrames, cornering_values, decode_output, output_crc_ok
+
+PAPER = config.default().with_mode("paper")
+
+
+def _drive(estimator, cycles, *, t0=0.0, period=0.01, skip=(), kit=None):
+    kit = kit or InputFrames()
+    frames = []
+    for k in range(cycles):
+        t = t0 + k * period
+        for fid, data in kit.all(cornering_values(25.0, 40.0, k * period)):
+            if fid not in skip:
+                estimator.handle_frame(t, fid, data)
+        frames.append(estimator.run_cycle(t))
+    return frames
+
+
+def test_three_frames_per_cycle_with_counter_and_checksum():
+    estimator = Estimator(config.default())
+    cycles = _drive(estimator, 40)
+    for k, frames in enumerate(cycles):
+        assert [fid for fid, _ in frames] == [768, 769, 770]
+        for fid, data in frames:
+            assert len(data) == 8 and output_crc_ok(fid, data)
+            assert data[1] & 0xF == k % 16  # +1 mod 16 from 0
+    assert np.all(np.isfinite(estimator.outputs))
+
+
+def test_inputs_are_decoded_to_si_and_flagged_ok():
+    estimator = Estimator(config.default())
+    _drive(estimator, 30)
+    values = cornering_values(25.0, 40.0, 29 * 0.01)
+    i = estimator.inputs
+    assert i[IN.STEER_WHEEL_ANGLE] == pytest.approx(math.radians(values["STEERING"]["STEER_WHEEL_ANGLE"]),
+                                                    abs=math.radians(0.02))
+    assert i[IN.YAW_RATE] == pytest.approx(math.radians(values["IMU"]["YAW_RATE"]), abs=math.radians(0.005))
+    assert i[IN.WHEEL_SPEED_RR] == pytest.approx(25.0 / 0.3, abs=0.01)
+    assert i[IN.FY_FL] == pytest.approx(values["TIRE_FL"]["FY"], abs=0.5)
+    assert i[IN.DT] == pytest.approx(0.01)
+    assert np.all(i[IN.MOTOR_FL_OK:IN.IMU_OK + 1] == 1.0) and np.all(i[IN.TORQUE_OK_FL:] == 1.0)
+    status = estimator.status
+    assert (status["timeout_mask"], status["invalid_mask"], status["e2e_errors"]) == (0, 0, 0)
+    assert status["accepted_frames"] == 300
+
+
+def test_no_frames_means_everything_timed_out_and_nothing_valid():
+    estimator = Estimator(config.default())
+    for k in range(20):
+        frames = estimator.run_cycle(k * 0.01)
+    assert estimator.status["timeout_mask"] == (1 << len(INPUT_NAMES)) - 1
+    assert np.all(estimator.inputs[IN.MOTOR_FL_OK:IN.IMU_OK + 1] == 0.0)
+    stiffness, sideslip, status = (decode_output(fid, data) for fid, data in frames)
+    assert (stiffness["CF_VALID"], stiffness["CR_VALID"], sideslip["BETA_VALID"], status["CONVERGED"]) == (0, 0, 0, 0)
+    assert status["TIMEOUT_MASK"] == 0x3FF
+    assert np.all(np.isfinite(estimator.outputs))
+
+
+@pytest.mark.parametrize("factor, timed_out", [(3.0, True), (10.0, False)])
+def test_timeout_factor_is_configurable(factor, timed_out):
+    estimator = Estimator(config.default().with_values("estimator", timeout_factor=factor))
+    kit = InputFrames()
+    _drive(estimator, 20, kit=kit)
+    _drive(estimator, 6, t0=0.2, skip={ID["STEERING"]}, kit=kit)  # 60 ms of silence
+    assert bool(estimator.status["timeout_mask"] & (1 << INPUT_NAMES.index("STEERING"))) is timed_out
+
+
+def test_bad_frames_to_invalid_is_configurable():
+    estimator = Estimator(config.default().with_values("estimator", bad_frames_to_invalid=2))
+    kit = InputFrames()
+    _drive(estimator, 10, kit=kit)
+    for k in range(2):
+        fid, data = kit.frame("IMU", cornering_values(25.0, 40.0, 0.1)["IMU"])
+        estimator.handle_frame(0.1 + k * 0.01, fid, bytes([data[0] ^ 1]) + data[1:])
+        estimator.run_cycle(0.1 + k * 0.01)
+    assert estimator.status["invalid_mask"] == 1 << INPUT_NAMES.index("IMU")
+    assert estimator.status["e2e_errors"] == 2
+
+
+@pytest.mark.parametrize("mode", list(Mode))
+def test_status_frame_carries_the_mode(mode):
+    estimator = Estimator(config.default().with_mode(mode.name.lower()))
+    frames = estimator.run_cycle(0.0)
+    assert decode_output(*frames[2])["MODE"] == int(mode)
+
+
+def test_run_log_is_the_same_code_path_as_run_cycle():
+    kit = InputFrames()
+    log = []
+    for k in range(300):
+        t = 5.0 + k * 0.01 - 0.003  # frames 3 ms before each cycle, like an ECU phase
+        for fid, data in kit.all(cornering_values(25.0, 40.0, k * 0.01)):
+            log.append((t, fid, data))
+    timestamps = np.array([t for t, _, _ in log])
+    ids = np.array([fid for _, fid, _ in log])
+    data = np.array([list(d) for _, _, d in log], dtype=np.uint8)
+    dlcs = np.full(len(log), 8)
+
+    batch = Estimator(PAPER)
+    out_t, out_ids, out_data, outputs_matrix = batch.run_log(timestamps, ids, dlcs, data)
+
+    live = Estimator(PAPER)
+    period, t0 = PAPER.period_s, timestamps[0]
+    live_frames, live_outputs, i = [], [], 0
+    for k in range(outputs_matrix.shape[0]):
+        t = t0 + k * period
+        while i < len(log) and log[i][0] <= t + 1e-9:
+            live.handle_frame(*log[i])
+            i += 1
+        live_frames.extend(live.run_cycle(t))
+        live_outputs.append(live.outputs.copy())
+    assert outputs_matrix.shape[0] == 300
+    assert list(out_ids) == [fid for fid, _ in live_frames]
+    assert [bytes(row) for row in out_data] == [d for _, d in live_frames]
+    np.testing.assert_array_equal(outputs_matrix, np.array(live_outputs))
+    np.testing.assert_allclose(out_t[::3], t0 + np.arange(300) * period)
+    assert batch.status == live.status
+    assert outputs_matrix[-1, OUT.CF_VALID] == 1.0  # the log really exercised the filters
+
+
+def test_run_log_rejects_unsorted_or_mismatched_arrays():
+    from estimator.errors import LogError
+    estimator = Estimator(PAPER)
+    with pytest.raises(LogError, match="sorted"):
+        estimator.run_log(np.array([1.0, 0.5]), np.array([1, 2]), np.array([8, 8]), np.zeros((2, 8)))
+    with pytest.raises(LogError, match="disagree"):
+        estimator.run_log(np.array([1.0, 1.5]), np.array([1, 2]), np.array([8, 8]), np.zeros((3, 8)))
+    with pytest.raises(LogError, match="empty"):
+        estimator.run_log(np.array([]), np.array([]), np.array([]), np.zeros((0, 8)))
+
+
+def test_learned_stiffness_and_restore():
+    estimator = Estimator(PAPER)
+    assert estimator.learned_stiffness() is None
+    _drive(estimator, 200)
+    cf, cr, var_f, var_r = estimator.learned_stiffness()
+    assert cf == estimator.outputs[OUT.CF] and var_r == pytest.approx(estimator.outputs[OUT.CR_STD] ** 2)
+
+    fresh = Estimator(PAPER)
+    fresh.restore(41000.0, 52000.0, 4.0e6, 9.0e6)
+    assert fresh.learned_stiffness() == (41000.0, 52000.0, 4.0e6, 9.0e6)
+    stiffness = decode_output(*fresh.run_cycle(0.0)[0])
+    assert (stiffness["CF"], stiffness["CR"]) == (pytest.approx(41000.0), pytest.approx(52000.0))
+
+
+def test_queue_overflow_is_counted_not_fatal():
+    estimator = Estimator(config.default())
+    for _ in range(QUEUE_CAPACITY + 10):
+        estimator.handle_frame(0.0, 0x555, bytes(8))
+    estimator.run_cycle(0.0)
+    assert estimator.status["dropped_frames"] == 10 and estimator.status["unknown_frames"] == QUEUE_CAPACITY
+
+
+def test_summary_is_one_line():
+    estimator = Estimator(config.default())
+    _drive(estimator, 5)
+    line = estimator.summary()
+    assert "\n" not in line and line.startswith("mode=robust cycles=5 ")
