@@ -209,6 +209,10 @@ def test_a_non_finite_state_is_reset_and_counted():
     out2, state = _run(params, rows[-10:], state)
     assert out2[0, OUT.RESETS] == 1.0 and out2[-1, OUT.RESETS] == 1.0
     assert np.all(np.isfinite(out2)) and np.all(np.isfinite(state))
+    state[L.OBSERVER + 3] = np.inf  # a force observer memory
+    out3, state = _run(params, rows[-10:], state)
+    assert out3[-1, OUT.RESETS] == 2.0
+    assert np.all(np.isfinite(out3)) and np.all(np.isfinite(state))
 
 
 def test_a_non_finite_input_holds_the_outputs():

@@ -71,7 +71,9 @@ def _dd1_initial_std(params, index):
 
 @njit(cache=True)
 def _reset_filters(params, state):
-    """Cold-start the RLS and DD1 blocks (the reset counter and the observers are left alone)."""
+    """Cold-start the observers, RLS and DD1 blocks (the reset counter and held outputs are left alone)."""
+    for i in range(L.OBSERVER, L.OBSERVER_PRIMED + L.N_WHEELS):
+        state[i] = 0.0  # unprimed: each observer restarts at steady state on its next valid data
     init = params[P.STIFFNESS_INIT]
     p0 = params[P.RLS_P0]
     state[L.RLS_FRONT] = init
@@ -221,7 +223,8 @@ def _lateral_inputs_valid(inputs):
 
 @njit(cache=True)
 def _filters_finite(state):
-    for i in range(L.RLS_FRONT, L.DD1_S + _NX * _NX):
+    """Force observers, RLS and DD1 memories all finite (they are contiguous in the layout)."""
+    for i in range(L.OBSERVER, L.DD1_S + _NX * _NX):
         if not math.isfinite(state[i]):
             return False
     return True
