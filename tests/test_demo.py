@@ -1,0 +1,49 @@
+"""`estimator demo --fast`: firmware_sim and the daemon loop on one virtual bus, all output files."""
+import json
+
+import cantools
+import numpy as np
+import pytest
+
+from estimator import logio, metrics
+from estimator.cli import main
+from estimator.dbc import ESTIMATOR_DBC, VEHICLE_DBC
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "demo-out"
+    assert main(["demo", "--fast", "--out", str(out)]) == 0
+    return out
+
+
+def test_demo_writes_all_its_files(demo_out):
+    for name in ("bus.log", "truth.csv", "report.json", "plot.png"):
+        assert (demo_out / name).stat().st_size > 0, name
+    assert (demo_out / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bus_log_holds_inputs_and_outputs_on_the_scenario_clock(demo_out):
+    frames = logio.read_log(demo_out / "bus.log")
+    assert not frames.problems
+    inputs = {m.frame_id for m in cantools.database.load_file(str(VEHICLE_DBC)).messages}
+    outputs = {m.frame_id for m in cantools.database.load_file(str(ESTIMATOR_DBC)).messages}
+    seen = set(frames.ids.tolist())
+    assert inputs <= seen and outputs <= seen
+    assert np.all(np.diff(frames.timestamps) >= 0.0)
+    truth = metrics.load_truth(demo_out / "truth.csv")
+    assert frames.timestamps[0] >= 0.0 and frames.timestamps[-1] <= truth["t"][-1] + 0.5
+    # every EST_* frame carries a valid E2E counter sequence
+    for frame_id in outputs:
+        counters = frames.data[frames.ids == frame_id][:, 1] & 0x0F
+        assert np.array_equal(counters, np.arange(counters.size) % 16)
+
+
+def test_report_has_the_metrics_of_the_road_change(demo_out):
+    report = json.loads((demo_out / "report.json").read_text())
+    assert report["scenario"] == "road_change" and report["realtime"] is False and report["mode"] == "robust"
+    assert report["cycles"] > 1000 and report["cycle_exceptions"] == 0 and report["status"]["e2e_errors"] == 0
+    m = report["metrics"]
+    assert len(m["stiffness_changes_s"]) == 1  # dry -> wet
+    assert m["beta"]["rms_deg"] is not None and m["cf"]["bias_pct"] is not None
+    assert {c["event"] for c in m["convergence"]} == {"start", "change"}
