@@ -90,6 +90,9 @@ def _dd1_loop(params, inputs, ys, dt, x, sqrt_cov, sq, sr, compound, syx, gain, 
                  point, value, innovation)
 
 
+step.refresh_stale_caches([_dd1_loop], "benchmark-kernel-sources.sha1")
+
+
 def _median_time(fn, repeats: int, setup=None) -> float:
     """Median wall time [s] of fn() over repeats (short samples, so a preempted one is an outlier)."""
     samples = []
