@@ -18,7 +18,7 @@ DEG = math.pi / 180.0
 # kinematics trusted (small beta model error), the road-wheel steering noise and the yaw-acceleration
 # model error of the filter's process model.
 ROBUST_TUNING = {"robust_q_beta_rad": 0.0003, "robust_spare_0": 0.001, "robust_spare_1": 0.01,
-                 "robust_spare_2": 0.2, "robust_spare_3": 0.2}
+                 "robust_spare_2": 0.2, "robust_spare_3": 0.3}
 
 
 def robust_config(**vehicle):

@@ -52,26 +52,29 @@ from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STAT
 _STEER_NOISE_SLOT = P.ROBUST_SPARE_0  # [rad]
 _Q_YAW_RATE_SLOT = P.ROBUST_SPARE_1  # [rad/s/sqrt(s)]
 _CURVATURE_INIT_SLOT = P.ROBUST_SPARE_2  # [-]
-_CURVATURE_STD_SLOT = P.ROBUST_SPARE_3  # [-]
+_SHAPE_STD_SLOT = P.ROBUST_SPARE_3  # [-] and [1/sqrt(s)]
 
-N_X = 8  # filter states
+N_X = 9  # filter states
 N_Y = 3  # measurements (gyro, front and rear axle lateral force)
 X_BETA = 0  # [rad] sideslip at the CG
 X_YAW_RATE = 1  # [rad/s]
 X_ALPHA_F = 2  # [rad] lagged front slip angle (23)
 X_ALPHA_R = 3  # [rad] lagged rear slip angle (23)
-X_LN_CF = 4  # [-] ln(C_f / (1 N/rad))
-X_LN_CR = 5  # [-] ln(C_r / (1 N/rad))
+X_LN_CF = 4  # [-] ln(C_f,0 / (1 N/rad)), the stiffness at equal left/right loads
+X_LN_CR = 5  # [-] ln(C_r,0 / (1 N/rad))
 X_GYRO_BIAS = 6  # [rad/s] yaw-rate sensor bias
 X_CURVATURE = 7  # [-] s of the tire curve F = 2 C alpha (1 - s (2 C alpha / F_z,axle)^2), both axles
+X_LOAD_SENSITIVITY = 8  # [-] q of C = C_0 (1 - q r^2), r = (F_z,l - F_z,r) / F_z,axle, both axles
 Y_GYRO = 0
 Y_FRONT = 1
 Y_REAR = 2
 
 DIVIDED_DIFFERENCE_STEP = math.sqrt(3.0)  # h of (44)/(48); sqrt(3) is optimal for Gaussian priors
 INVALID_FORCE_STD = 1.0e6  # [N] measurement std given to an axle whose force sensors are invalid
-CURVATURE_MAX = 2.0  # [-] upper clamp of the tire-curve curvature s (s = 0.22 / mu^2 reaches it at mu 0.33)
+CURVATURE_MAX = 2.0  # [-] upper clamp of s (s = 0.22 / mu^2 reaches it at mu 0.33)
+LOAD_SENSITIVITY_MAX = 0.9  # [-] upper clamp of q (C stays positive for any load transfer)
 AXLE_LOAD_FLOOR = 500.0  # [N] the axle load used in the tire curve never goes below this
+TIRE_LOAD_FLOOR = 100.0  # [N] a tire with less load counts as fully used (wheel lift)
 
 # --- layout of the robust state region (relative to ROBUST_STATE_OFFSET) ---
 _ST_X = 0  # [N_X] state estimate
@@ -86,20 +89,19 @@ _ST_PREV_LONG_ACCEL = _ST_PREV_LAT_ACCEL + 1  # [m/s^2]
 _ST_SINCE_EXCITATION = _ST_PREV_LONG_ACCEL + 1  # [s] time since the last excited cycle
 _ST_FZ_FRONT = _ST_SINCE_EXCITATION + 1  # [N] axle vertical load of this cycle (for g(x))
 _ST_FZ_REAR = _ST_FZ_FRONT + 1  # [N]
-_ST_END = _ST_FZ_REAR + 1
+_ST_R2_FRONT = _ST_FZ_REAR + 1  # [-] squared lateral load-transfer ratio of this cycle
+_ST_R2_REAR = _ST_R2_FRONT + 1  # [-]
+_ST_END = _ST_R2_REAR + 1
 # scratch (contents do not matter between cycles)
-_W_A = _ST_END  # [N_X * (N_X + N_Y)] matrix to triangularise
+_W_A = _ST_END  # [N_X * (N_X + N_Y)] matrix to triangularise (K in its last N_Y columns)
 _W_SYX = _W_A + N_X * (N_X + N_Y)  # [N_Y * N_X] divided differences of g (48)
-_W_PYI = _W_SYX + N_Y * N_X  # [N_Y * N_Y] inverse of P_y (47)
-_W_YSTD = _W_PYI + N_Y * N_Y  # [N_Y] measurement noise std
-_W_NU = _W_YSTD + N_Y  # [N_Y] innovation
-_W_XP = _W_NU + N_Y  # [N_X] perturbed state
-_W_FP = _W_SYX  # [N_X] f at +h (time update only: shares _W_SYX)
+_W_FP = _W_SYX  # [N_X] f at +h, then f(x_hat) (time update only: shares _W_SYX)
 _W_FM = _W_SYX + N_X  # [N_X] f at -h (time update only)
-_W_XBAR = _W_XP + N_X  # [N_X] a priori state (42)
-_W_V = _W_XBAR + N_X  # [N_X + N_Y] Householder vector
-_W_END = _W_V + N_X + N_Y
+_W_V = _W_SYX  # [N_X + N_Y] Householder / Givens vector (after _W_SYX is consumed)
+_W_XP = _W_SYX + N_Y * N_X  # [N_X] perturbed state
+_W_END = _W_XP + N_X
 assert _W_END <= ROBUST_STATE_SIZE
+assert N_X + N_Y <= N_Y * N_X
 
 
 @njit(cache=True)
@@ -162,10 +164,20 @@ def _transition(params, buf, x0, out0, vx, delta, yaw_accel, lat_accel, long_acc
     buf[out0 + X_YAW_RATE] = yaw_rate + dt * yaw_accel  # (2)/(5) with the measured forces
     buf[out0 + X_ALPHA_F] = buf[x0 + X_ALPHA_F] + lag_gain * (alpha_front - buf[x0 + X_ALPHA_F])
     buf[out0 + X_ALPHA_R] = buf[x0 + X_ALPHA_R] + lag_gain * (alpha_rear - buf[x0 + X_ALPHA_R])
-    buf[out0 + X_LN_CF] = buf[x0 + X_LN_CF]  # random walk replacing (30)
-    buf[out0 + X_LN_CR] = buf[x0 + X_LN_CR]
+    for i in range(X_LN_CF, N_X):  # random walks (30), the gyro bias and the tire-shape coefficients
+        if i != X_GYRO_BIAS:
+            buf[out0 + i] = buf[x0 + i]
     buf[out0 + X_GYRO_BIAS] = buf[x0 + X_GYRO_BIAS]
-    buf[out0 + X_CURVATURE] = buf[x0 + X_CURVATURE]
+
+
+@njit(cache=True)
+def _axle_stiffness(log_stiffness, load_sensitivity, load_transfer2):
+    """Mean per-tire stiffness of an axle [N/rad] at its current left/right load split.
+
+    A concave C(F_z) loses stiffness on the axle average as the load moves to one side:
+    C = C_0 (1 - q r^2), the second-order term of any smooth C(F_z) (r = load-transfer ratio).
+    """
+    return math.exp(log_stiffness) * (1.0 - load_sensitivity * load_transfer2)
 
 
 @njit(cache=True)
@@ -181,12 +193,16 @@ def _tire_curve(stiffness, slip, curvature, axle_load):
 
 
 @njit(cache=True)
-def _observation(buf, x0, front_load, rear_load):
+def _observation(state, x0):
     """g(x) of (32): the gyro and the tire model on the lagged slip angles [rad/s, N, N]."""
-    gyro = buf[x0 + X_YAW_RATE] + buf[x0 + X_GYRO_BIAS]
-    curvature = buf[x0 + X_CURVATURE]
-    front = _tire_curve(math.exp(buf[x0 + X_LN_CF]), buf[x0 + X_ALPHA_F], curvature, front_load)
-    rear = _tire_curve(math.exp(buf[x0 + X_LN_CR]), buf[x0 + X_ALPHA_R], curvature, rear_load)
+    r0 = ROBUST_STATE_OFFSET
+    gyro = state[x0 + X_YAW_RATE] + state[x0 + X_GYRO_BIAS]
+    curvature = state[x0 + X_CURVATURE]
+    sensitivity = state[x0 + X_LOAD_SENSITIVITY]
+    front_c = _axle_stiffness(state[x0 + X_LN_CF], sensitivity, state[r0 + _ST_R2_FRONT])
+    rear_c = _axle_stiffness(state[x0 + X_LN_CR], sensitivity, state[r0 + _ST_R2_REAR])
+    front = _tire_curve(front_c, state[x0 + X_ALPHA_F], curvature, state[r0 + _ST_FZ_FRONT])
+    rear = _tire_curve(rear_c, state[x0 + X_ALPHA_R], curvature, state[r0 + _ST_FZ_REAR])
     return gyro, front, rear
 
 
@@ -208,34 +224,52 @@ def robust_reset(params, state):
     log_init = math.log(params[P.STIFFNESS_INIT])
     state[r0 + _ST_X + X_LN_CF] = log_init
     state[r0 + _ST_X + X_LN_CR] = log_init
+    state[r0 + _ST_X + X_CURVATURE] = params[_CURVATURE_INIT_SLOT]
     beta_std = params[P.DD1_P0_BETA]
     stiffness_std = params[P.ROBUST_P0_STIFFNESS_REL]
-    yaw_std = 10.0 * params[P.DD1_R_YAW_RATE]
-    state[r0 + _ST_X + X_CURVATURE] = params[_CURVATURE_INIT_SLOT]
-    stds = (beta_std, yaw_std, beta_std, beta_std, stiffness_std, stiffness_std, params[P.ROBUST_P0_GYRO_BIAS],
-            params[_CURVATURE_STD_SLOT])
+    shape_std = params[_SHAPE_STD_SLOT]
+    stds = (beta_std, 10.0 * params[P.DD1_R_YAW_RATE], beta_std, beta_std, stiffness_std, stiffness_std,
+            params[P.ROBUST_P0_GYRO_BIAS], shape_std, shape_std)
     _set_diagonal_sqrt(state, stds)
     state[r0 + _ST_INITIALISED] = 1.0
     state[r0 + _ST_SINCE_EXCITATION] = 1.0e9
+    state[r0 + _ST_FZ_FRONT] = AXLE_LOAD_FLOOR
+    state[r0 + _ST_FZ_REAR] = AXLE_LOAD_FLOOR
+
+
+@njit(cache=True)
+def _covariance(state, i, j):
+    """P[i, j] from the lower-triangular square root."""
+    s0 = ROBUST_STATE_OFFSET + _ST_S
+    total = 0.0
+    for k in range(min(i, j) + 1):
+        total += state[s0 + i * N_X + k] * state[s0 + j * N_X + k]
+    return total
 
 
 @njit(cache=True)
 def _variance(state, i):
-    base = ROBUST_STATE_OFFSET + _ST_S + i * N_X
-    total = 0.0
-    for j in range(i + 1):
-        total += state[base + j] * state[base + j]
-    return total
+    return _covariance(state, i, i)
+
+
+@njit(cache=True)
+def _axle_output(state, log_index, load_transfer2):
+    """Published stiffness [N/rad] of an axle and its relative std (first order in ln C_0 and q)."""
+    x0 = ROBUST_STATE_OFFSET + _ST_X
+    sensitivity = state[x0 + X_LOAD_SENSITIVITY]
+    value = _axle_stiffness(state[x0 + log_index], sensitivity, load_transfer2)
+    dq = -load_transfer2 / (1.0 - sensitivity * load_transfer2)  # d ln C / d q
+    rel_var = _variance(state, log_index) + 2.0 * dq * _covariance(state, log_index, X_LOAD_SENSITIVITY) + \
+        dq * dq * _variance(state, X_LOAD_SENSITIVITY)
+    return value, math.sqrt(max(rel_var, 0.0))
 
 
 @njit(cache=True)
 def _write_outputs(params, state, outputs, front_ok, rear_ok, moving):
     """CF, CR, their std and validity; BETA_RAW, BETA_STD, BETA_VALID from the filter state."""
     r0 = ROBUST_STATE_OFFSET
-    front = math.exp(state[r0 + _ST_X + X_LN_CF])
-    rear = math.exp(state[r0 + _ST_X + X_LN_CR])
-    front_rel_std = math.sqrt(_variance(state, X_LN_CF))
-    rear_rel_std = math.sqrt(_variance(state, X_LN_CR))
+    front, front_rel_std = _axle_output(state, X_LN_CF, state[r0 + _ST_R2_FRONT])
+    rear, rear_rel_std = _axle_output(state, X_LN_CR, state[r0 + _ST_R2_REAR])
     beta_std = math.sqrt(_variance(state, X_BETA))
     outputs[OUT.CF] = front
     outputs[OUT.CR] = rear
@@ -251,12 +285,22 @@ def _write_outputs(params, state, outputs, front_ok, rear_ok, moving):
 
 
 @njit(cache=True)
+def _load_transfer2(left, right):
+    """Squared lateral load-transfer ratio ((F_z,l - F_z,r) / (F_z,l + F_z,r))^2 of an axle [-]."""
+    left = max(left, 0.0)
+    right = max(right, 0.0)
+    total = max(left + right, AXLE_LOAD_FLOOR)
+    ratio = min((left - right) / total, 1.0)
+    return ratio * ratio
+
+
+@njit(cache=True)
 def robust_update(params, inputs, state, outputs):
     """One cycle of the joint DD1 filter (outputs VX, STEER_ANGLE, FX_*, YAW_MOMENT already filled).
 
     Time update (42)-(45) from the previous cycle's inputs, then the measurement update (34)-(40), (46)-(50)
-    with this cycle's axle lateral forces. Writes CF, CR, CF_STD, CR_STD, CF_VALID, CR_VALID, BETA_RAW,
-    BETA_STD, BETA_VALID.
+    with this cycle's gyro and axle lateral forces. Writes CF, CR, CF_STD, CR_STD, CF_VALID, CR_VALID,
+    BETA_RAW, BETA_STD, BETA_VALID.
     """
     r0 = ROBUST_STATE_OFFSET
     if state[r0 + _ST_INITIALISED] != 1.0:
@@ -281,8 +325,12 @@ def robust_update(params, inputs, state, outputs):
     fy_front = inputs[IN.FY_FL] + inputs[IN.FY_FR]  # wheel frame
     fy_rear = inputs[IN.FY_RL] + inputs[IN.FY_RR]
     fx_front = outputs[OUT.FX_FL] + outputs[OUT.FX_FR]
-    state[r0 + _ST_FZ_FRONT] = max(inputs[IN.FZ_FL] + inputs[IN.FZ_FR], AXLE_LOAD_FLOOR)
-    state[r0 + _ST_FZ_REAR] = max(inputs[IN.FZ_RL] + inputs[IN.FZ_RR], AXLE_LOAD_FLOOR)
+    if front_ok:
+        state[r0 + _ST_FZ_FRONT] = max(inputs[IN.FZ_FL] + inputs[IN.FZ_FR], AXLE_LOAD_FLOOR)
+        state[r0 + _ST_R2_FRONT] = _load_transfer2(inputs[IN.FZ_FL], inputs[IN.FZ_FR])
+    if rear_ok:
+        state[r0 + _ST_FZ_REAR] = max(inputs[IN.FZ_RL] + inputs[IN.FZ_RR], AXLE_LOAD_FLOOR)
+        state[r0 + _ST_R2_REAR] = _load_transfer2(inputs[IN.FZ_RL], inputs[IN.FZ_RR])
     front_body = fy_front * math.cos(delta) + fx_front * math.sin(delta)  # front axle force on the body, y
     if front_ok and rear_ok:
         lat_accel = (front_body + fy_rear) / mass  # (1)
@@ -295,7 +343,8 @@ def robust_update(params, inputs, state, outputs):
     if state[r0 + _ST_HAVE_PREV] == 1.0:
         # inputs at the midpoint of the step (mean of the previous and this cycle): second-order accurate
         _time_update(params, state, 0.5 * (state[r0 + _ST_PREV_VX] + vx),
-                     0.5 * (state[r0 + _ST_PREV_DELTA] + delta), 0.5 * (state[r0 + _ST_PREV_YAW_ACCEL] + yaw_accel),
+                     0.5 * (state[r0 + _ST_PREV_DELTA] + delta),
+                     0.5 * (state[r0 + _ST_PREV_YAW_ACCEL] + yaw_accel),
                      0.5 * (state[r0 + _ST_PREV_LAT_ACCEL] + lat_accel),
                      0.5 * (state[r0 + _ST_PREV_LONG_ACCEL] + inputs[IN.LONG_ACCEL]), dt, front_ok and rear_ok)
         excited = abs(delta) > params[P.GATE_STEER] or \
@@ -327,10 +376,8 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
     xp = r0 + _W_XP
     fp = r0 + _W_FP
     fm = r0 + _W_FM
-    xbar = r0 + _W_XBAR
     h = DIVIDED_DIFFERENCE_STEP
-    cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added by rank-one updates
-    _transition(params, state, x0, xbar, vx, delta, yaw_accel, lat_accel, long_accel, dt)  # (42)
+    cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added by rank-one updates below
     for j in range(N_X):  # (44): column j from the j-th column of S_x
         for i in range(N_X):
             state[xp + i] = state[x0 + i] + h * state[s0 + i * N_X + j]
@@ -340,18 +387,19 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
         _transition(params, state, xp, fm, vx, delta, yaw_accel, lat_accel, long_accel, dt)
         for i in range(N_X):
             state[a0 + i * cols + j] = (state[fp + i] - state[fm + i]) / (2.0 * h)
+    _transition(params, state, x0, fp, vx, delta, yaw_accel, lat_accel, long_accel, dt)  # (42)
+    for i in range(N_X):
+        state[x0 + i] = state[fp + i]
     _triangularise(state, a0, N_X, cols, r0 + _W_V)
     for i in range(N_X):
-        state[x0 + i] = state[xbar + i]
         for j in range(N_X):
             state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
     # (45): additive process noise, S_v diagonal: model-error densities plus the sensor noise that the
     # kinematics integrate (four tires of force noise) and that the steering puts into the front slip.
     sqrt_dt = math.sqrt(dt)
     mass = params[P.MASS]
-    rel = params[P.ROBUST_R_FORCE_REL]
-    tire_abs = params[P.ROBUST_R_FORCE_ABS]
-    axle_force_noise = math.sqrt(2.0) * tire_abs + rel * abs(lat_accel) * mass * 0.5  # [N] per axle
+    axle_force_noise = math.sqrt(2.0) * params[P.ROBUST_R_FORCE_ABS] + \
+        params[P.ROBUST_R_FORCE_REL] * abs(lat_accel) * mass * 0.5  # [N] per axle
     beta_rate_noise = math.sqrt(2.0) * axle_force_noise / (mass * vx)
     beta_std = math.sqrt(params[P.ROBUST_Q_BETA] ** 2 * dt + (dt * beta_rate_noise) ** 2)
     if forces_ok:
@@ -363,7 +411,7 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
     lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
     stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
     stiffness_cap2 = params[P.ROBUST_P0_STIFFNESS_REL] ** 2
-    curvature_cap2 = params[_CURVATURE_STD_SLOT] ** 2
+    shape_std = params[_SHAPE_STD_SLOT]
     _add_process_noise(state, X_BETA, beta_std)
     _add_process_noise(state, X_YAW_RATE, yaw_std)
     _add_process_noise(state, X_ALPHA_F, lag_gain * params[_STEER_NOISE_SLOT])
@@ -372,8 +420,9 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
     if _variance(state, X_LN_CR) < stiffness_cap2:
         _add_process_noise(state, X_LN_CR, stiffness_walk)
     _add_process_noise(state, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
-    if _variance(state, X_CURVATURE) < curvature_cap2:
-        _add_process_noise(state, X_CURVATURE, stiffness_walk * params[_CURVATURE_STD_SLOT])
+    for i in (X_CURVATURE, X_LOAD_SENSITIVITY):  # the tire shape may change with the road
+        if _variance(state, i) < shape_std * shape_std:
+            _add_process_noise(state, i, shape_std * sqrt_dt)
 
 
 @njit(cache=True)
@@ -408,9 +457,8 @@ def _axle_force_std(params, inputs, predicted, fl, fr, zl, zr):
     """
     tire_std = params[P.ROBUST_R_FORCE_REL] * 0.5 * abs(predicted) + params[P.ROBUST_R_FORCE_ABS]
     mu = params[P.FRICTION_COEFFICIENT]
-    floor = 100.0  # [N] vertical load below which a tire counts as fully used (wheel lift)
-    use_l = abs(inputs[fl]) / (mu * max(inputs[zl], floor))
-    use_r = abs(inputs[fr]) / (mu * max(inputs[zr], floor))
+    use_l = abs(inputs[fl]) / (mu * max(inputs[zl], TIRE_LOAD_FLOOR))
+    use_r = abs(inputs[fr]) / (mu * max(inputs[zr], TIRE_LOAD_FLOOR))
     ratio = max(use_l, use_r) / params[P.ROBUST_FRICTION_UTILISATION]
     inflation = 1.0 + ratio ** 4
     return math.sqrt(2.0) * tire_std * inflation
@@ -425,37 +473,32 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
     s0 = r0 + _ST_S
     a0 = r0 + _W_A
     syx = r0 + _W_SYX
-    pyi = r0 + _W_PYI
-    ystd = r0 + _W_YSTD
-    nu = r0 + _W_NU
     xp = r0 + _W_XP
     cols = N_X + N_Y  # A = [S_bar - K S_yx, K S_w]; K is kept in its last N_Y columns until then
     h = DIVIDED_DIFFERENCE_STEP
-    front_load = state[r0 + _ST_FZ_FRONT]
-    rear_load = state[r0 + _ST_FZ_REAR]
-    predicted_gyro, predicted_front, predicted_rear = _observation(state, x0, front_load, rear_load)  # (46)
-    state[ystd + Y_GYRO] = params[P.DD1_R_YAW_RATE]
-    state[ystd + Y_FRONT] = _axle_force_std(params, inputs, predicted_front, IN.FY_FL, IN.FY_FR, IN.FZ_FL,
-                                            IN.FZ_FR) if front_ok else INVALID_FORCE_STD
-    state[ystd + Y_REAR] = _axle_force_std(params, inputs, predicted_rear, IN.FY_RL, IN.FY_RR, IN.FZ_RL,
-                                           IN.FZ_RR) if rear_ok else INVALID_FORCE_STD
-    state[nu + Y_GYRO] = gyro - predicted_gyro
-    state[nu + Y_FRONT] = fy_front - predicted_front if front_ok else 0.0
-    state[nu + Y_REAR] = fy_rear - predicted_rear if rear_ok else 0.0
+    predicted_gyro, predicted_front, predicted_rear = _observation(state, x0)  # (46)
+    std_gyro = params[P.DD1_R_YAW_RATE]
+    std_front = _axle_force_std(params, inputs, predicted_front, IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR) \
+        if front_ok else INVALID_FORCE_STD
+    std_rear = _axle_force_std(params, inputs, predicted_rear, IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR) \
+        if rear_ok else INVALID_FORCE_STD
+    nu_gyro = gyro - predicted_gyro
+    nu_front = fy_front - predicted_front if front_ok else 0.0
+    nu_rear = fy_rear - predicted_rear if rear_ok else 0.0
     for j in range(N_X):  # (48), both evaluations at the a priori x_bar (erratum of (48))
         for i in range(N_X):
             state[xp + i] = state[x0 + i] + h * state[s0 + i * N_X + j]
-        gyro_p, front_p, rear_p = _observation(state, xp, front_load, rear_load)
+        gyro_p, front_p, rear_p = _observation(state, xp)
         for i in range(N_X):
             state[xp + i] = state[x0 + i] - h * state[s0 + i * N_X + j]
-        gyro_m, front_m, rear_m = _observation(state, xp, front_load, rear_load)
+        gyro_m, front_m, rear_m = _observation(state, xp)
         state[syx + Y_GYRO * N_X + j] = (gyro_p - gyro_m) / (2.0 * h)
         state[syx + Y_FRONT * N_X + j] = (front_p - front_m) / (2.0 * h)
         state[syx + Y_REAR * N_X + j] = (rear_p - rear_m) / (2.0 * h)
     # (47): P_y = S_yx S_yx^T + S_w S_w^T (3 x 3 symmetric, inverted in closed form by cofactors)
-    p00 = state[ystd] ** 2
-    p11 = state[ystd + 1] ** 2
-    p22 = state[ystd + 2] ** 2
+    p00 = std_gyro * std_gyro
+    p11 = std_front * std_front
+    p22 = std_rear * std_rear
     p01 = 0.0
     p02 = 0.0
     p12 = 0.0
@@ -473,15 +516,12 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
     c01 = p02 * p12 - p01 * p22
     c02 = p01 * p12 - p02 * p11
     det = p00 * c00 + p01 * c01 + p02 * c02
-    state[pyi + 0] = c00 / det
-    state[pyi + 1] = c01 / det
-    state[pyi + 2] = c02 / det
-    state[pyi + 4] = (p00 * p22 - p02 * p02) / det
-    state[pyi + 5] = (p01 * p02 - p00 * p12) / det
-    state[pyi + 8] = (p00 * p11 - p01 * p01) / det
-    state[pyi + 3] = state[pyi + 1]
-    state[pyi + 6] = state[pyi + 2]
-    state[pyi + 7] = state[pyi + 5]
+    i00 = c00 / det
+    i01 = c01 / det
+    i02 = c02 / det
+    i11 = (p00 * p22 - p02 * p02) / det
+    i12 = (p01 * p02 - p00 * p12) / det
+    i22 = (p00 * p11 - p01 * p01) / det
     # (50) P_xy = S_x S_yx^T, then (35) K = P_xy P_y^-1, into the last N_Y columns of A
     for i in range(N_X):
         pxy0 = 0.0
@@ -492,35 +532,37 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
             pxy0 += sij * state[syx + j]
             pxy1 += sij * state[syx + N_X + j]
             pxy2 += sij * state[syx + 2 * N_X + j]
-        for m in range(N_Y):
-            state[a0 + i * cols + N_X + m] = pxy0 * state[pyi + m] + pxy1 * state[pyi + N_Y + m] + \
-                pxy2 * state[pyi + 2 * N_Y + m]
-    # excitation gate: without it the stiffness (and curvature) rows of K are zero, the values hold
+        state[a0 + i * cols + N_X + Y_GYRO] = pxy0 * i00 + pxy1 * i01 + pxy2 * i02
+        state[a0 + i * cols + N_X + Y_FRONT] = pxy0 * i01 + pxy1 * i11 + pxy2 * i12
+        state[a0 + i * cols + N_X + Y_REAR] = pxy0 * i02 + pxy1 * i12 + pxy2 * i22
+    # excitation gate: without it the stiffness (and tire-shape) rows of K are zero, the values hold
     for m in range(N_Y):
         if not update_front_stiffness:
             state[a0 + X_LN_CF * cols + N_X + m] = 0.0
         if not update_rear_stiffness:
             state[a0 + X_LN_CR * cols + N_X + m] = 0.0
-        if not (update_front_stiffness or update_rear_stiffness):
+        if not (update_front_stiffness and update_rear_stiffness):
             state[a0 + X_CURVATURE * cols + N_X + m] = 0.0
+            state[a0 + X_LOAD_SENSITIVITY * cols + N_X + m] = 0.0
     # (34)
     for i in range(N_X):
-        for m in range(N_Y):
-            state[x0 + i] += state[a0 + i * cols + N_X + m] * state[nu + m]
+        k = a0 + i * cols + N_X
+        state[x0 + i] += state[k + Y_GYRO] * nu_gyro + state[k + Y_FRONT] * nu_front + state[k + Y_REAR] * nu_rear
     log_min = math.log(params[P.STIFFNESS_MIN])
     log_max = math.log(params[P.STIFFNESS_MAX])
     state[x0 + X_LN_CF] = min(max(state[x0 + X_LN_CF], log_min), log_max)
     state[x0 + X_LN_CR] = min(max(state[x0 + X_LN_CR], log_min), log_max)
     state[x0 + X_CURVATURE] = min(max(state[x0 + X_CURVATURE], 0.0), CURVATURE_MAX)
+    state[x0 + X_LOAD_SENSITIVITY] = min(max(state[x0 + X_LOAD_SENSITIVITY], 0.0), LOAD_SENSITIVITY_MAX)
     # (40) in square-root Joseph form: S_hat = tria([S_bar - K S_yx, K S_w]) (valid for the gated K too)
     for i in range(N_X):
+        k = a0 + i * cols + N_X
         for j in range(N_X):
-            total = state[s0 + i * N_X + j]
-            for m in range(N_Y):
-                total -= state[a0 + i * cols + N_X + m] * state[syx + m * N_X + j]
-            state[a0 + i * cols + j] = total
-        for m in range(N_Y):
-            state[a0 + i * cols + N_X + m] *= state[ystd + m]
+            state[a0 + i * cols + j] = state[s0 + i * N_X + j] - state[k + Y_GYRO] * state[syx + j] - \
+                state[k + Y_FRONT] * state[syx + N_X + j] - state[k + Y_REAR] * state[syx + 2 * N_X + j]
+        state[k + Y_GYRO] *= std_gyro
+        state[k + Y_FRONT] *= std_front
+        state[k + Y_REAR] *= std_rear
     _triangularise(state, a0, N_X, cols, r0 + _W_V)
     for i in range(N_X):
         for j in range(N_X):
@@ -531,8 +573,8 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
 def robust_restore(params, state, front_stiffness, rear_stiffness, front_variance, rear_variance):
     """Use a persisted C_f, C_r [N/rad] with variances [(N/rad)^2] as the prior (cross-correlations cleared).
 
-    Non-finite values keep the current estimate; stiffness is clamped to [STIFFNESS_MIN, STIFFNESS_MAX] and
-    its relative std to at most ROBUST_P0_STIFFNESS_REL.
+    The values are taken as the equal-load stiffness C_0. Non-finite values keep the current estimate;
+    stiffness is clamped to [STIFFNESS_MIN, STIFFNESS_MAX], its relative std to ROBUST_P0_STIFFNESS_REL.
     """
     r0 = ROBUST_STATE_OFFSET
     if state[r0 + _ST_INITIALISED] != 1.0:
@@ -552,7 +594,8 @@ def robust_restore(params, state, front_stiffness, rear_stiffness, front_varianc
         rear_rel = min(math.sqrt(rear_variance) / rear, cap)
     stds = (math.sqrt(_variance(state, X_BETA)), math.sqrt(_variance(state, X_YAW_RATE)),
             math.sqrt(_variance(state, X_ALPHA_F)), math.sqrt(_variance(state, X_ALPHA_R)), front_rel, rear_rel,
-            math.sqrt(_variance(state, X_GYRO_BIAS)), math.sqrt(_variance(state, X_CURVATURE)))
+            math.sqrt(_variance(state, X_GYRO_BIAS)), math.sqrt(_variance(state, X_CURVATURE)),
+            math.sqrt(_variance(state, X_LOAD_SENSITIVITY)))
     _set_diagonal_sqrt(state, stds)
     state[r0 + _ST_X + X_LN_CF] = math.log(front)
     state[r0 + _ST_X + X_LN_CR] = math.log(rear)
