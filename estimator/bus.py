@@ -81,8 +81,13 @@ class CanLink:
         if self._bus is None and self._clock() >= self._retry_at:
             self.open()
 
-    def drain(self, sink: Callable[[can.Message], None], limit: int) -> int:
-        """Hand every queued message (at most limit) to sink; returns the count."""
+    def drain(self, sink: Callable[[can.Message], None], limit: int,
+              on_error: Callable[[can.Message], None] | None = None) -> int:
+        """Hand every queued message (at most limit) to sink; returns the count.
+
+        An exception raised by sink for one message goes to on_error(message) (called inside the except
+        block, so it can log the traceback) and the drain goes on; without on_error it propagates.
+        """
         bus = self._bus
         if bus is None:
             return 0
@@ -97,7 +102,12 @@ class CanLink:
                 if input_ids is not None and not message.is_error_frame and (
                         message.is_extended_id or message.arbitration_id not in input_ids):
                     continue  # what the kernel filter would have dropped
-                sink(message)
+                try:
+                    sink(message)
+                except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
+                    if on_error is None:
+                        raise
+                    on_error(message)
         except (can.CanError, OSError) as exc:
             self._fault("receive", exc)
         return count

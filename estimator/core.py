@@ -11,6 +11,7 @@ EST_STIFFNESS, EST_SIDESLIP and EST_STATUS with COUNTER (+1 mod 16) and CHECKSUM
 from __future__ import annotations
 
 import math
+from array import array
 from enum import IntEnum, unique
 
 import numpy as np
@@ -62,6 +63,7 @@ class CNT(IntEnum):
 
 
 N_COUNTERS = len(CNT)
+_EXTENDED, _FD, _ERROR, _REMOTE = int(FLAG.EXTENDED), int(FLAG.FD), int(FLAG.ERROR), int(FLAG.REMOTE)
 
 
 @unique
@@ -276,12 +278,17 @@ class Estimator:
         self._values = np.zeros(MAX_SIGNALS)
         self._in_range = np.zeros(MAX_SIGNALS)
         self._out_data = np.zeros((n_out, FRAME_LENGTH), dtype=np.uint8)
-        # the frame queue of the current cycle: fixed arrays, the data bytes written through a bytearray view
-        self._q_t = np.zeros(QUEUE_CAPACITY)
-        self._q_id = np.zeros(QUEUE_CAPACITY, dtype=np.int64)
-        self._q_dlc = np.zeros(QUEUE_CAPACITY, dtype=np.int64)
-        self._q_flags = np.zeros(QUEUE_CAPACITY, dtype=np.int64)
+        # the frame queue of the current cycle: stdlib arrays (cheap item writes from Python) seen by the
+        # kernel through zero-copy numpy views
+        self._a_t = array("d", bytes(8 * QUEUE_CAPACITY))
+        self._a_id = array("q", bytes(8 * QUEUE_CAPACITY))
+        self._a_dlc = array("q", bytes(8 * QUEUE_CAPACITY))
+        self._a_flags = array("q", bytes(8 * QUEUE_CAPACITY))
         self._q_bytes = bytearray(QUEUE_CAPACITY * FRAME_LENGTH)
+        self._q_t = np.frombuffer(self._a_t, dtype=np.float64)
+        self._q_id = np.frombuffer(self._a_id, dtype=np.int64)
+        self._q_dlc = np.frombuffer(self._a_dlc, dtype=np.int64)
+        self._q_flags = np.frombuffer(self._a_flags, dtype=np.int64)
         self._q_data = np.frombuffer(self._q_bytes, dtype=np.uint8).reshape(QUEUE_CAPACITY, FRAME_LENGTH)
         self._queued = 0
         self._timeout_mask = (1 << n_in) - 1
@@ -297,16 +304,40 @@ class Estimator:
         if n >= QUEUE_CAPACITY:
             self._counters[CNT.DROPPED_FRAMES] += 1
             return
+        self._a_t[n] = t
+        self._a_id[n] = arbitration_id
         length = len(data)
-        self._q_t[n] = t
-        self._q_id[n] = arbitration_id
-        self._q_dlc[n] = length
-        self._q_flags[n] = (FLAG.EXTENDED * is_extended) | (FLAG.FD * is_fd) | (FLAG.ERROR * is_error) \
-            | (FLAG.REMOTE * is_remote)
+        self._a_dlc[n] = length
+        self._a_flags[n] = ((_EXTENDED if is_extended else 0) | (_FD if is_fd else 0)
+                            | (_ERROR if is_error else 0) | (_REMOTE if is_remote else 0))
+        offset = n * FRAME_LENGTH
         if length >= FRAME_LENGTH:
-            self._q_bytes[n * FRAME_LENGTH:(n + 1) * FRAME_LENGTH] = data[:FRAME_LENGTH]
+            self._q_bytes[offset:offset + FRAME_LENGTH] = data[:FRAME_LENGTH]
         else:
-            self._q_bytes[n * FRAME_LENGTH:(n + 1) * FRAME_LENGTH] = bytes(data).ljust(FRAME_LENGTH, b"\0")
+            self._q_bytes[offset:offset + FRAME_LENGTH] = bytes(data).ljust(FRAME_LENGTH, b"\0")
+        self._queued = n + 1
+
+    def handle_message(self, t: float, message) -> None:
+        """Queue one python-can Message (duck-typed: arbitration_id, data, is_* flags); same as handle_frame."""
+        n = self._queued
+        if n >= QUEUE_CAPACITY:
+            self._counters[CNT.DROPPED_FRAMES] += 1
+            return
+        data = message.data
+        self._a_t[n] = t
+        self._a_id[n] = message.arbitration_id
+        length = len(data)
+        self._a_dlc[n] = length
+        self._a_flags[n] = ((_EXTENDED if message.is_extended_id else 0) | (_FD if message.is_fd else 0)
+                            | (_ERROR if message.is_error_frame else 0)
+                            | (_REMOTE if message.is_remote_frame else 0))
+        offset = n * FRAME_LENGTH
+        if length == FRAME_LENGTH:
+            self._q_bytes[offset:offset + FRAME_LENGTH] = data
+        elif length > FRAME_LENGTH:
+            self._q_bytes[offset:offset + FRAME_LENGTH] = data[:FRAME_LENGTH]
+        else:
+            self._q_bytes[offset:offset + FRAME_LENGTH] = bytes(data).ljust(FRAME_LENGTH, b"\0")
         self._queued = n + 1
 
     def run_cycle(self, t: float) -> list[tuple[int, bytes]]:

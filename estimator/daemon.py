@@ -9,6 +9,7 @@ caused it and the loop goes on. SIGTERM/SIGINT: STOPPING=1, the learned stiffnes
 from __future__ import annotations
 
 import ctypes
+import functools
 import logging
 import math
 import signal
@@ -72,6 +73,7 @@ class Daemon:
         self._stop = stop if stop is not None else threading.Event()
         self._saver: threading.Thread | None = None
         self.cycles = 0
+        self.full_cycles = 0
         self.overruns = 0
         self.clock_jumps = 0
         self.cycle_exceptions = 0
@@ -96,14 +98,6 @@ class Daemon:
         next_save += self.config.estimator.save_interval_s
         overruns_at_ping, cycles_at_ping = 0, 0
 
-        def sink(message, estimator=estimator):
-            try:
-                estimator.handle_frame(now, message.arbitration_id, message.data,
-                                       is_extended=message.is_extended_id, is_fd=message.is_fd,
-                                       is_error=message.is_error_frame, is_remote=message.is_remote_frame)
-            except Exception:  # noqa: BLE001 - one unreadable frame must not cost the cycle
-                self._failed(f"frame in cycle {self.cycles}", message)
-
         while not self._stop.is_set() and (max_cycles is None or self.cycles < max_cycles):
             now = clock()
             if now - next_deadline > max(1.0, CLOCK_JUMP_PERIODS * period):
@@ -112,9 +106,8 @@ class Daemon:
                             now - next_deadline)
                 next_deadline = now
                 next_watchdog = min(next_watchdog, now)
-            self._cycle(now, sink)
-            self.cycles += 1
-            if not self.ready and self.cycles_ok():
+            self.cycle(now)
+            if not self.ready and self.full_cycles > 0:
                 self.ready = True
                 notifier.ready(estimator.summary())
                 log.info("ready: %s", estimator.summary())
@@ -147,9 +140,6 @@ class Daemon:
                 self._sleep(delay)
         return self._shutdown()
 
-    def cycles_ok(self) -> bool:
-        """A full cycle ran: frames were drained, the kernel stepped and outputs were produced."""
-        return self.cycles > 0 and self.cycle_exceptions < self.cycles
 
     def _failed(self, what: str, message) -> None:
         """Log an exception with the frame that caused it (the first ones in full, then every 1000th)."""
@@ -158,15 +148,22 @@ class Daemon:
             log.exception("%s failed (%s); continuing [%d so far]", what, _describe(message),
                           self.cycle_exceptions)
 
-    def _cycle(self, now: float, sink) -> None:
+    def _frame_failed(self, message) -> None:
+        self._failed(f"frame in cycle {self.cycles}", message)
+
+    def cycle(self, now: float) -> None:
+        """One full cycle at now [s]: reconnect if due, drain the bus, step, send the EST_* frames."""
         estimator, link = self.estimator, self.link
         link.poll()
         try:
-            link.drain(sink, QUEUE_CAPACITY)
+            link.drain(functools.partial(estimator.handle_message, now), QUEUE_CAPACITY, self._frame_failed)
             frames = estimator.run_cycle(now)
         except Exception:  # noqa: BLE001 - nothing may stop the loop
             self._failed(f"cycle {self.cycles}", None)
+            self.cycles += 1
             return
+        self.cycles += 1
+        self.full_cycles += 1  # frames drained, the kernel stepped, outputs produced
         if link.send(frames):
             estimator.status_sent()
         for _ in range(link.take_new_faults()):

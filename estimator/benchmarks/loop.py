@@ -1,0 +1,230 @@
+"""Daemon-cycle benchmark on python-can's virtual bus, in one process: 15 frames in, 3 frames out per cycle.
+
+Figures (see ``estimator bench``):
+
+* ``cycle_us``: median back-to-back cycle of the real loop body (``Daemon.cycle``: drain 15 frames from the
+  virtual bus, the one jitted estimator call, send 3 frames); the car side sends and drains outside the timing.
+* ``naive_cycle_us``: the same cycle with cantools ``decode_message``/``encode_message``, the library CRC and a
+  Python E2E/timeout check around the same jitted ``cycle_step``.
+* ``cpu_pct_100hz``: CPU time of the loop thread over wall time, paced at 100 Hz (the car's work excluded).
+* ``miss_pct_1khz``: overruns (deadlines missed) per 100 cycles of the real loop paced at 1 kHz.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import statistics
+import time
+
+import can
+import numpy as np
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+from estimator import config as config_module
+from estimator.bus import CanLink
+from estimator.codec import INPUT_CONTRACT, OUTPUT_CONTRACT, STATUS, UNIT_TO_SI, load_codec
+from estimator.core import Estimator
+from estimator.daemon import Daemon, reduce_timer_slack
+from estimator.kernels import step
+from estimator.kernels.slots import FIRST_OK_SLOT, IN, INPUT_MESSAGES, N_INPUTS, N_OUTPUTS, P
+from estimator.sdnotify import Notifier
+
+FRAMES_PER_CYCLE = 15  # the 10 input messages, 5 of them twice (e.g. motors and steering at 200 Hz)
+DOUBLED = ("MOTOR_FL", "MOTOR_FR", "MOTOR_RL", "MOTOR_RR", "STEERING")
+_channels = itertools.count()
+
+
+def _input_batches(codec, n_batches: int = 16) -> list[list[can.Message]]:
+    """Valid E2E-protected frames of steady cornering, FRAMES_PER_CYCLE per batch, counters consecutive."""
+    db = codec.vehicle_db
+    values = {f"MOTOR_{w}": {"MOTOR_TORQUE": 40.0, "MOTOR_CURRENT": 26.0, "WHEEL_SPEED": 83.3}
+              for w in ("FL", "FR", "RL", "RR")}
+    values.update({f"TIRE_{w}": {"FY": 1500.0, "FZ": 2800.0} for w in ("FL", "FR", "RL", "RR")})
+    values["STEERING"] = {"STEER_WHEEL_ANGLE": 30.0}
+    values["IMU"] = {"YAW_RATE": 10.0, "LAT_ACCEL": 4.0, "LONG_ACCEL": 0.1}
+    counters = dict.fromkeys(INPUT_MESSAGES, 0)
+    batches = []
+    for _ in range(n_batches):  # 16 batches: every counter sequence wraps back to where it started
+        batch = []
+        for name in INPUT_MESSAGES + DOUBLED:
+            message = db.get_message_by_name(name)
+            data = bytearray(message.encode({"CHECKSUM": 0, "COUNTER": counters[name], **values[name]}))
+            data[0] = compute_profile2_crc(bytes(data), message.frame_id & 0xFF)
+            counters[name] = (counters[name] + 1) % 16
+            batch.append(can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False))
+        batches.append(batch)
+    assert all(len(b) == FRAMES_PER_CYCLE for b in batches)
+    return batches
+
+
+class _Bench:
+    """A car bus and the daemon's link on one virtual channel."""
+
+    def __init__(self, rate_hz: float = 100.0):
+        self.cfg = config_module.default().with_values("estimator", rate_hz=rate_hz)
+        self.codec = load_codec()
+        channel = f"bench-loop-{next(_channels)}"
+        self.car = can.Bus(interface="virtual", channel=channel)
+        self.link = CanLink("virtual", channel, self.codec.input_ids)
+        self.link.open(required=True)
+        self.estimator = Estimator(self.cfg, self.codec)
+        self.daemon = Daemon(self.cfg, self.estimator, self.link, Notifier({}))
+        self.batches = _input_batches(self.codec)
+        self._next = itertools.cycle(self.batches)
+
+    def feed(self) -> None:
+        for message in next(self._next):
+            self.car.send(message)
+
+    def drain_car(self) -> int:
+        count = 0
+        while self.car.recv(0.0) is not None:
+            count += 1
+        return count
+
+    def close(self) -> None:
+        self.link.close()
+        self.car.shutdown()
+
+
+def _median_us(samples: list[int]) -> float:
+    return statistics.median(samples) / 1000.0
+
+
+def hot_cycle_us(iterations: int) -> float:
+    """Median of Daemon.cycle (drain 15, one jitted call, send 3)."""
+    bench = _Bench()
+    try:
+        samples = []
+        for k in range(iterations + 50):
+            bench.feed()
+            start = time.perf_counter_ns()
+            bench.daemon.cycle(k * 0.01)
+            samples.append(time.perf_counter_ns() - start)
+            if bench.drain_car() != 3:
+                raise RuntimeError("the benchmark cycle did not send its 3 frames")
+        if bench.estimator.status["e2e_errors"] or bench.estimator.status["timeout_mask"]:
+            raise RuntimeError(f"benchmark traffic was not clean: {bench.estimator.summary()}")
+        return _median_us(samples[50:])
+    finally:
+        bench.close()
+
+
+class _NaiveCycle:
+    """The same cycle written with cantools decode_message/encode_message and Python checks."""
+
+    def __init__(self, bench: _Bench):
+        self.bench = bench
+        codec = bench.codec
+        self.vehicle_db, self.estimator_db = codec.vehicle_db, codec.estimator_db
+        self.params = bench.cfg.to_params()
+        self.state = step.new_state(self.params)
+        self.inputs = np.zeros(N_INPUTS)
+        self.outputs = np.zeros(N_OUTPUTS)
+        self.index = {fid: m for m, fid in enumerate(codec.input_ids)}
+        self.contract = {codec.input_ids[m]: INPUT_CONTRACT[name] for m, name in enumerate(INPUT_MESSAGES)}
+        self.last_counter = dict.fromkeys(codec.input_ids, None)
+        self.last_good = dict.fromkeys(codec.input_ids, -math.inf)
+        self.timeouts = codec.timeouts_s(bench.cfg.estimator.timeout_factor)
+        self.out_counter = 0
+        self.last_t = None
+        self.e2e_errors = 0
+
+    def _handle(self, t: float, message: can.Message) -> None:
+        fid = message.arbitration_id
+        data = bytes(message.data)
+        if fid not in self.index or len(data) != 8 or compute_profile2_crc(data, fid & 0xFF) != data[0]:
+            self.e2e_errors += 1
+            return
+        decoded = self.vehicle_db.decode_message(fid, data, decode_choices=False)
+        last = self.last_counter[fid]
+        self.last_counter[fid] = decoded["COUNTER"]
+        if last is not None and (decoded["COUNTER"] - last) % 16 != 1:
+            self.e2e_errors += 1
+            return
+        for signal, slot, _si, *_ok in self.contract[fid]:
+            unit = self.vehicle_db.get_message_by_frame_id(fid).get_signal_by_name(signal).unit
+            self.inputs[slot] = decoded[signal] * UNIT_TO_SI[unit][1]
+        self.last_good[fid] = t
+
+    def cycle(self, t: float) -> None:
+        link = self.bench.link
+        link.drain(lambda message: self._handle(t, message), 4096)
+        for m, fid in enumerate(self.index):
+            self.inputs[FIRST_OK_SLOT + m] = 1.0 if t - self.last_good[fid] <= self.timeouts[m] else 0.0
+        self.inputs[IN.TORQUE_OK_FL:IN.TORQUE_OK_RR + 1] = 1.0
+        self.inputs[IN.DT] = self.params[P.DT] if self.last_t is None else t - self.last_t
+        self.last_t = t
+        step.cycle_step(self.params, self.inputs, self.state, self.outputs)
+        status = {STATUS.MODE: self.params[P.MODE], STATUS.E2E_ERRORS: min(self.e2e_errors, 4095)}
+        frames = []
+        for name, signals in OUTPUT_CONTRACT.items():
+            message = self.estimator_db.get_message_by_name(name)
+            values = {"CHECKSUM": 0, "COUNTER": self.out_counter}
+            for signal, slot, si_unit in signals:
+                sig = message.get_signal_by_name(signal)
+                value = self.outputs[slot] if slot < N_OUTPUTS else status.get(STATUS(slot - N_OUTPUTS), 0.0)
+                value = value / UNIT_TO_SI[sig.unit or ""][1]
+                values[signal] = min(max(value, sig.minimum), sig.maximum)
+            data = bytearray(message.encode(values))
+            data[0] = compute_profile2_crc(bytes(data), message.frame_id & 0xFF)
+            frames.append((message.frame_id, bytes(data)))
+        self.out_counter = (self.out_counter + 1) % 16
+        link.send(frames)
+
+
+def naive_cycle_us(iterations: int) -> float:
+    bench = _Bench()
+    naive = _NaiveCycle(bench)
+    try:
+        samples = []
+        for k in range(iterations + 50):
+            bench.feed()
+            start = time.perf_counter_ns()
+            naive.cycle(k * 0.01)
+            samples.append(time.perf_counter_ns() - start)
+            if bench.drain_car() != 3:
+                raise RuntimeError("the naive cycle did not send its 3 frames")
+        if naive.e2e_errors:
+            raise RuntimeError("naive benchmark traffic was not clean")
+        return _median_us(samples[50:])
+    finally:
+        bench.close()
+
+
+def _paced(rate_hz: float, duration_s: float, feed_every: int) -> tuple[float, float]:
+    """Run the real loop paced at rate_hz; returns (CPU % of the loop's work, missed-deadline %)."""
+    bench = _Bench(rate_hz)
+    excluded = [0.0]
+    calls = itertools.count()
+
+    def sleep(delay: float) -> None:
+        # the car's work (sending the next frames, taking the outputs) is another ECU's: not the loop's CPU
+        start = time.thread_time()
+        if next(calls) % feed_every == 0:
+            bench.feed()
+        bench.drain_car()
+        excluded[0] += time.thread_time() - start
+        time.sleep(max(0.0, delay - (time.thread_time() - start)))
+
+    bench.daemon._sleep = sleep
+    cycles = int(duration_s * rate_hz)
+    try:
+        bench.feed()
+        wall0, cpu0 = time.monotonic(), time.thread_time()
+        bench.daemon.run(max_cycles=cycles)
+        wall, cpu = time.monotonic() - wall0, time.thread_time() - cpu0 - excluded[0]
+        return 100.0 * cpu / wall, 100.0 * bench.daemon.overruns / max(1, bench.daemon.cycles)
+    finally:
+        bench.car.shutdown()
+
+
+def run(quick: bool = False) -> dict:
+    """The loop figures (see the module docstring)."""
+    reduce_timer_slack()
+    Estimator(config_module.default()).run_cycle(0.0)  # load the compiled kernels before timing anything
+    iterations = 300 if quick else 3000
+    cpu_pct, _ = _paced(100.0, 1.0 if quick else 5.0, feed_every=1)
+    _, miss_pct = _paced(1000.0, 1.0 if quick else 5.0, feed_every=10)
+    return {"cycle_us": hot_cycle_us(iterations), "naive_cycle_us": naive_cycle_us(iterations),
+            "cpu_pct_100hz": cpu_pct, "miss_pct_1khz": miss_pct}
