@@ -322,3 +322,24 @@ def test_caches_are_refreshed_when_a_kernel_source_changes():
     stamp.write_text("digest of older sources\n")
     assert step.refresh_stale_caches([tiny], stamp.name) is True
     stamp.unlink()
+
+
+@pytest.mark.parametrize("mode", [Mode.PAPER, Mode.COUPLED, Mode.ROBUST])
+def test_beta_is_the_lowpass_51_of_beta_raw_and_holds_while_invalid(mode):
+    params = config.default_params(mode)
+    rows, _ = simulate_single_track(params, 42000.0, 55000.0, 25.0, 6.0)
+    rows[300:320, IN.IMU_OK] = 0.0  # a gyro timeout in the middle
+    out, _ = _run(params, rows)
+    assert np.all(np.isfinite(out))
+    time_constant = params[P.BETA_LPF_TIME_CONSTANT]
+    valid = out[:, OUT.BETA_VALID] == 1.0
+    assert valid.sum() > 200
+    for k in range(1, rows.shape[0]):
+        if valid[k]:
+            expected = (DT * out[k, OUT.BETA_RAW] + time_constant * out[k - 1, OUT.BETA]) / (time_constant + DT)
+            assert out[k, OUT.BETA] == pytest.approx(expected, rel=1e-12, abs=1e-15)
+        else:
+            assert out[k, OUT.BETA] == out[k - 1, OUT.BETA]
+    assert np.all(out[:, OUT.CONVERGED] == out[:, OUT.CF_VALID] * out[:, OUT.CR_VALID] * out[:, OUT.BETA_VALID])
+    if mode != Mode.ROBUST:
+        assert np.all(out[300:320, OUT.BETA_VALID] == 0.0)
