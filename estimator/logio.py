@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import zlib
 from collections import Counter
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +32,7 @@ FLAG_ERROR = 4  # error frame
 FLAG_FD = 8  # CAN FD frame
 FLAG_WRONG_DLC = 16  # length differs from the one expected for this ID (kept, reported, counted)
 
+PROGRESS_EVERY = (1 << 16) - 1  # progress callbacks every 65536 lines / frames
 MAX_DATA = 8  # bytes kept per frame (classic CAN); longer FD payloads are cut to this and reported
 PROBLEM_KINDS = ("corrupt", "truncated", "wrong_dlc")
 
@@ -192,10 +193,12 @@ def _parse_candump_line(text: str) -> tuple[float, str, int, bytes, int, int]:
     return timestamp, channel, raw_id, payload, len(payload), flags
 
 
-def _read_candump(text: str, out: _Collector) -> None:
+def _read_candump(text: str, out: _Collector, progress: Callable[[float], None] | None) -> None:
     lines = text.split("\n")
     unterminated = len(lines) - 1  # index of the text after the last newline ("" if the file ends in one)
     for index, raw in enumerate(lines):
+        if progress is not None and not index & PROGRESS_EVERY:
+            progress(index / len(lines))
         line = raw.strip()
         if not line:
             continue
@@ -343,10 +346,11 @@ def log_format(path: str | Path) -> tuple[str, bool]:
 
 
 def read_log(path: str | Path, *, expected_dlc: Mapping[int, int] | None = None,
-             max_reported: int = 20) -> FrameLog:
+             max_reported: int = 20, progress: Callable[[float], None] | None = None) -> FrameLog:
     """Read a CAN log of any python-can format into arrays.
 
     ``expected_dlc`` maps arbitration IDs to their DBC length; other lengths are reported as wrong DLC.
+    ``progress(fraction)`` is called now and then while a candump log is parsed.
     Raises LogError only when the file cannot be read at all (missing, unknown format, no frame in it).
     """
     path = Path(path)
@@ -372,7 +376,7 @@ def read_log(path: str | Path, *, expected_dlc: Mapping[int, int] | None = None,
             reader_class = {".asc": can.ASCReader, ".trc": can.TRCReader, ".csv": can.CSVReader}[suffix]
             _read_text_with_python_can(text, reader_class, out)
         elif suffix in (".log", ".txt", ".candump"):
-            _read_candump(text, out)
+            _read_candump(text, out, progress)
         else:
             raise LogError(f"{path}: unknown log format {suffix!r} (expected .log, .asc, .blf, .mf4, .trc, .csv, "
                            "optionally .gz)")
@@ -394,11 +398,12 @@ def frames_from_messages(messages, *, name: str = "<frames>", expected_dlc: Mapp
 
 def write_candump(path: str | Path, timestamps: np.ndarray, ids: np.ndarray, data: np.ndarray, *,
                   dlcs: np.ndarray | None = None, is_rx: np.ndarray | bool = False,
-                  channel: str = "vcan0") -> int:
+                  channel: str = "vcan0", progress: Callable[[float], None] | None = None) -> int:
     """Write frames as candump ``-L`` with python-can's CanutilsLogWriter; returns the frames written.
 
     ``timestamps`` [s] are written as given (the input's clock). ``is_rx`` marks received frames (suffix R)
     against the estimator's own transmitted ones (suffix T); a bool applies to every frame.
+    ``progress(fraction)`` is called every 65536 frames.
     """
     import can
 
@@ -414,6 +419,8 @@ def write_candump(path: str | Path, timestamps: np.ndarray, ids: np.ndarray, dat
         raise LogError(f"{path}: cannot write log: {exc.strerror or exc}") from exc
     try:
         for i in range(n):
+            if progress is not None and not i & PROGRESS_EVERY:
+                progress(i / n)
             length = min(int(lengths[i]), MAX_DATA)
             writer.on_message_received(can.Message(
                 timestamp=stamps[i], arbitration_id=id_list[i], is_extended_id=id_list[i] > 0x7FF,

@@ -63,6 +63,7 @@ class ReplayResult:
     status: dict
     estimate_s: float  # [s] wall time of the estimation pass
     reordered: int = 0  # frames that were out of time order in the file (stable-sorted before replay)
+    total_s: float | None = None  # [s] wall time file to file (set by replay())
     report: dict | None = field(default=None)
 
     @property
@@ -80,7 +81,8 @@ class ReplayResult:
         rate = self.cycles / self.estimate_s if self.estimate_s > 0 else math.inf
         line = (f"{Path(self.frames.path).name}: {counts['frames']} frames{f' ({bad})' if bad else ''}"
                 f" -> {self.cycles} cycles ({self.cycles * self.config.period_s:.1f} s, mode "
-                f"{self.config.estimator.mode}) in {self.estimate_s:.2f} s ({rate:,.0f} cycles/s); final C_f "
+                f"{self.config.estimator.mode}): estimated in {self.estimate_s:.2f} s ({rate:,.0f} cycles/s)"
+                + (f", {self.total_s:.2f} s file to file" if self.total_s is not None else "") + "; final C_f "
                 f"{last[OUT.CF]:.0f}{'' if last[OUT.CF_VALID] else '?'} C_r {last[OUT.CR]:.0f}"
                 f"{'' if last[OUT.CR_VALID] else '?'} N/rad, beta {math.degrees(last[OUT.BETA]):.2f}"
                 f"{'' if last[OUT.BETA_VALID] else '?'} deg; e2e errors {self.status.get('e2e_errors', 0)}")
@@ -130,6 +132,7 @@ def build_report(result: ReplayResult, truth: dict[str, np.ndarray] | None, outp
         "cycles": result.cycles,
         "log_duration_s": round(frames.duration_s, 3),
         "estimate_s": round(result.estimate_s, 4),
+        "total_s": round(result.total_s, 4) if result.total_s is not None else None,
         "cycles_per_s": round(result.cycles / result.estimate_s, 1) if result.estimate_s > 0 else None,
         "status": result.status,
         "final": {"cf_n_per_rad": float(last[OUT.CF]), "cr_n_per_rad": float(last[OUT.CR]),
@@ -145,10 +148,18 @@ def build_report(result: ReplayResult, truth: dict[str, np.ndarray] | None, outp
 def _progress(enabled: bool):
     if not enabled:
         return nullcontext(None)
-    from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 
-    return Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
+    return Progress(TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(), TimeElapsedColumn(),
                     transient=True)
+
+
+def _stage(bar, description: str, total: float | None = 1.0):
+    """A progress task and the callback that moves it (fraction done); (None, None) without a bar."""
+    if bar is None:
+        return None, None
+    task = bar.add_task(description, total=total)
+    return task, (lambda fraction: bar.update(task, completed=fraction))
 
 
 def replay(input_path: str | Path, config: Config, *, output: str | Path | None = None,
@@ -160,20 +171,24 @@ def replay(input_path: str | Path, config: Config, *, output: str | Path | None 
         size = input_path.stat().st_size
     except OSError as exc:
         raise LogError(f"{input_path}: cannot read log: {exc.strerror or exc}") from exc
+    started = time.perf_counter()
     show = size > LONG_INPUT_BYTES if progress is None else progress
     with _progress(show) as bar:
-        task = bar.add_task("reading", total=3) if bar else None
-        frames = logio.read_log(input_path, expected_dlc=input_lengths())
-        if bar:
-            bar.update(task, advance=1, description=f"estimating {len(frames)} frames")
+        task, advance = _stage(bar, f"reading {input_path.name}")
+        frames = logio.read_log(input_path, expected_dlc=input_lengths(), progress=advance)
+        if bar is not None:
+            bar.update(task, completed=1.0)
+            task, _ = _stage(bar, f"estimating ({len(frames):,} frames, one jitted pass)", total=None)
         result = replay_frames(frames, config)
-        if bar:
-            bar.update(task, advance=1, description=f"writing {result.out_timestamps.shape[0]} frames")
+        if bar is not None:
+            bar.update(task, total=1.0, completed=1.0)
         if output is not None:
+            task, advance = _stage(bar, f"writing {Path(output).name}")
             logio.write_candump(output, result.out_timestamps, result.out_ids, result.out_data,
-                                channel=frames.channel, is_rx=False)
-        if bar:
-            bar.update(task, advance=1)
+                                channel=frames.channel, is_rx=False, progress=advance)
+            if bar is not None:
+                bar.update(task, completed=1.0)
+    result.total_s = time.perf_counter() - started
     truth_data = metrics.load_truth(truth) if truth is not None else None
     result.report = build_report(result, truth_data, str(output) if output is not None else None)
     if report is not None:

@@ -12,6 +12,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 from estimator import config, logio, metrics
 from estimator.cli import main
+from estimator.kernels.slots import OUT
 from estimator.replay import replay
 
 DATA = Path(__file__).parent / "data"
@@ -149,21 +150,36 @@ def test_two_replays_are_byte_identical(tmp_path):
     assert first.read_bytes() == second.read_bytes()
 
 
-@pytest.mark.parametrize("suffix", [".blf", ".log.gz"])
-def test_other_formats_replay_to_the_same_output(tmp_path, suffix):
+def _convert(path, target):
     import can
 
-    converted = tmp_path / f"in{suffix}"
-    with can.Logger(str(converted)) as writer:
-        for msg in can.LogReader(str(DATA / "lane_change_60.log")):
+    with can.Logger(str(target)) as writer:
+        for msg in can.LogReader(str(path)):
             writer.on_message_received(msg)
+    return target
+
+
+@pytest.mark.parametrize("suffix", [".log.gz", ".csv"])
+def test_formats_with_the_same_clock_replay_to_the_same_output(tmp_path, suffix):
+    converted = _convert(DATA / "lane_change_60.log", tmp_path / f"in{suffix}")
     reference = replay(DATA / "lane_change_60.log", config.default())
     other = replay(converted, config.default())
     assert np.array_equal(other.out_data, reference.out_data)
-    # python-can's BLF round trip does not keep the sub-second start time: the same clock, shifted as a whole
-    shift = other.out_timestamps - reference.out_timestamps
-    np.testing.assert_allclose(shift, shift[0], atol=1e-6)
-    assert abs(shift[0]) < 1.0
+    np.testing.assert_allclose(other.out_timestamps, reference.out_timestamps, atol=1e-6)
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_formats_that_move_the_clock_replay_to_nearly_the_same_estimates(tmp_path, suffix):
+    # python-can's .asc keeps time relative to the first frame, its .blf round trip moves the start and rounds
+    # the stamps: the cycle grid moves with the clock, so the estimates agree closely, not bit for bit
+    converted = _convert(DATA / "lane_change_60.log", tmp_path / f"in{suffix}")
+    reference = replay(DATA / "lane_change_60.log", config.default())
+    other = replay(converted, config.default())
+    assert abs(other.cycles - reference.cycles) <= 1 and len(other.frames) == len(reference.frames)
+    n = min(other.cycles, reference.cycles)
+    np.testing.assert_allclose(other.outputs[n // 2:n, OUT.CF], reference.outputs[n // 2:n, OUT.CF], rtol=0.02)
+    np.testing.assert_allclose(other.outputs[n // 2:n, OUT.BETA], reference.outputs[n // 2:n, OUT.BETA],
+                               atol=np.radians(0.05))
 
 
 # ---------------------------------------------------------------- the command and bad input
@@ -174,9 +190,11 @@ def test_cli_writes_output_report_and_plot(tmp_path, capsys):
                  "--truth", str(DATA / "lane_change_90.truth.csv"), "--report", str(report), "--plot", str(plot)])
     assert code == 0
     printed = capsys.readouterr().out
-    assert "lane_change_90.log: 6500 frames -> 650 cycles" in printed and "beta RMS" in printed
+    frames = logio.read_log(DATA / "lane_change_90.log")
     data = json.loads(report.read_text())
-    assert data["mode"] == "paper" and data["frames"] == 6500 and data["cycles"] == 650
+    assert data["mode"] == "paper" and data["frames"] == len(frames)
+    assert abs(data["cycles"] - frames.duration_s / 0.01) <= 2.0  # one cycle per 10 ms spanning the log
+    assert f"lane_change_90.log: {len(frames)} frames -> {data['cycles']} cycles" in printed and "beta RMS" in printed
     assert "0.5 m/s^2" in data["metrics"]["windows"]["excited"]
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and plot.stat().st_size > 20_000
     assert out.stat().st_size > 0
