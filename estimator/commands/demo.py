@@ -92,7 +92,8 @@ def _view(state: dict, truth: dict, daemon, estimator) -> object:
     table.add_row("C_r [N/rad]", f"{o[OUT.CR]:,.0f}", f"{at('cr_n_per_rad'):,.0f}", flag(o[OUT.CR_VALID]))
     table.add_row("road mu", "", f"{at('mu'):.2f}", "[green]converged[/]" if o[OUT.CONVERGED] > 0.5 else "")
     table.add_row("loop", f"{daemon.cycles} cycles", f"{daemon.overruns} overruns",
-                  f"e2e {status['e2e_errors']}  timeouts 0x{status['timeout_mask']:03x}")
+                  f"frames {status['accepted_frames']}  e2e {status['e2e_errors']}  "
+                  f"timeouts 0x{status['timeout_mask']:03x}")
     return table
 
 
@@ -105,7 +106,7 @@ def _simulate(args):
     return simulate(args.scenario, speed_kmh=args.speed, seed=args.seed)
 
 
-def _run_fast(sim_bus, result, daemon_factory, recorder, period):
+def _run_fast(sim_bus, result, daemon_factory, recorder):
     """Lock-step: the loop's clock is simulated; each sleep advances it and run_live sends what fell due."""
     from firmware_sim.sim import run_live
 
@@ -156,7 +157,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.mode).with_values("can", interface="virtual", channel=CHANNEL)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with console.status(f"simulating {args.scenario} at {args.speed:g} km/h (firmware_sim)"):
+    with console.status(f"simulating {args.scenario} at {args.speed:g} km/h (firmware_sim; a first run also "
+                        "compiles the numba kernels into their cache)"):
         result = _simulate(args)
         codec = load_codec()
         Estimator(cfg, codec).run_cycle(0.0)  # load the compiled kernels before the first real cycle
@@ -174,14 +176,14 @@ def run(args: argparse.Namespace) -> int:
 
     state = {"title": f"{args.scenario} {args.speed:g} km/h", "duration": duration, "fast": args.fast}
     sim_thread = None
+    stop = threading.Event()
     try:
         if args.fast:
-            daemon, sim_clock = _run_fast(sim_bus, result, daemon_factory, recorder, cfg.period_s)
+            daemon, sim_clock = _run_fast(sim_bus, result, daemon_factory, recorder)
             state["sim_time"] = sim_clock
         else:
             from firmware_sim.sim import run_live
 
-            stop = threading.Event()
             daemon = daemon_factory(time.monotonic, time.sleep)
             launched = time.monotonic()
             state["sim_time"] = lambda: min(time.monotonic() - launched, duration)
@@ -196,11 +198,11 @@ def run(args: argparse.Namespace) -> int:
         with Live(get_renderable=lambda: _view(state, truth, daemon, estimator), console=console,
                   refresh_per_second=8, transient=False):
             daemon.run()
-        if sim_thread is not None:
-            stop.set()
-            sim_thread.join(timeout=5.0)
         recorder.drain()
     finally:
+        stop.set()
+        if sim_thread is not None:
+            sim_thread.join(timeout=5.0)
         sim_bus.shutdown()
         recorder.bus.shutdown()
         link.close()

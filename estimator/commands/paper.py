@@ -53,7 +53,7 @@ LANE_CHANGES = ("lc60", "lc90", "lc120", "lc150")
 def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
     parser = sub.add_parser(name, help="reproduce the paper's scenarios in all modes; tables, figures, docs",
                             description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=1, help="sensor-noise seeds per scenario (default 1)")
+    parser.add_argument("--seeds", type=int, default=5, help="sensor-noise seeds per scenario (default 5)")
     parser.add_argument("--out", metavar="DIR", default="paper-out", help="output directory (default paper-out)")
     parser.add_argument("--docs", metavar="FILE", default=str(REPO / "docs" / "paper-results.md"),
                         help="the summary to (re)write (default docs/paper-results.md; '' for none)")
