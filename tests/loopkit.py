@@ -129,3 +129,17 @@ def status_of(record: Record) -> dict:
 
 def bit(name: str) -> int:
     return 1 << INPUT_NAMES.index(name)
+
+
+def replay_traffic(frames, period_s: float):
+    """traffic(cycle, t) that sends the (time-sorted, t=0-based) frames due by cycle * period_s."""
+    position = [0]
+
+    def traffic(cycle, t):
+        out, limit, i = [], cycle * period_s + 1e-9, position[0]
+        while i < len(frames) and frames[i].timestamp <= limit:
+            out.append(frames[i])
+            i += 1
+        position[0] = i
+        return out
+    return traffic

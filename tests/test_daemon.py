@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from estimator import config, persistence
@@ -19,10 +20,11 @@ from estimator.bus import CanLink
 from estimator.codec import load_codec
 from estimator.commands import run as run_command
 from estimator.core import Estimator
+from estimator.kernels.slots import OUT
 from estimator.daemon import Daemon
 from estimator.sdnotify import Notifier
 from framekit import ESTIMATOR, InputFrames, cornering_values, output_crc_ok
-from loopkit import VirtualCar, assert_healthy_outputs, messages, status_of
+from loopkit import VirtualCar, assert_healthy_outputs, messages, replay_traffic, status_of
 from test_faults import _estimator, _prior, notify_socket, wait_for
 
 CODEC = load_codec()
@@ -86,6 +88,30 @@ def test_real_time_loop_sends_every_cycle_and_speaks_sd_notify(tmp_path):
     assert not daemon.cycle_exceptions
     last_status = ESTIMATOR.decode_message(770, [m for m in received if m.arbitration_id == 770][-1].data)
     assert last_status["TIMEOUT_MASK"] == 0 and last_status["E2E_ERRORS"] == 0
+
+
+def test_firmware_sim_slalom_through_the_loop_tracks_the_truth():
+    """Frames from firmware_sim (its own DBC encoder and E2E) through link, codec, kernels and encoder."""
+    firmware_sim = pytest.importorskip("firmware_sim")
+    result = firmware_sim.simulate("slalom", seed=1)
+    car = VirtualCar()
+    car.traffic = replay_traffic(result.frames, car.cfg.period_s)
+    records = car.run(int(result.truth["t"][-1] / car.cfg.period_s))
+    assert_healthy_outputs(records)
+    t = np.arange(len(records)) * car.cfg.period_s
+    truth = {key: np.interp(t, result.truth["t"], result.truth[key])
+             for key in ("cf_n_per_rad", "cr_n_per_rad", "beta_deg", "vx_mps")}
+    outputs = np.array([r.outputs for r in records])
+    assert status_of(records[-1])["E2E_ERRORS"] == 0 and status_of(records[-1])["TIMEOUT_MASK"] == 0
+    np.testing.assert_allclose(outputs[100:, OUT.VX], truth["vx_mps"][100:], rtol=0.02)
+    for slot, valid, key in ((OUT.CF, OUT.CF_VALID, "cf_n_per_rad"), (OUT.CR, OUT.CR_VALID, "cr_n_per_rad")):
+        ok = outputs[:, valid] > 0.5
+        assert ok.mean() > 0.5, key
+        assert np.median(np.abs(outputs[ok, slot] / truth[key][ok] - 1.0)) < 0.10, key
+    ok = outputs[:, OUT.BETA_VALID] > 0.5
+    assert ok.mean() > 0.8
+    beta_error_deg = np.degrees(outputs[ok, OUT.BETA]) - truth["beta_deg"][ok]
+    assert np.sqrt(np.mean(beta_error_deg ** 2)) < 0.1  # [deg]; the slalom's |beta| reaches ~0.4 deg
 
 
 def test_abstract_namespace_notify_socket():
@@ -250,3 +276,12 @@ def test_sigterm_on_a_real_subprocess_exits_0_after_stopping_and_saving(tmp_path
     assert notes[0].startswith("READY=1\nSTATUS=mode=robust")
     assert json.loads((state_dir / "estimator-state.json").read_text())["saved_unix_s"] > 0.0
     assert "stopping after" in stderr and "Traceback" not in stderr
+
+
+def test_unknown_interface_is_an_error_exit_1():
+    process = _estimator("run", "--interface", "no-such-interface", "--channel", "x")
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 1
+    lines = stderr.strip().splitlines()
+    assert lines[-1].startswith("estimator: error: cannot open CAN interface no-such-interface:x")
+    assert "Traceback" not in stderr

@@ -21,7 +21,7 @@ from estimator import config
 from estimator.core import Estimator
 from estimator.kernels.slots import IN, OUT
 from framekit import ID, INPUT_NAMES, VEHICLE, InputFrames, cornering_values, straight_values, with_crc
-from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, status_of
+from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, replay_traffic, status_of
 
 PAPER = config.default().with_mode("paper")  # validity logic of the paper mode: all three valid on this traffic
 WARM = 150  # cycles of clean cornering before a fault (all outputs valid by then in paper mode)
@@ -320,6 +320,34 @@ def test_standstill_and_reversing_hold_and_flag_invalid():
         assert record.outputs[OUT.VX] <= 0.01
     status = status_of(records[-1])
     assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
+
+
+def test_firmware_sim_scripted_faults_show_in_the_status_bits():
+    """firmware_sim's faulty_lane_change (an independent E2E sender) through the loop: each scripted fault
+    (see firmware_sim.scenarios.FAULT_SCRIPT) flags its input while it lasts and clears afterwards."""
+    firmware_sim = pytest.importorskip("firmware_sim")
+    result = firmware_sim.simulate("faulty_lane_change", seed=0)
+    car = VirtualCar()
+    car.traffic = replay_traffic(result.frames, car.cfg.period_s)
+    records = car.run(int(result.truth["t"][-1] / car.cfg.period_s))
+    assert_healthy_outputs(records)
+
+    def masks(t):
+        status = status_of(records[round(t / car.cfg.period_s)])
+        return status["TIMEOUT_MASK"], status["INVALID_MASK"]
+    assert masks(1.5) == (0, 0)
+    assert masks(2.2) == (bit("IMU"), 0)  # silence 2.0-2.3 s
+    assert masks(2.4) == (0, 0)
+    assert masks(2.65) == (bit("TIRE_FL"), bit("TIRE_FL"))  # bad CRC 2.5-2.7 s: rejected, then invalid
+    assert masks(2.8) == (0, 0)
+    assert masks(3.15)[1] == bit("STEERING")  # stuck counter 3.0-3.2 s
+    assert masks(3.3) == (0, 0)
+    assert masks(3.58)[1] == bit("MOTOR_RR")  # wrong DLC 3.5-3.6 s
+    assert masks(3.7) == (0, 0)
+    assert masks(5.03)[1] == bit("MOTOR_FL")  # babbling MOTOR_FL 5.0-5.05 s repeats its counter
+    assert masks(5.2) == (0, 0)
+    assert records[-1].status["crc_errors"] == 20 and records[-1].status["dlc_errors"] == 10
+    assert masks(result.truth["t"][-1] - 0.05) == (0, 0)
 
 
 # ------------------------------------------------------------------ hypothesis fuzz: 10^4 cycles in all
