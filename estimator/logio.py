@@ -13,6 +13,7 @@ again; .blf and .mf4 through python-can's binary readers.
 from __future__ import annotations
 
 import logging
+import re
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -215,6 +216,37 @@ def _read_candump(text: str, out: _Collector, progress: Callable[[float], None] 
         out.frame(index + 1, timestamp, can_id, payload, dlc, flags, channel)
 
 
+# one classic 8-byte standard-ID frame per line: the common case, parsed in bulk
+_PLAIN_FRAME = re.compile(rb"^[ \t]*\(([0-9]+\.[0-9]+)\)[ \t]+(\S+)[ \t]+([0-9A-Fa-f]{3})#([0-9A-Fa-f]{16})"
+                          rb"(?:[ \t]+[RTrt])?[ \t\r]*$", re.M)
+
+
+def _read_candump_plain(raw: bytes, path: str, expected_dlc: Mapping[int, int] | None) -> FrameLog | None:
+    """Bulk parse when every line is a plain 8-byte frame (what firmware_sim and this module write).
+
+    Returns None when any line is something else (blank, corrupt, FD, remote, error, extended, shorter): the
+    line-by-line reader then handles the file and reports each problem with its line number.
+    """
+    matches = _PLAIN_FRAME.findall(raw)
+    lines = raw.count(b"\n") + (0 if raw.endswith(b"\n") else 1)
+    if not matches or len(matches) != lines:
+        return None
+    n = len(matches)
+    ids = np.array([int(m[2], 16) for m in matches], dtype=np.uint32)
+    out = FrameLog(
+        path=path,
+        timestamps=np.array([m[0] for m in matches]).astype(np.float64),
+        ids=ids, dlcs=np.full(n, MAX_DATA, dtype=np.uint8),
+        data=np.frombuffer(bytes.fromhex(b"".join(m[3] for m in matches).decode("ascii")),
+                           dtype=np.uint8).reshape(n, MAX_DATA).copy(),
+        flags=np.zeros(n, dtype=np.uint8), lines=np.arange(1, n + 1, dtype=np.int64),
+        channel=matches[0][1].decode("ascii", errors="replace"))
+    other_lengths = {i: d for i, d in (expected_dlc or {}).items() if d != MAX_DATA}
+    if other_lengths and np.isin(ids, list(other_lengths)).any():
+        return None  # frames that should be shorter: the line reader reports them one by one
+    return out
+
+
 class _Lines:
     """A line source for python-can's text readers that skips given lines and tracks the current one."""
 
@@ -376,6 +408,9 @@ def read_log(path: str | Path, *, expected_dlc: Mapping[int, int] | None = None,
             reader_class = {".asc": can.ASCReader, ".trc": can.TRCReader, ".csv": can.CSVReader}[suffix]
             _read_text_with_python_can(text, reader_class, out)
         elif suffix in (".log", ".txt", ".candump"):
+            plain = None if truncated_stream else _read_candump_plain(raw, str(path), expected_dlc)
+            if plain is not None:
+                return plain
             _read_candump(text, out, progress)
         else:
             raise LogError(f"{path}: unknown log format {suffix!r} (expected .log, .asc, .blf, .mf4, .trc, .csv, "

@@ -214,3 +214,14 @@ def test_a_frame_cut_by_the_end_of_the_file_is_truncated_not_wrong_dlc(tmp_path,
     log = logio.read_log(path, expected_dlc={0x110: 8, 0x120: 8, 0x130: 8})
     assert len(log) == 59
     assert [(p.line, p.kind) for p in log.problems] == [(60, "truncated")]
+
+
+def test_bulk_and_line_by_line_candump_readers_agree(tmp_path, frames):
+    plain = _candump(tmp_path, frames)  # every line a plain 8-byte frame: read in bulk
+    mixed = tmp_path / "mixed.log"
+    mixed.write_text("\n" + plain.read_text())  # a blank first line: read line by line
+    bulk, by_line = logio.read_log(plain), logio.read_log(mixed)
+    for name in ("timestamps", "ids", "dlcs", "data", "flags"):
+        np.testing.assert_array_equal(getattr(bulk, name), getattr(by_line, name), err_msg=name)
+    np.testing.assert_array_equal(bulk.lines + 1, by_line.lines)
+    assert bulk.channel == by_line.channel == "can0"
