@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 
@@ -20,6 +21,7 @@ from estimator.errors import BusError
 log = logging.getLogger(__name__)
 
 STANDARD_ID_MASK = 0x7FF
+HEALTHY_S = 1.0  # [s] a link that failed sooner after opening keeps backing off (an interface that is down)
 # send errors that mean "try again next cycle", not "the interface is gone"
 TRANSIENT_SEND_ERRNOS = {errno.ENOBUFS, errno.EAGAIN}
 
@@ -33,7 +35,7 @@ class CanLink:
     """
 
     def __init__(self, interface: str, channel: str, input_ids: Sequence[int], *, bitrate: int | None = None,
-                 backoff_min_s: float = 0.05, backoff_max_s: float = 5.0,
+                 backoff_min_s: float = 0.05, backoff_max_s: float = 2.0,
                  clock: Callable[[], float] = time.monotonic):
         self.interface = interface
         self.channel = channel
@@ -48,6 +50,7 @@ class CanLink:
         self._clock = clock
         self._bus: can.BusABC | None = None
         self._retry_at = 0.0
+        self._opened_at = -math.inf
         self._messages: dict[int, can.Message] = {}
         self.faults = 0
         self._new_faults = 0
@@ -72,7 +75,7 @@ class CanLink:
                 raise BusError(f"cannot open CAN interface {self.interface}:{self.channel}: {exc}") from exc
             self._schedule_retry(f"cannot open {self.interface}:{self.channel}: {exc}")
             return False
-        self._backoff = self._backoff_min
+        self._opened_at = self._clock()
         log.info("CAN %s:%s open, filters for %d input IDs", self.interface, self.channel, len(self.filters))
         return True
 
@@ -152,7 +155,8 @@ class CanLink:
         self.faults += 1
         self._new_faults += 1
         self.close()
-        self._backoff = self._backoff_min
+        if self._clock() - self._opened_at > HEALTHY_S:  # it had worked for a while: retry quickly
+            self._backoff = self._backoff_min
         self._schedule_retry(f"{what} on {self.interface}:{self.channel} failed: {exc}")
 
     def _schedule_retry(self, reason: str) -> None:

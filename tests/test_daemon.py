@@ -169,10 +169,10 @@ def test_interface_vanishing_flags_bus_fault_and_the_loop_reconnects():
     def vanish(car):
         car.link._bus.shutdown()  # the interface goes away under the open socket: recv/send now fail
 
-    car = VirtualCar(events={100: vanish})
+    car = VirtualCar(events={150: vanish})
     records = car.run(200)
     down = [k for k, r in enumerate(records) if not r.frames]
-    assert down and down[0] >= 100 and len(down) <= 10, down  # reopened after the backoff (50 ms)
+    assert down and down[0] >= 150 and len(down) <= 10, down  # reopened after the backoff (50 ms)
     back = down[-1] + 1
     assert status_of(records[back])["BUS_FAULT"] == 1  # reported in the first status frame after the fault
     assert status_of(records[back])["BUS_ERRORS"] >= 1
