@@ -227,3 +227,14 @@ def test_unreadable_input_exits_non_zero_with_a_clear_message(tmp_path, capsys):
     garbage.write_bytes(bytes(range(256)) * 8)
     assert main(["replay", str(garbage), "--output", str(tmp_path / "out.log")]) == 1
     assert "garbage.log: unreadable: no CAN frame" in capsys.readouterr().err
+
+
+def test_frames_out_of_time_order_are_sorted_and_counted(tmp_path):
+    lines = (DATA / "lane_change_90.log").read_text().splitlines(keepends=True)
+    lines[300], lines[310] = lines[310], lines[300]
+    swapped = tmp_path / "swapped.log"
+    swapped.write_text("".join(lines))
+    result = replay(swapped, config.default())
+    reference = replay(DATA / "lane_change_90.log", config.default())
+    assert result.reordered > 0 and result.report["frames_out_of_order"] == result.reordered
+    assert np.array_equal(result.out_data, reference.out_data)
