@@ -46,7 +46,7 @@ class FLAG(IntEnum):
 class CNT(IntEnum):
     """Event counters since start (int64 array shared by the kernel and the shell)."""
 
-    E2E_ERRORS = 0  # frames on an input ID rejected: CRC, counter, DLC, FD, raw range
+    E2E_ERRORS = 0  # frames on an input ID rejected (CRC, counter, DLC, FD, raw range) or kept minus a value
     CRC_ERRORS = 1
     COUNTER_ERRORS = 2  # stuck (repeated) or jumping counter
     DLC_ERRORS = 3

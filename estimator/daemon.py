@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import gc
 import logging
 import math
 import signal
@@ -97,6 +98,8 @@ class Daemon:
         next_watchdog = next_status = next_save = next_deadline
         next_save += self.config.estimator.save_interval_s
         overruns_at_ping, cycles_at_ping = 0, 0
+        gc.collect()
+        gc.freeze()  # start-up objects (numba, cantools: ~10^5) leave the collector: no 30 ms full passes
 
         while not self._stop.is_set() and (max_cycles is None or self.cycles < max_cycles):
             now = clock()

@@ -9,7 +9,7 @@ import pytest
 from estimator import config
 from estimator.core import QUEUE_CAPACITY, Estimator
 from estimator.kernels.slots import IN, OUT, Mode
-from framekit import ID, INPUT_NAMES, ESTIMATOR, InputFrames, cornering_values, decode_output, output_crc_ok
+from framekit import ID, INPUT_NAMES, InputFrames, cornering_values, decode_output, output_crc_ok
 
 PAPER = config.default().with_mode("paper")
 

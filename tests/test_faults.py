@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from estimator import config
 from estimator.core import Estimator
 from estimator.kernels.slots import IN, OUT
-from framekit import ID, INPUT_NAMES, VEHICLE, InputFrames, cornering_values, straight_values, with_crc
+from framekit import ID, INPUT_NAMES, InputFrames, cornering_values, with_crc
 from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, replay_traffic, status_of
 
 PAPER = config.default().with_mode("paper")  # validity logic of the paper mode: all three valid on this traffic
