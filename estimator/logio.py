@@ -443,24 +443,24 @@ def write_candump(path: str | Path, timestamps: np.ndarray, ids: np.ndarray, dat
     import can
 
     n = int(np.asarray(timestamps).shape[0])
-    lengths = np.full(n, MAX_DATA, dtype=np.int64) if dlcs is None else np.asarray(dlcs, dtype=np.int64)
-    rx = np.broadcast_to(np.asarray(is_rx, dtype=bool), (n,))
-    payload = np.ascontiguousarray(data, dtype=np.uint8)
+    lengths = ([MAX_DATA] * n if dlcs is None else np.minimum(np.asarray(dlcs, dtype=np.int64), MAX_DATA).tolist())
+    rx = np.broadcast_to(np.asarray(is_rx, dtype=bool), (n,)).tolist()
+    blob = np.ascontiguousarray(data, dtype=np.uint8).tobytes()
     stamps = np.asarray(timestamps, dtype=np.float64).tolist()
     id_list = np.asarray(ids, dtype=np.int64).tolist()
     try:
         writer = can.CanutilsLogWriter(str(path), channel=channel)
     except OSError as exc:
         raise LogError(f"{path}: cannot write log: {exc.strerror or exc}") from exc
+    message, write = can.Message, writer.on_message_received
     try:
         for i in range(n):
             if progress is not None and not i & PROGRESS_EVERY:
                 progress(i / n)
-            length = min(int(lengths[i]), MAX_DATA)
-            writer.on_message_received(can.Message(
-                timestamp=stamps[i], arbitration_id=id_list[i], is_extended_id=id_list[i] > 0x7FF,
-                data=payload[i, :length].tobytes(), dlc=length, is_rx=bool(rx[i]), channel=channel,
-                check=False))
+            start = MAX_DATA * i
+            write(message(timestamp=stamps[i], arbitration_id=id_list[i], is_extended_id=id_list[i] > 0x7FF,
+                          data=blob[start:start + lengths[i]], dlc=lengths[i], is_rx=rx[i], channel=channel,
+                          check=False))
     finally:
         writer.stop()
     return n
