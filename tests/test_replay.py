@@ -238,3 +238,20 @@ def test_frames_out_of_time_order_are_sorted_and_counted(tmp_path):
     reference = replay(DATA / "lane_change_90.log", config.default())
     assert result.reordered > 0 and result.report["frames_out_of_order"] == result.reordered
     assert np.array_equal(result.out_data, reference.out_data)
+
+
+def test_paper_command_writes_tables_figures_and_the_summary(tmp_path):
+    out, docs = tmp_path / "paper-out", tmp_path / "paper-results.md"
+    assert main(["paper", "--seeds", "1", "--out", str(out), "--docs", str(docs)]) == 0
+    figures = {p.name for p in out.glob("*.png")}
+    assert {"fig07_cf_estimation.png", "fig11_cr_estimation.png", "fig14_cr_speeds.png", "fig23_beta.png",
+            "fig24_beta_error.png"} <= figures
+    table = (out / "results.md").read_text()
+    for label in ("paper (13)/(14)", "coupled (9)+(12)", "robust (default)"):
+        assert table.count(label) >= 10  # one row per scenario
+    results = json.loads((out / "results.json").read_text())
+    paper_60, paper_150 = results["table"]["lc60"]["paper"], results["table"]["lc150"]["paper"]
+    assert paper_60["cf_bias_pct"] < -20 and paper_150["cr_bias_pct"] > 50
+    summary = docs.read_text()
+    assert "under-estimate" in summary and "over-estimate" in summary and "## Errata" in summary
+    assert "estimator paper --seeds 1" in summary
