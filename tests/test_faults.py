@@ -350,6 +350,34 @@ def test_firmware_sim_scripted_faults_show_in_the_status_bits():
     assert masks(result.truth["t"][-1] - 0.05) == (0, 0)
 
 
+@pytest.mark.parametrize("mode", ["paper", "coupled", "robust"])
+def test_minutes_of_straight_driving_do_not_drift(mode, straight_cruise):
+    """Two minutes of firmware_sim straight cruise from a learned (restored) stiffness: no drift > 5 %."""
+    result, arrays = straight_cruise
+    front, rear = result.truth["cf_n_per_rad"][0], result.truth["cr_n_per_rad"][0]
+    estimator = Estimator(config.default().with_mode(mode))
+    estimator.restore(front, rear, (0.1 * front) ** 2, (0.1 * rear) ** 2)
+    _, _, out_data, outputs = estimator.run_log(*arrays)  # the loop's kernel, on the log's clock
+    assert outputs.shape[0] >= 12000 and np.all(np.isfinite(outputs))
+    assert np.max(np.abs(outputs[:, OUT.CF] / front - 1.0)) <= 0.05
+    assert np.max(np.abs(outputs[:, OUT.CR] / rear - 1.0)) <= 0.05
+    assert np.max(np.abs(np.degrees(outputs[:, OUT.BETA]))) < 0.5
+    assert estimator.status["e2e_errors"] == 0 and estimator.status["timeout_mask"] == 0
+
+
+@pytest.fixture(scope="module")
+def straight_cruise():
+    firmware_sim = pytest.importorskip("firmware_sim")
+    result = firmware_sim.simulate("straight_cruise", seed=0, duration_s=120.0)
+    frames = result.frames
+    data = np.zeros((len(frames), 8), dtype=np.uint8)
+    for i, frame in enumerate(frames):
+        data[i, :len(frame.data)] = frame.data
+    arrays = (np.array([f.timestamp for f in frames]), np.array([f.arbitration_id for f in frames]),
+              np.array([len(f.data) for f in frames]), data)
+    return result, arrays
+
+
 # ------------------------------------------------------------------ hypothesis fuzz: 10^4 cycles in all
 
 _input_ids = st.sampled_from(sorted(ID.values()))
