@@ -193,28 +193,36 @@ def naive_cycle_us(iterations: int) -> float:
 
 
 def _paced(rate_hz: float, duration_s: float, feed_every: int) -> tuple[float, float]:
-    """Run the real loop paced at rate_hz; returns (CPU % of the loop's work, missed-deadline %)."""
+    """Run the real loop paced at rate_hz; returns (CPU % of the loop's work, missed-deadline %).
+
+    Both are taken over the steady state: from the first sleep (after start-up and the first cycle) on.
+    """
     bench = _Bench(rate_hz)
     excluded = [0.0]
+    start = {}
     calls = itertools.count()
 
     def sleep(delay: float) -> None:
         # the car's work (sending the next frames, taking the outputs) is another ECU's: not the loop's CPU
-        start = time.thread_time()
+        begin = time.thread_time()
+        if not start:
+            start.update(wall=time.monotonic(), cpu=begin, overruns=bench.daemon.overruns,
+                         cycles=bench.daemon.cycles)
         if next(calls) % feed_every == 0:
             bench.feed()
         bench.drain_car()
-        excluded[0] += time.thread_time() - start
-        time.sleep(max(0.0, delay - (time.thread_time() - start)))
+        car_work = time.thread_time() - begin
+        excluded[0] += car_work
+        time.sleep(max(0.0, delay - car_work))
 
     bench.daemon._sleep = sleep
-    cycles = int(duration_s * rate_hz)
     try:
         bench.feed()
-        wall0, cpu0 = time.monotonic(), time.thread_time()
-        bench.daemon.run(max_cycles=cycles)
-        wall, cpu = time.monotonic() - wall0, time.thread_time() - cpu0 - excluded[0]
-        return 100.0 * cpu / wall, 100.0 * bench.daemon.overruns / max(1, bench.daemon.cycles)
+        bench.daemon.run(max_cycles=int(duration_s * rate_hz) + 1)
+        wall = time.monotonic() - start["wall"]
+        cpu = time.thread_time() - start["cpu"] - excluded[0]
+        cycles = bench.daemon.cycles - start["cycles"]
+        return 100.0 * cpu / wall, 100.0 * (bench.daemon.overruns - start["overruns"]) / max(1, cycles)
     finally:
         bench.car.shutdown()
 
