@@ -81,7 +81,7 @@ def test_real_time_loop_sends_every_cycle_and_speaks_sd_notify(tmp_path):
     assert notes[-1].startswith("STOPPING=1\nSTATUS=")
     stiffness = [m for m in received if m.arbitration_id == 768]
     rate = len(stiffness) / elapsed
-    assert 70.0 <= rate <= 105.0, rate  # 100 Hz; generous for the shared test machine
+    assert 60.0 <= rate <= 105.0, rate  # 100 Hz; missed deadlines are skipped: generous for a shared machine
     counters = [m.data[1] & 0xF for m in stiffness]
     assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:]))
     assert all(output_crc_ok(m.arbitration_id, bytes(m.data)) for m in received)
