@@ -7,7 +7,8 @@ from estimator import config as config_module
 
 
 def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
-    parser = sub.add_parser(name, help="validate a TOML config file", description=__doc__.splitlines()[0])
+    parser = sub.add_parser(name, help="validate a TOML config file",
+                            description="Validate a config file: prints OK, or the one-line error and exits 2.")
     parser.add_argument("file", metavar="FILE", help="the TOML config to check")
     parser.set_defaults(func=run)
 

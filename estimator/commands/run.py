@@ -21,7 +21,7 @@ log = logging.getLogger("estimator.run")
 
 def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
     parser = sub.add_parser(name, help="run the estimator daemon on a CAN interface",
-                            description=__doc__.splitlines()[0])
+                            description="Run the estimator daemon on a CAN interface (SocketCAN by default) until SIGTERM.")
     parser.add_argument("--config", metavar="FILE", help="TOML config (default: the built-in defaults)")
     parser.add_argument("--interface", help="python-can interface, overrides [can] interface (socketcan, virtual)")
     parser.add_argument("--channel", help="CAN channel, overrides [can] channel (can0)")
