@@ -38,9 +38,11 @@ Why this design (chosen by measurement, see tests/test_accuracy.py and the repor
 * The published uncertainty is the filter's own: CF_STD = C_f sqrt(P_lnCf), BETA_STD = sqrt(P_beta).
 
 Params: the sensor noise the kinematics integrate is modelled, not tuned: P.DD1_R_YAW_RATE is the gyro noise
-std [rad/s], P.ROBUST_SPARE_0 the road-wheel steering-angle noise std [rad] (config key robust_spare_0),
-P.ROBUST_SPARE_1 the yaw-acceleration model-error density [rad/s/sqrt(s)] (robust_spare_1);
-P.ROBUST_SPARE_2..3 are unused.
+std [rad/s]; the spare slots are: P.ROBUST_SPARE_0 the road-wheel steering-angle noise std [rad] including
+the frame-timing jitter against the force frames (config key robust_spare_0, 0.003), P.ROBUST_SPARE_1 the IMU
+lateral-acceleration noise std [m/s^2] (robust_spare_1, 0.05), P.ROBUST_SPARE_2 the initial tire-curve
+curvature s [-] (robust_spare_2, 0.2), P.ROBUST_SPARE_3 the std [-] and random walk [1/sqrt(s)] of the
+tire-shape coefficients s and q (robust_spare_3, 0.3).
 State region (state[ROBUST_STATE_OFFSET:][...]): see the _ST_* offsets below; the _W_* block is scratch.
 """
 import math
@@ -50,7 +52,7 @@ from numba import njit
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE
 
 _STEER_NOISE_SLOT = P.ROBUST_SPARE_0  # [rad]
-_Q_YAW_RATE_SLOT = P.ROBUST_SPARE_1  # [rad/s/sqrt(s)]
+_LAT_ACCEL_NOISE_SLOT = P.ROBUST_SPARE_1  # [m/s^2]
 _CURVATURE_INIT_SLOT = P.ROBUST_SPARE_2  # [-]
 _SHAPE_STD_SLOT = P.ROBUST_SPARE_3  # [-] and [1/sqrt(s)]
 
@@ -321,7 +323,6 @@ def robust_update(params, inputs, state, outputs):
         _write_outputs(params, state, outputs, front_ok, rear_ok, False)
         return
 
-    mass = params[P.MASS]
     fy_front = inputs[IN.FY_FL] + inputs[IN.FY_FR]  # wheel frame
     fy_rear = inputs[IN.FY_RL] + inputs[IN.FY_RR]
     fx_front = outputs[OUT.FX_FL] + outputs[OUT.FX_FR]
@@ -332,12 +333,12 @@ def robust_update(params, inputs, state, outputs):
         state[r0 + _ST_FZ_REAR] = max(inputs[IN.FZ_RL] + inputs[IN.FZ_RR], AXLE_LOAD_FLOOR)
         state[r0 + _ST_R2_REAR] = _load_transfer2(inputs[IN.FZ_RL], inputs[IN.FZ_RR])
     front_body = fy_front * math.cos(delta) + fx_front * math.sin(delta)  # front axle force on the body, y
+    # (1) with the IMU's a_y: a force-sensor gain error then scales C only, instead of tilting beta
+    lat_accel = inputs[IN.LAT_ACCEL]
     if front_ok and rear_ok:
-        lat_accel = (front_body + fy_rear) / mass  # (1)
         yaw_accel = (params[P.LF] * front_body - params[P.LR] * fy_rear + outputs[OUT.YAW_MOMENT]) / \
             params[P.YAW_INERTIA]  # (2)
     else:
-        lat_accel = inputs[IN.LAT_ACCEL]
         yaw_accel = 0.0  # the gyro alone carries gamma (see the yaw-rate process noise)
 
     if state[r0 + _ST_HAVE_PREV] == 1.0:
@@ -400,12 +401,12 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
     mass = params[P.MASS]
     axle_force_noise = math.sqrt(2.0) * params[P.ROBUST_R_FORCE_ABS] + \
         params[P.ROBUST_R_FORCE_REL] * abs(lat_accel) * mass * 0.5  # [N] per axle
-    beta_rate_noise = math.sqrt(2.0) * axle_force_noise / (mass * vx)
+    beta_rate_noise = params[_LAT_ACCEL_NOISE_SLOT] / vx  # the IMU a_y integrated by (1)
     beta_std = math.sqrt(params[P.ROBUST_Q_BETA] ** 2 * dt + (dt * beta_rate_noise) ** 2)
     if forces_ok:
         yaw_accel_noise = math.sqrt(params[P.LF] ** 2 + params[P.LR] ** 2) * axle_force_noise / \
             params[P.YAW_INERTIA]
-        yaw_std = math.sqrt(params[_Q_YAW_RATE_SLOT] ** 2 * dt + (dt * yaw_accel_noise) ** 2)
+        yaw_std = dt * yaw_accel_noise
     else:  # no yaw moment known: gamma is a random walk the gyro measures
         yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt
     lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
