@@ -326,12 +326,16 @@ def robust_update(params, inputs, state, outputs):
     fy_front = inputs[IN.FY_FL] + inputs[IN.FY_FR]  # wheel frame
     fy_rear = inputs[IN.FY_RL] + inputs[IN.FY_RR]
     fx_front = outputs[OUT.FX_FL] + outputs[OUT.FX_FR]
+    # excitation gate (ERRATA: real excitation, not the paper's 0.001 dead zone); gamma of the last cycle
+    excited = abs(delta) > params[P.GATE_STEER] or abs(state[r0 + _ST_X + X_YAW_RATE]) > params[P.GATE_YAW_RATE]
+    # without excitation there is no load transfer to speak of: r = 0, so the published C (= C_0) holds
+    # exactly, vertical-force noise included
     if front_ok:
         state[r0 + _ST_FZ_FRONT] = max(inputs[IN.FZ_FL] + inputs[IN.FZ_FR], AXLE_LOAD_FLOOR)
-        state[r0 + _ST_R2_FRONT] = _load_transfer2(inputs[IN.FZ_FL], inputs[IN.FZ_FR])
+        state[r0 + _ST_R2_FRONT] = _load_transfer2(inputs[IN.FZ_FL], inputs[IN.FZ_FR]) if excited else 0.0
     if rear_ok:
         state[r0 + _ST_FZ_REAR] = max(inputs[IN.FZ_RL] + inputs[IN.FZ_RR], AXLE_LOAD_FLOOR)
-        state[r0 + _ST_R2_REAR] = _load_transfer2(inputs[IN.FZ_RL], inputs[IN.FZ_RR])
+        state[r0 + _ST_R2_REAR] = _load_transfer2(inputs[IN.FZ_RL], inputs[IN.FZ_RR]) if excited else 0.0
     front_body = fy_front * math.cos(delta) + fx_front * math.sin(delta)  # front axle force on the body, y
     # (1) with the IMU's a_y: a force-sensor gain error then scales C only, instead of tilting beta
     lat_accel = inputs[IN.LAT_ACCEL]
@@ -348,8 +352,6 @@ def robust_update(params, inputs, state, outputs):
                      0.5 * (state[r0 + _ST_PREV_YAW_ACCEL] + yaw_accel),
                      0.5 * (state[r0 + _ST_PREV_LAT_ACCEL] + lat_accel),
                      0.5 * (state[r0 + _ST_PREV_LONG_ACCEL] + inputs[IN.LONG_ACCEL]), dt, front_ok and rear_ok)
-        excited = abs(delta) > params[P.GATE_STEER] or \
-            abs(state[r0 + _ST_X + X_YAW_RATE]) > params[P.GATE_YAW_RATE]
         if excited:
             state[r0 + _ST_SINCE_EXCITATION] = 0.0
         else:
