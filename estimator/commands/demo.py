@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 CHANNEL = "vcan0"  # name of the in-process virtual channel (and of the channel in bus.log)
-TAIL_S = 0.1  # [s] the loop keeps running this long after the last frame
+TAIL_S = 0.02  # [s] the loop runs on this long after the last frame (less than the input timeouts)
 
 
 def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
@@ -67,7 +67,7 @@ def _view(state: dict, truth: dict, daemon, estimator) -> object:
 
     from estimator.kernels.slots import OUT
 
-    t = state["sim_time"]()
+    t = min(state["sim_time"](), state["duration"])
     o = estimator.outputs
     status = estimator.status
     tt = truth["t"]
@@ -186,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
 
             daemon = daemon_factory(time.monotonic, time.sleep)
             launched = time.monotonic()
-            state["sim_time"] = lambda: min(time.monotonic() - launched, duration)
+            state["sim_time"] = lambda: time.monotonic() - launched
 
             def drive():
                 run_live(sim_bus, result, realtime=True, stop=stop)
@@ -198,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
         with Live(get_renderable=lambda: _view(state, truth, daemon, estimator), console=console,
                   refresh_per_second=8, transient=False):
             daemon.run()
+        console.print()
         recorder.drain()
     finally:
         stop.set()
