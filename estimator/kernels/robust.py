@@ -1,41 +1,57 @@
-"""Beyond-the-paper default estimator (Mode.ROBUST): one joint square-root DD1 filter for beta, C_f, C_r.
+"""Beyond-the-paper default estimator (Mode.ROBUST): one joint square-root DD1 filter for beta, C_f and C_r.
 
-Why this design (chosen by measurement, see tests/test_accuracy.py and the report table in the docs):
+Design, chosen by measurement (firmware_sim, real CAN frames through the daemon's code path, default and
+heavy car, 60-150 km/h; tests/test_accuracy.py holds the thresholds):
 
-* The paper's 6-state observer (27)-(32) takes C_f, C_r from RLS on (13)/(14) as pseudo-measurements, and a
-  beta-aware RLS ``F_f = 2 C_f (delta - beta_hat - l_f gamma/v_x)`` would take beta from DD1: either way one
-  estimate feeds the other's bias through a loop the filter does not know about. Here a single DD1 filter
-  (Norgaard, Poulsen & Ravn 2000, square-root form, h = sqrt(3), Householder triangularisation) carries
-  beta, both stiffnesses and the gyro bias in one state, so their correlation is in its covariance and the
-  measured lateral forces inform all of them at once, through the linear tire model (6)/(7) with the
-  relaxation lag (23)/(24).
-* The state is the paper's observer (27) rearranged so that the tire lag acts on the slip angle (the
-  relaxation-length model: the carcass deflection lags, the force is the tire curve of the lagged slip):
+* Which way to use DD1. The issue allows (a) extending the paper's observer (27)-(32) with the stiffnesses
+  and a gyro bias as states, or (b) feeding DD1's beta into the beta-aware RLS of rls.py hook (c),
+  ``F_f = 2 C_f (delta - beta_hat - l_f gamma/v_x)``. Measured for (b), lane change a_y 6: with the TRUE
+  beta the linear RLS is still -11 .. -16 % (the tires are no longer linear at a_y 6 and least squares
+  weights the large slips most); with the paper DD1's beta it inherits the paper's bias (-40 % at 60 km/h,
+  +67/+88 % at 150 km/h), because beta and C then feed each other's bias through a loop no filter models.
+  So (a): ONE DD1 filter (Norgaard, Poulsen & Ravn 2000; square-root form, h = sqrt(3), Householder
+  triangularisation, no LAPACK) carries beta, the stiffnesses, the gyro bias and two tire-shape
+  coefficients; their correlations live in its covariance, and the measured lateral forces inform all of
+  them at once.
+* State (the observer (27) rearranged: the relaxation (23) acts on the slip angle, as in a relaxation-length
+  tire, and the force is the tire curve of the lagged slip):
 
-      x = [beta, gamma, alpha_f_lag, alpha_r_lag, ln C_f, ln C_r, gyro_bias]
+      x = [beta, gamma, alpha_f_lag, alpha_r_lag, ln C_f0, ln C_r0, gyro_bias, s, q]
 
-  - beta and gamma follow (1)/(2) driven by the MEASURED forces (no stiffness in them, so a wrong C cannot
-    pull beta):  d(beta)/dt = (F_y,f cos(delta) + F_x,f sin(delta) + F_y,r) / (m v_x) - gamma - beta a_x / v_x,
-    d(gamma)/dt = (l_f (F_y,f cos(delta) + F_x,f sin(delta)) - l_r F_y,r + M_z) / I_z  (M_z of (3));
-    carrying gamma as a state (instead of using the gyro directly) keeps the gyro noise out of the slip
-    angles, where it would act as errors-in-variables and bias C low (measured: -1.4 % on C_r);
-  - alpha_f_lag, alpha_r_lag follow (23) with tau = sigma_y / v_x, driven by the kinematic slip angles of
-    (6)/(7): alpha_f = delta - atan(beta + l_f gamma / v_x), alpha_r = -atan(beta - l_r gamma / v_x);
-  - ln C_f, ln C_r are the random walk replacing (30) (log: sigma points never go negative, and the walk is
-    relative, so the same tuning fits any car);
-  - the gyro bias b is a slow random walk.
-  Measurements (32): the gyro and the axle lateral forces in the wheel frame,
-  y = [gamma_meas, F_fl + F_fr, F_rl + F_rr], g(x) = [gamma + b, 2 C_f alpha_f_lag, 2 C_r alpha_r_lag]
-  (the lagged (6)/(7), i.e. (24) in steady form).
-  The per-axle sum is exactly 2 x (mean of the two tires' stiffness) x alpha, the convention of the truth.
-* Stiffness updates are gated on excitation (|delta| > P.GATE_STEER or |gamma| > P.GATE_YAW_RATE) and on
-  the axle's force sensors being valid: outside it the gain rows of ln C are zeroed (Joseph form, so the
-  covariance stays exact), so the values hold and never drift; their variance keeps growing by the random
-  walk (the road may change while driving straight), which is what makes the dry -> wet recovery fast.
-* Near the friction limit the linear tire model no longer holds: the force noise of an axle is inflated by
-  1 + (u / P.ROBUST_FRICTION_UTILISATION)^4 with u = max |F_y| / (mu F_z) of its tires (25), so the
-  filter trusts the near-linear part of every manoeuvre.
-* The published uncertainty is the filter's own: CF_STD = C_f sqrt(P_lnCf), BETA_STD = sqrt(P_beta).
+  - beta follows the kinematics of (1)/(4) with the IMU's lateral acceleration,
+    d(beta)/dt = a_y / v_x - gamma - beta a_x / v_x: no stiffness in it, so a wrong C cannot pull beta, and
+    a force-sensor gain error only scales C (measured, +2 % gain: beta RMS 0.09-0.15 deg when the summed
+    forces drove beta, 0.03-0.05 deg with a_y);
+  - gamma follows (2)/(5) with the yaw moment of the measured forces and M_z of (3); the gyro is a
+    measurement of gamma + b. Carrying gamma keeps the gyro noise out of the slip angles, where it acts as
+    errors-in-variables and biases C low (measured on the exact linear model: -1.4 % -> -0.7 % on C_r);
+  - alpha_f_lag, alpha_r_lag follow (23) with tau = sigma_y / v_x (exact ZOH) from the kinematic slips of
+    (6)/(7), alpha_f = delta - atan(beta + l_f gamma / v_x), alpha_r = -atan(beta - l_r gamma / v_x);
+  - ln C_f0, ln C_r0: the random walk replacing (30), relative (the same tuning fits any car) and positive;
+  - b: the gyro bias, a slow random walk (0.003 rad/s is learnt on the straight before the manoeuvre);
+  - s: the cubic term of the tire curve, F_axle = 2 C alpha (1 - s w^2), w = 2 C alpha / F_z,axle, the
+    second Taylor term of any odd saturating curve (the magic formula gives s ~ 0.22 / mu^2 for every
+    shape factor, so C stays the slope at alpha = 0, the truth's definition);
+  - q: the load sensitivity of the axle's mean stiffness, C = C_0 (1 - q r^2) with r the measured lateral
+    load-transfer ratio (F_z,l - F_z,r) / F_z,axle, the second-order term of any concave C(F_z).
+  Without s and q the same filter was -9 .. -13 % on C and never recovered to 10 % on the wet road; with
+  s alone the heavy car's C_f mean |e| was 5.2-5.9 %; with both, at most 4.2 % (5 seeds, both cars).
+  Measurements (32): y = [gamma_meas, F_fl + F_fr, F_rl + F_rr] (wheel-frame axle sums: the sum is exactly
+  2 x the mean of the two tires' stiffness x alpha, the truth's convention), g(x) = [gamma + b, F_f(x), F_r(x)].
+* Stiffness and tire-shape updates are gated on excitation (|delta| > P.GATE_STEER or |gamma| >
+  P.GATE_YAW_RATE) and on the axle's force sensors being valid: outside it their gain rows are zeroed (the
+  update is in Joseph form, so the covariance stays exact for the gated gain) and the values hold; their
+  variance keeps growing by the random walk (the road may change while driving straight), which is what
+  makes the dry -> wet recovery fast (0.2-0.35 s after steering resumes). Without excitation r = 0, so the
+  published C = C_0 holds exactly.
+* Near the friction limit the cubic is not enough: the force noise of an axle is inflated by
+  (1 + (u / P.ROBUST_FRICTION_UTILISATION)^4), u = max |F_y| / (mu F_z) of its tires (25). Its relative
+  part uses the PREDICTED force (weights from the noisy measurement itself bias C low).
+* Uncertainty is the filter's own: CF_STD = C sqrt(var ln C_0 + q terms), BETA_STD = sqrt(P_beta).
+  CF_VALID needs CF_STD / CF < P.VALID_STIFFNESS_REL_STD, excitation within P.VALID_EXCITATION_HOLD and valid
+  force sensors; BETA_VALID needs BETA_STD < P.VALID_BETA_STD. Below P.MIN_SPEED (or without the IMU or
+  steering) everything holds and is invalid.
+* Cost: one cycle_step in robust mode measured 1.05x the paper mode (3.4 vs 3.3 us in run_batch).
 
 Params: the sensor noise the kinematics integrate is modelled, not tuned: P.DD1_R_YAW_RATE is the gyro noise
 std [rad/s]; the spare slots are: P.ROBUST_SPARE_0 the road-wheel steering-angle noise std [rad] including
@@ -43,7 +59,7 @@ the frame-timing jitter against the force frames (config key robust_spare_0, 0.0
 lateral-acceleration noise std [m/s^2] (robust_spare_1, 0.05), P.ROBUST_SPARE_2 the initial tire-curve
 curvature s [-] (robust_spare_2, 0.2), P.ROBUST_SPARE_3 the std [-] and random walk [1/sqrt(s)] of the
 tire-shape coefficients s and q (robust_spare_3, 0.3).
-State region (state[ROBUST_STATE_OFFSET:][...]): see the _ST_* offsets below; the _W_* block is scratch.
+State region (state[ROBUST_STATE_OFFSET:][...]): the _ST_* offsets below; the _W_* block is scratch.
 """
 import math
 
