@@ -244,3 +244,41 @@ def test_restore_sets_the_prior(params):
     np.testing.assert_allclose(result[-1, OUT.CF], 61000.0)
     np.testing.assert_allclose(result[-1, OUT.CF_STD], 3000.0, rtol=0.05)
     np.testing.assert_allclose(result[-1, OUT.CR_STD], 4000.0, rtol=0.05)
+
+
+def test_kernel_equals_numpy_reference(params):
+    """The jitted filter equals the plain numpy twin (estimator/reference/robust.py) to 1e-9, every step."""
+    from estimator.kernels import robust as kernel
+    from estimator.kernels.slots import ROBUST_STATE_OFFSET
+    from estimator.reference.robust import RobustReference
+
+    inputs, outputs, truth = linear_vehicle_run(
+        params, speed_mps=25.0, front_stiffness=60000.0, rear_stiffness=50000.0, duration_s=14.0,
+        gyro_bias=0.002, force_noise_rel=0.015, force_noise_abs=20.0, gyro_noise=0.005, steer_noise=0.001, seed=9)
+    # left/right load transfer proportional to a_y, so the load-sensitivity path is exercised too
+    shift = 0.35 * inputs[:, IN.LAT_ACCEL] / 9.81
+    for left, right in ((IN.FZ_FL, IN.FZ_FR), (IN.FZ_RL, IN.FZ_RR)):
+        nominal = inputs[:, left].copy()
+        inputs[:, left] = nominal * (1.0 - shift)
+        inputs[:, right] = nominal * (1.0 + shift)
+    inputs[700:760, IN.TIRE_RR_OK] = 0.0  # a rear hub drops out
+    outputs[900:930, OUT.VX] = 0.5 * params[P.MIN_SPEED]  # and the car is briefly too slow
+    state = np.zeros(N_STATE)
+    kernel.robust_reset(params, state)
+    reference = RobustReference(params)
+    x0 = ROBUST_STATE_OFFSET + kernel._ST_X
+    s0 = ROBUST_STATE_OFFSET + kernel._ST_S
+    n = kernel.N_X
+    for k in range(inputs.shape[0]):
+        got = outputs[k].copy()
+        kernel.robust_update(params, inputs[k], state, got)
+        want = reference.update(inputs[k], outputs[k])
+        np.testing.assert_allclose(state[x0:x0 + n], reference.x, rtol=1e-9, atol=1e-12, err_msg=f"x, step {k}")
+        sqrt_cov = state[s0:s0 + n * n].reshape(n, n)
+        cov, cov_ref = sqrt_cov @ sqrt_cov.T, reference.covariance()
+        np.testing.assert_allclose(np.diag(cov), np.diag(cov_ref), rtol=1e-9, err_msg=f"P diagonal, step {k}")
+        scale = np.sqrt(np.outer(np.diag(cov_ref), np.diag(cov_ref)))  # compare correlations off the diagonal
+        np.testing.assert_allclose(cov / scale, cov_ref / scale, rtol=0.0, atol=1e-9, err_msg=f"P, step {k}")
+        for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.CF_VALID, OUT.CR_VALID, OUT.BETA_RAW,
+                     OUT.BETA_STD, OUT.BETA_VALID):
+            np.testing.assert_allclose(got[slot], want[slot], rtol=1e-9, atol=1e-12, err_msg=f"{OUT(slot).name} {k}")

@@ -434,14 +434,19 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
     _add_process_noise(state, X_BETA, beta_std)
     _add_process_noise(state, X_YAW_RATE, yaw_std)
     _add_process_noise(state, X_ALPHA_F, lag_gain * params[_STEER_NOISE_SLOT])
-    if _variance(state, X_LN_CF) < stiffness_cap2:
-        _add_process_noise(state, X_LN_CF, stiffness_walk)
-    if _variance(state, X_LN_CR) < stiffness_cap2:
-        _add_process_noise(state, X_LN_CR, stiffness_walk)
+    # the random walks stop at their initial std (a continuous cap: the variance settles on it)
+    _add_process_noise(state, X_LN_CF, _capped_walk(state, X_LN_CF, stiffness_walk, stiffness_cap2))
+    _add_process_noise(state, X_LN_CR, _capped_walk(state, X_LN_CR, stiffness_walk, stiffness_cap2))
     _add_process_noise(state, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
     for i in (X_CURVATURE, X_LOAD_SENSITIVITY):  # the tire shape may change with the road
-        if _variance(state, i) < shape_std * shape_std:
-            _add_process_noise(state, i, shape_std * sqrt_dt)
+        _add_process_noise(state, i, _capped_walk(state, i, shape_std * sqrt_dt, shape_std * shape_std))
+
+
+@njit(cache=True)
+def _capped_walk(state, index, step_std, cap_variance):
+    """Random-walk std of one step, reduced so that the variance never exceeds cap_variance."""
+    room = cap_variance - _variance(state, index)
+    return math.sqrt(min(step_std * step_std, room)) if room > 0.0 else 0.0
 
 
 @njit(cache=True)
