@@ -1,4 +1,6 @@
-"""``estimator`` command line: a thin dispatcher over ``estimator.commands.<name>`` modules.
+"""Cornering-stiffness and sideslip estimator for four-in-wheel-motor EVs: daemon, replay, demo, paper, bench.
+
+A thin dispatcher over the ``estimator.commands.<name>`` modules.
 
 Exit codes: 0 ok, 1 runtime failure, 2 bad usage or configuration.
 """
