@@ -17,11 +17,12 @@ DEG = math.pi / 180.0
 # The tuning this suite is written for: the values the default config is asked to carry (see the report of
 # kernels/robust.py): kinematics trusted (small beta model error), the steering noise including the frame
 # timing jitter, the IMU a_y noise, the tire-shape prior, friction-limit down-weighting from 55 % of mu F_z,
-# force noise that covers a sensor gain spread, and a (51) low-pass that does not lag the already smooth
-# filter output.
+# force noise that covers a sensor gain spread, a (51) low-pass that does not lag the already smooth
+# filter output, and stiffness learning only above 1 m/s^2 of lateral acceleration (gentle steering wander
+# at 0.5 m/s^2 pulled C down by 10-20 %).
 ROBUST_TUNING = {"robust_q_beta_rad": 0.001, "robust_spare_0": 0.003, "robust_spare_1": 0.05,
                  "robust_spare_2": 0.2, "robust_spare_3": 0.3, "robust_friction_utilisation": 0.55,
-                 "robust_r_force_rel": 0.05, "beta_lpf_time_constant_s": 0.005}
+                 "robust_r_force_rel": 0.05, "beta_lpf_time_constant_s": 0.005, "gate_lat_accel_mps2": 1.0}
 
 
 def robust_config(**vehicle):
@@ -123,10 +124,10 @@ def params():
     return robust_config().to_params()
 
 
-@pytest.mark.parametrize("speed_kmh", [60.0, 120.0])
-def test_recovers_exact_stiffness_and_beta_without_noise(params, speed_kmh):
+@pytest.mark.parametrize("speed_kmh, steer_amplitude_rad", [(60.0, 0.05), (120.0, 0.02)])  # a_y 4-5 m/s^2
+def test_recovers_exact_stiffness_and_beta_without_noise(params, speed_kmh, steer_amplitude_rad):
     inputs, outputs, truth = linear_vehicle_run(params, speed_mps=speed_kmh / 3.6, front_stiffness=55000.0,
-                                                rear_stiffness=70000.0)
+                                                rear_stiffness=70000.0, steer_amplitude_rad=steer_amplitude_rad)
     result = run_filter(params, inputs, outputs)
     late = truth["t"] > 6.0
     # 2 %: the filter starts from a bent tire curve (s = robust_spare_2) and must learn that this one is linear

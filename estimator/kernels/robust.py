@@ -39,7 +39,10 @@ heavy car, 60-150 km/h; tests/test_accuracy.py holds the thresholds):
   Measurements (32): y = [gamma_meas, F_fl + F_fr, F_rl + F_rr] (wheel-frame axle sums: the sum is exactly
   2 x the mean of the two tires' stiffness x alpha, the truth's convention), g(x) = [gamma + b, F_f(x), F_r(x)].
 * Stiffness and tire-shape updates are gated on excitation (|delta| > P.GATE_STEER or |gamma| >
-  P.GATE_YAW_RATE) and on the axle's force sensors being valid: outside it their gain rows are zeroed (the
+  P.GATE_YAW_RATE, and |a_y| > P.GATE_LAT_ACCEL: with slow steering wander at a_y ~0.5 m/s^2 the slip angles
+  drown in steering and timing noise and beta is not observable in quasi-steady cornering, which pulled C
+  down 10-20 %; 1 m/s^2 stops that and still learns on ice at a_y 1.2) and on the axle's force sensors
+  being valid: outside it their gain rows are zeroed (the
   update is in Joseph form, so the covariance stays exact for the gated gain) and the values hold; their
   variance keeps growing by the random walk (the road may change while driving straight), which is what
   makes the dry -> wet recovery fast (0.2-0.35 s after steering resumes). Without excitation r = 0, so the
@@ -343,7 +346,9 @@ def robust_update(params, inputs, state, outputs):
     fy_rear = inputs[IN.FY_RL] + inputs[IN.FY_RR]
     fx_front = outputs[OUT.FX_FL] + outputs[OUT.FX_FR]
     # excitation gate (ERRATA: real excitation, not the paper's 0.001 dead zone); gamma of the last cycle
-    excited = abs(delta) > params[P.GATE_STEER] or abs(state[r0 + _ST_X + X_YAW_RATE]) > params[P.GATE_YAW_RATE]
+    # and a lateral acceleration that makes the slip angles large against the steering and timing noise
+    excited = (abs(delta) > params[P.GATE_STEER] or abs(state[r0 + _ST_X + X_YAW_RATE]) > params[P.GATE_YAW_RATE]) \
+        and abs(inputs[IN.LAT_ACCEL]) > params[P.GATE_LAT_ACCEL]
     # without excitation there is no load transfer to speak of: r = 0, so the published C (= C_0) holds
     # exactly, vertical-force noise included
     if front_ok:

@@ -92,7 +92,8 @@ class RobustReference:
             self.since_excitation += dt
             return self._outputs(out, front_ok, rear_ok, False)
         fy = np.array([inputs[IN.FY_FL] + inputs[IN.FY_FR], inputs[IN.FY_RL] + inputs[IN.FY_RR]])
-        excited = abs(delta) > p[P.GATE_STEER] or abs(self.x[GAMMA]) > p[P.GATE_YAW_RATE]
+        excited = ((abs(delta) > p[P.GATE_STEER] or abs(self.x[GAMMA]) > p[P.GATE_YAW_RATE])
+                   and abs(inputs[IN.LAT_ACCEL]) > p[P.GATE_LAT_ACCEL])
         for axle, ok, (left, right) in ((0, front_ok, (IN.FZ_FL, IN.FZ_FR)), (1, rear_ok, (IN.FZ_RL, IN.FZ_RR))):
             if ok:
                 zl, zr = max(inputs[left], 0.0), max(inputs[right], 0.0)
