@@ -119,6 +119,11 @@ def run_filter(params, inputs, outputs, state=None):
     return result
 
 
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20261215)
+
+
 @pytest.fixture(scope="module")
 def params():
     return robust_config().to_params()
@@ -283,3 +288,37 @@ def test_kernel_equals_numpy_reference(params):
         for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.CF_VALID, OUT.CR_VALID, OUT.BETA_RAW,
                      OUT.BETA_STD, OUT.BETA_VALID):
             np.testing.assert_allclose(got[slot], want[slot], rtol=1e-9, atol=1e-12, err_msg=f"{OUT(slot).name} {k}")
+
+
+def test_random_bounded_inputs_stay_finite(params, rng):
+    """Arbitrary (finite, bounded) inputs for 20,000 cycles: no NaN or inf, a valid covariance, sane outputs."""
+    from estimator.kernels import robust as kernel
+    from estimator.kernels.slots import ROBUST_STATE_OFFSET
+
+    state = np.zeros(N_STATE)
+    robust_reset(params, state)
+    n = kernel.N_X
+    s0 = ROBUST_STATE_OFFSET + kernel._ST_S
+    for k in range(20000):
+        inputs = np.zeros(N_INPUTS)
+        outputs = np.zeros(N_OUTPUTS)
+        inputs[IN.DT] = rng.uniform(0.0, 0.2)
+        for name in ("FL", "FR", "RL", "RR"):
+            inputs[IN[f"FY_{name}"]] = rng.uniform(-9000.0, 9000.0)
+            inputs[IN[f"FZ_{name}"]] = rng.uniform(-500.0, 12000.0)
+            inputs[IN[f"TIRE_{name}_OK"]] = float(rng.random() < 0.9)
+            outputs[OUT[f"FX_{name}"]] = rng.uniform(-5000.0, 5000.0)
+        inputs[IN.YAW_RATE] = rng.uniform(-2.0, 2.0)
+        inputs[IN.LAT_ACCEL] = rng.uniform(-15.0, 15.0)
+        inputs[IN.LONG_ACCEL] = rng.uniform(-10.0, 10.0)
+        inputs[IN.IMU_OK] = float(rng.random() < 0.95)
+        inputs[IN.STEERING_OK] = float(rng.random() < 0.95)
+        outputs[OUT.VX] = rng.uniform(0.0, 70.0)
+        outputs[OUT.STEER_ANGLE] = rng.uniform(-0.5, 0.5)
+        outputs[OUT.YAW_MOMENT] = rng.uniform(-3000.0, 3000.0)
+        robust_update(params, inputs, state, outputs)
+        assert np.all(np.isfinite(outputs)), k
+        sqrt_cov = state[s0:s0 + n * n].reshape(n, n)
+        assert np.all(np.isfinite(sqrt_cov)) and np.all(np.diag(sqrt_cov) >= 0.0), k
+        assert params[P.STIFFNESS_MIN] * 0.09 <= outputs[OUT.CF] <= params[P.STIFFNESS_MAX], k
+        assert outputs[OUT.CF_STD] >= 0.0 and outputs[OUT.BETA_STD] >= 0.0, k
