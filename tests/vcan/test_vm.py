@@ -1,0 +1,68 @@
+"""Boot ONE virtme-ng VM with a real vcan0 and run every `vcan` test inside it (see conftest.py)."""
+from __future__ import annotations
+
+import fcntl
+import os
+import shlex
+import subprocess
+import sys
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+import vmkit
+
+VM_TIMEOUT_S = 1500  # boot ~30 s + the vcan tests under TCG emulation (~10x slower than the host)
+VM_LOCK = Path("/tmp/estimator-vcan-vm.lock")  # one VM at a time on this machine
+WARM_UP = ("from estimator import config; from estimator.core import Estimator; "
+           "Estimator(config.default()).run_cycle(0.0)")
+
+
+@pytest.mark.vcan
+def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
+    if vcan_access.mode == "native":
+        pytest.skip(f"{vmkit.CHANNEL} is available here: the vcan tests run directly, no VM")
+    if vcan_access.mode == "missing":
+        if vmkit.required():
+            pytest.fail(f"REQUIRE_VCAN=1 but no vcan0 and no VM: {vcan_access.reason}")
+        pytest.skip(f"no vcan0 and no VM: {vcan_access.reason}")
+
+    # numba's cache, compiled for a generic CPU, is reused by the guest (its emulated CPU differs from ours)
+    env = {**os.environ, "NUMBA_CPU_NAME": "generic"}
+    subprocess.run([sys.executable, "-c", WARM_UP], cwd=vmkit.ROOT, env=env, check=True, timeout=900)
+
+    junit = tmp_path / "junit.xml"
+    guest_env = {vmkit.GUEST_ENV: "1", vmkit.EMULATED_ENV: "1", "NUMBA_CPU_NAME": "generic", "REQUIRE_VCAN": "1",
+                 "PYTHONUNBUFFERED": "1", "HOME": str(tmp_path)}
+    inner = " && ".join([
+        "modprobe vcan",
+        f"ip link add dev {vmkit.CHANNEL} type vcan",
+        f"ip link set up {vmkit.CHANNEL}",
+        f"cd {shlex.quote(str(vmkit.ROOT))}",
+        "env " + " ".join(f"{k}={shlex.quote(v)}" for k, v in guest_env.items()) + " "
+        + shlex.join([sys.executable, "-m", "pytest", "-m", "vcan", "tests/vcan", "-p", "no:cacheprovider",
+                      "-q", "-ra", f"--basetemp={tmp_path / 'guest'}", f"--junitxml={junit}"]),
+    ])
+    vng_dir = str(Path(vcan_access.vng).parent)  # vng runs virtme-run from PATH
+    command = [vcan_access.vng, "--disable-kvm", "--run", vcan_access.kernel, "--memory", "2G", "--cpus", "2",
+               "--rwdir", str(vmkit.ROOT), "--rwdir", str(tmp_path), "--exec", inner]
+    VM_LOCK.touch(exist_ok=True)
+    with VM_LOCK.open() as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        start = time.monotonic()
+        vm = subprocess.run(command, cwd=vmkit.ROOT, capture_output=True, text=True, timeout=VM_TIMEOUT_S,
+                            env={**env, "PATH": vng_dir + os.pathsep + os.environ.get("PATH", "")})
+        wall = time.monotonic() - start
+    output = (vm.stdout + vm.stderr)[-6000:]
+    print(f"VM wall time {wall:.0f} s (boot + guest pytest), exit {vm.returncode}\n{output}")
+    assert junit.exists(), f"the guest pytest wrote no JUnit XML (VM exit {vm.returncode}):\n{output}"
+    suite = ET.parse(junit).getroot()
+    suite = suite if suite.tag == "testsuite" else suite.find("testsuite")
+    counts = {key: int(suite.get(key, 0)) for key in ("tests", "failures", "errors", "skipped")}
+    failed = [case.get("name") for case in suite.iter("testcase")
+              if case.find("failure") is not None or case.find("error") is not None]
+    passed = counts["tests"] - counts["failures"] - counts["errors"] - counts["skipped"]
+    assert vm.returncode == 0 and not failed, f"inside the VM: {counts}, failed {failed}:\n{output}"
+    assert passed >= 1, f"inside the VM nothing passed: {counts}\n{output}"
