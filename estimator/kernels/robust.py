@@ -105,7 +105,7 @@ _ST_HAVE_PREV = _ST_INITIALISED + 1  # [-] 1.0 when the previous-cycle inputs be
 _ST_PREV_VX = _ST_HAVE_PREV + 1  # [m/s]
 _ST_PREV_DELTA = _ST_PREV_VX + 1  # [rad] road-wheel angle
 _ST_PREV_YAW_ACCEL = _ST_PREV_DELTA + 1  # [rad/s^2] yaw moment of the forces / I_z
-_ST_PREV_LAT_ACCEL = _ST_PREV_YAW_ACCEL + 1  # [m/s^2] sum of lateral forces / m (or the IMU a_y)
+_ST_PREV_LAT_ACCEL = _ST_PREV_YAW_ACCEL + 1  # [m/s^2] IMU lateral acceleration
 _ST_PREV_LONG_ACCEL = _ST_PREV_LAT_ACCEL + 1  # [m/s^2]
 _ST_SINCE_EXCITATION = _ST_PREV_LONG_ACCEL + 1  # [s] time since the last excited cycle
 _ST_FZ_FRONT = _ST_SINCE_EXCITATION + 1  # [N] axle vertical load of this cycle (for g(x))
@@ -172,7 +172,7 @@ def _transition(params, buf, x0, out0, vx, delta, yaw_accel, lat_accel, long_acc
     """
     beta = buf[x0 + X_BETA]
     yaw_rate = buf[x0 + X_YAW_RATE]
-    # kinematics of (1)/(4) with the measured forces
+    # kinematics of (1)/(4): a_y from the IMU, gamma from the yaw moment of the measured forces
     beta_rate = lat_accel / vx - yaw_rate - beta * long_accel / vx
     # slip angles of (6)/(7) (front axle velocity angle beta + l_f gamma / v_x), at the step's midpoint
     beta_mid = beta + 0.5 * dt * beta_rate
@@ -185,10 +185,8 @@ def _transition(params, buf, x0, out0, vx, delta, yaw_accel, lat_accel, long_acc
     buf[out0 + X_YAW_RATE] = yaw_rate + dt * yaw_accel  # (2)/(5) with the measured forces
     buf[out0 + X_ALPHA_F] = buf[x0 + X_ALPHA_F] + lag_gain * (alpha_front - buf[x0 + X_ALPHA_F])
     buf[out0 + X_ALPHA_R] = buf[x0 + X_ALPHA_R] + lag_gain * (alpha_rear - buf[x0 + X_ALPHA_R])
-    for i in range(X_LN_CF, N_X):  # random walks (30), the gyro bias and the tire-shape coefficients
-        if i != X_GYRO_BIAS:
-            buf[out0 + i] = buf[x0 + i]
-    buf[out0 + X_GYRO_BIAS] = buf[x0 + X_GYRO_BIAS]
+    for i in range(X_LN_CF, N_X):  # random walks (30): stiffness, gyro bias, tire-shape coefficients
+        buf[out0 + i] = buf[x0 + i]
 
 
 @njit(cache=True)
@@ -418,8 +416,9 @@ def _time_update(params, state, vx, delta, yaw_accel, lat_accel, long_accel, dt,
     for i in range(N_X):
         for j in range(N_X):
             state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
-    # (45): additive process noise, S_v diagonal: model-error densities plus the sensor noise that the
-    # kinematics integrate (four tires of force noise) and that the steering puts into the front slip.
+    # (45): additive process noise, S_v diagonal: the beta model-error density plus the sensor noise that the
+    # kinematics integrate (IMU a_y for beta, four tires of force noise for gamma) and that the steering
+    # puts into the front slip; then the random walks.
     sqrt_dt = math.sqrt(dt)
     mass = params[P.MASS]
     axle_force_noise = math.sqrt(2.0) * params[P.ROBUST_R_FORCE_ABS] + \
