@@ -32,7 +32,7 @@ def robust_config(**vehicle):
 
 
 def linear_vehicle_run(params, *, speed_mps, front_stiffness, rear_stiffness, duration_s=12.0,
-                       steer_amplitude_rad=0.02, steer_start_s=3.0, steer_period_s=2.5, gyro_bias=0.0,
+                       steer_amplitude_rad=0.04, steer_start_s=3.0, steer_period_s=2.5, gyro_bias=0.0,
                        force_noise_rel=0.0, force_noise_abs=0.0, gyro_noise=0.0, steer_noise=0.0,
                        stiffness_step_time_s=None, stiffness_step_factor=1.0, seed=0):
     """Simulate the exact linear model; return (inputs[n, N_INPUTS], outputs[n, N_OUTPUTS], truth dict)."""

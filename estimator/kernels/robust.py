@@ -41,8 +41,12 @@ heavy car, 60-150 km/h; tests/test_accuracy.py holds the thresholds):
 * Stiffness and tire-shape updates are gated on excitation (|delta| > P.GATE_STEER or |gamma| >
   P.GATE_YAW_RATE, and |a_y| > P.GATE_LAT_ACCEL: with slow steering wander at a_y ~0.5 m/s^2 the slip angles
   drown in steering and timing noise and beta is not observable in quasi-steady cornering, which pulled C
-  down 10-20 %; 1 m/s^2 stops that and still learns on ice at a_y 1.2) and on the axle's force sensors
-  being valid: outside it their gain rows are zeroed (the
+  down 10-20 %; 1 m/s^2 stops that and still learns on ice at a_y 1.2), on a sideslip rate
+  |a_y / v_x - gamma| above the gyro noise (in quasi-steady cornering that rate is the difference of two
+  large, slightly miscalibrated numbers, beta and C are not separable and slid together: 60 km/h on a
+  100 m circle after a lane change, C -11 % and beta RMS 0.20 deg without this gate, -4 % and 0.06 deg with
+  it; a cold start on the circle then keeps C invalid at its prior) and on the axle's force sensors being
+  valid: outside it their gain rows are zeroed (the
   update is in Joseph form, so the covariance stays exact for the gated gain) and the values hold; their
   variance keeps growing by the random walk (the road may change while driving straight), which is what
   makes the dry -> wet recovery fast (0.2-0.35 s after steering resumes). Without excitation r = 0, so the
@@ -96,6 +100,7 @@ CURVATURE_MAX = 2.0  # [-] upper clamp of s (s = 0.22 / mu^2 reaches it at mu 0.
 LOAD_SENSITIVITY_MAX = 0.9  # [-] upper clamp of q (C stays positive for any load transfer)
 AXLE_LOAD_FLOOR = 500.0  # [N] the axle load used in the tire curve never goes below this
 TIRE_LOAD_FLOOR = 100.0  # [N] a tire with less load counts as fully used (wheel lift)
+TRANSIENT_GYRO_NOISE_FACTOR = 1.0  # [-] stiffness learns while |a_y / v_x - gamma| > this x gyro noise
 
 # --- layout of the robust state region (relative to ROBUST_STATE_OFFSET) ---
 _ST_X = 0  # [N_X] state estimate
@@ -375,8 +380,14 @@ def robust_update(params, inputs, state, outputs):
             state[r0 + _ST_SINCE_EXCITATION] = 0.0
         else:
             state[r0 + _ST_SINCE_EXCITATION] += dt
+        # beta is known apart from C only while the kinematics move it: in quasi-steady cornering
+        # a_y / v_x - gamma is the difference of two large, slightly miscalibrated numbers, beta and C slide
+        # together, so C learns only while the sideslip rate clearly exceeds the gyro noise
+        sideslip_rate = 0.5 * (state[r0 + _ST_PREV_LAT_ACCEL] + lat_accel) / vx - state[r0 + _ST_X + X_YAW_RATE]
+        transient = abs(sideslip_rate) > TRANSIENT_GYRO_NOISE_FACTOR * params[P.DD1_R_YAW_RATE]
+        learn = excited and transient
         _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok, rear_ok,
-                            excited and front_ok, excited and rear_ok)
+                            learn and front_ok, learn and rear_ok)
     else:
         state[r0 + _ST_X + X_YAW_RATE] = gyro - state[r0 + _ST_X + X_GYRO_BIAS]
     state[r0 + _ST_HAVE_PREV] = 1.0

@@ -108,7 +108,9 @@ class RobustReference:
             mid = tuple(0.5 * (a + b) for a, b in zip(self.prev, now))
             self._predict(mid, dt, front_ok and rear_ok)
             self.since_excitation = 0.0 if excited else self.since_excitation + dt
-            self._correct(inputs, gyro, fy, front_ok, rear_ok, excited and front_ok, excited and rear_ok)
+            # C learns only while the kinematics move beta: |a_y / v_x - gamma| > 1 x gyro noise
+            learn = excited and abs(mid[3] / vx - self.x[GAMMA]) > 1.0 * p[P.DD1_R_YAW_RATE]
+            self._correct(inputs, gyro, fy, front_ok, rear_ok, learn and front_ok, learn and rear_ok)
         else:
             self.x[GAMMA] = gyro - self.x[BIAS]
         self.prev = now
