@@ -386,7 +386,7 @@ def robust_update(params, inputs, state, outputs):
         sideslip_rate = 0.5 * (state[r0 + _ST_PREV_LAT_ACCEL] + lat_accel) / vx - state[r0 + _ST_X + X_YAW_RATE]
         transient = abs(sideslip_rate) > TRANSIENT_GYRO_NOISE_FACTOR * params[P.DD1_R_YAW_RATE]
         learn = excited and transient
-        _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok, rear_ok,
+        _measurement_update(params, inputs, outputs, state, gyro, fy_front, fy_rear, front_ok, rear_ok,
                             learn and front_ok, learn and rear_ok)
     else:
         state[r0 + _ST_X + X_YAW_RATE] = gyro - state[r0 + _ST_X + X_GYRO_BIAS]
@@ -488,23 +488,25 @@ def _add_process_noise(state, index, std):
 
 
 @njit(cache=True)
-def _axle_force_std(params, inputs, predicted, fl, fr, zl, zr):
+def _axle_force_std(params, inputs, outputs, predicted, fl, fr, zl, zr, xl, xr):
     """Measurement std of one axle's summed force [N], inflated near the friction limit (25).
 
-    The relative part scales with the PREDICTED force: weights from the noisy measurement itself would
-    favour the samples whose noise happened to shrink |F| and bias C low.
+    The utilisation is the friction circle's, sqrt(F_x^2 + F_y^2) / (mu F_z), per tire (F_x from the observer
+    (22)): under braking or traction the lateral curve is no longer the pure-slip one. The relative part
+    scales with the PREDICTED force: weights from the noisy measurement itself would favour the samples whose
+    noise happened to shrink |F| and bias C low.
     """
     tire_std = params[P.ROBUST_R_FORCE_REL] * 0.5 * abs(predicted) + params[P.ROBUST_R_FORCE_ABS]
     mu = params[P.FRICTION_COEFFICIENT]
-    use_l = abs(inputs[fl]) / (mu * max(inputs[zl], TIRE_LOAD_FLOOR))
-    use_r = abs(inputs[fr]) / (mu * max(inputs[zr], TIRE_LOAD_FLOOR))
+    use_l = math.hypot(inputs[fl], outputs[xl]) / (mu * max(inputs[zl], TIRE_LOAD_FLOOR))
+    use_r = math.hypot(inputs[fr], outputs[xr]) / (mu * max(inputs[zr], TIRE_LOAD_FLOOR))
     ratio = max(use_l, use_r) / params[P.ROBUST_FRICTION_UTILISATION]
     inflation = 1.0 + ratio ** 4
     return math.sqrt(2.0) * tire_std * inflation
 
 
 @njit(cache=True)
-def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok, rear_ok,
+def _measurement_update(params, inputs, outputs, state, gyro, fy_front, fy_rear, front_ok, rear_ok,
                         update_front_stiffness, update_rear_stiffness):
     """DD1 measurement step (46)-(50), (34), (35), (40) in square-root Joseph form with gated gain rows."""
     r0 = ROBUST_STATE_OFFSET
@@ -517,10 +519,10 @@ def _measurement_update(params, inputs, state, gyro, fy_front, fy_rear, front_ok
     h = DIVIDED_DIFFERENCE_STEP
     predicted_gyro, predicted_front, predicted_rear = _observation(state, x0)  # (46)
     std_gyro = params[P.DD1_R_YAW_RATE]
-    std_front = _axle_force_std(params, inputs, predicted_front, IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR) \
-        if front_ok else INVALID_FORCE_STD
-    std_rear = _axle_force_std(params, inputs, predicted_rear, IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR) \
-        if rear_ok else INVALID_FORCE_STD
+    std_front = _axle_force_std(params, inputs, outputs, predicted_front, IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR,
+                                OUT.FX_FL, OUT.FX_FR) if front_ok else INVALID_FORCE_STD
+    std_rear = _axle_force_std(params, inputs, outputs, predicted_rear, IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR,
+                               OUT.FX_RL, OUT.FX_RR) if rear_ok else INVALID_FORCE_STD
     nu_gyro = gyro - predicted_gyro
     nu_front = fy_front - predicted_front if front_ok else 0.0
     nu_rear = fy_rear - predicted_rear if rear_ok else 0.0

@@ -110,7 +110,7 @@ class RobustReference:
             self.since_excitation = 0.0 if excited else self.since_excitation + dt
             # C learns only while the kinematics move beta: |a_y / v_x - gamma| > 1 x gyro noise
             learn = excited and abs(mid[3] / vx - self.x[GAMMA]) > 1.0 * p[P.DD1_R_YAW_RATE]
-            self._correct(inputs, gyro, fy, front_ok, rear_ok, learn and front_ok, learn and rear_ok)
+            self._correct(inputs, out, gyro, fy, front_ok, rear_ok, learn and front_ok, learn and rear_ok)
         else:
             self.x[GAMMA] = gyro - self.x[BIAS]
         self.prev = now
@@ -139,22 +139,24 @@ class RobustReference:
         q[BIAS] = p[P.ROBUST_Q_GYRO_BIAS] * math.sqrt(dt)
         self.s = tria(np.hstack([sxx, np.diag(q)]))  # (43), (45)
 
-    def _force_std(self, inputs, predicted, names):
+    def _force_std(self, inputs, outputs, predicted, names):
         p = self.p
-        fl, fr, zl, zr = names
+        fl, fr, zl, zr, xl, xr = names
         tire = p[P.ROBUST_R_FORCE_REL] * 0.5 * abs(predicted) + p[P.ROBUST_R_FORCE_ABS]
-        use = max(abs(inputs[fl]) / (p[P.FRICTION_COEFFICIENT] * max(inputs[zl], TIRE_LOAD_FLOOR)),
-                  abs(inputs[fr]) / (p[P.FRICTION_COEFFICIENT] * max(inputs[zr], TIRE_LOAD_FLOOR)))
+        use = max(math.hypot(inputs[fl], outputs[xl]) / (p[P.FRICTION_COEFFICIENT] * max(inputs[zl], TIRE_LOAD_FLOOR)),
+                  math.hypot(inputs[fr], outputs[xr]) / (p[P.FRICTION_COEFFICIENT] * max(inputs[zr], TIRE_LOAD_FLOOR)))
         return math.sqrt(2.0) * tire * (1.0 + (use / p[P.ROBUST_FRICTION_UTILISATION]) ** 4)
 
-    def _correct(self, inputs, gyro, fy, front_ok, rear_ok, gate_front, gate_rear):
+    def _correct(self, inputs, outputs, gyro, fy, front_ok, rear_ok, gate_front, gate_rear):
         p = self.p
         y_bar = self.g(self.x)  # (46)
         std = np.array([
             p[P.DD1_R_YAW_RATE],
-            self._force_std(inputs, y_bar[1], (IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR)) if front_ok
+            self._force_std(inputs, outputs, y_bar[1], (IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR))
+            if front_ok
             else INVALID_FORCE_STD,
-            self._force_std(inputs, y_bar[2], (IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR)) if rear_ok
+            self._force_std(inputs, outputs, y_bar[2], (IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR))
+            if rear_ok
             else INVALID_FORCE_STD])
         nu = np.array([gyro - y_bar[0], fy[0] - y_bar[1] if front_ok else 0.0, fy[1] - y_bar[2] if rear_ok else 0.0])
         syx = np.column_stack([(self.g(self.x + H * self.s[:, j]) - self.g(self.x - H * self.s[:, j])) / (2.0 * H)
