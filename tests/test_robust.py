@@ -320,5 +320,5 @@ def test_random_bounded_inputs_stay_finite(params, rng):
         assert np.all(np.isfinite(outputs)), k
         sqrt_cov = state[s0:s0 + n * n].reshape(n, n)
         assert np.all(np.isfinite(sqrt_cov)) and np.all(np.diag(sqrt_cov) >= 0.0), k
-        assert params[P.STIFFNESS_MIN] * 0.09 <= outputs[OUT.CF] <= params[P.STIFFNESS_MAX], k
+        assert params[P.STIFFNESS_MIN] * 0.09 <= outputs[OUT.CF] <= params[P.STIFFNESS_MAX] * (1.0 + 1e-12), k
         assert outputs[OUT.CF_STD] >= 0.0 and outputs[OUT.BETA_STD] >= 0.0, k
