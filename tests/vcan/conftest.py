@@ -34,11 +34,10 @@ def vcan_access() -> vmkit.Access:
     return _access()
 
 
-@pytest.fixture(autouse=True)
-def _vcan_gate(request):
-    """Run, skip or (REQUIRE_VCAN=1) fail each vcan test according to where vcan0 is available."""
-    if request.node.get_closest_marker("vcan") is None or request.node.name == vmkit.RUNNER_NAME:
-        yield
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """Run, skip or (REQUIRE_VCAN=1) fail each vcan test by where vcan0 is, before its fixtures start anything."""
+    if item.get_closest_marker("vcan") is None or item.name == vmkit.RUNNER_NAME:
         return
     access = _access()
     if access.mode == "vm":
@@ -48,6 +47,12 @@ def _vcan_gate(request):
         if vmkit.required():
             pytest.fail(f"REQUIRE_VCAN=1 but {message}")
         pytest.skip(message)
-    if request.node.get_closest_marker("realtime") is not None and os.environ.get(vmkit.EMULATED_ENV):
+    if item.get_closest_marker("realtime") is not None and os.environ.get(vmkit.EMULATED_ENV):
         pytest.skip("realtime check: the daemon cannot hold real time inside an emulated (TCG) VM")
-    yield
+
+
+def pytest_terminal_summary(terminalreporter):
+    if vmkit.VM_SUMMARY:
+        terminalreporter.write_sep("-", "vcan tests inside the VM")
+        for line in vmkit.VM_SUMMARY:
+            terminalreporter.write_line(line)

@@ -37,25 +37,52 @@ class Run:
     """What one daemon run left behind."""
 
     directory: Path
-    frames: list[Frame]  # the candump -L capture
+    frames: list[Frame]  # the candump -L capture (the first one, up to the interface deletion, if faults=True)
     notes: list[tuple[float, str]]  # sd_notify datagrams (time.time(), text)
     played: tuple[float, float]  # [s] wall clock: canplayer start, end
-    alive_before_stop: bool
+    events: dict[str, float]  # [s] wall clock of the interface faults (faults=True)
+    after_recreate: list[Frame]  # the capture after vcan0 was re-created (faults=True)
+    alive: list[bool]  # daemon alive after the replay and after each fault
     stop_requested_at: float
     exit_code: int
     output: str  # the daemon's stdout+stderr
 
-    def decoded(self, frame_id: int) -> list[dict]:
-        return [DB.decode_message(f.frame_id, f.data, decode_choices=False) for f in outputs(self.frames, frame_id)]
+    def decoded(self, frame_id: int, until: float = math.inf) -> list[dict]:
+        return [DB.decode_message(f.frame_id, f.data, decode_choices=False)
+                for f in outputs(self.frames, frame_id) if f.t < until]
 
 
-def _run_with_replay(directory: Path, state_file: Path, *, flood: bool = False) -> Run:
-    """candump, then the daemon, READY=1, then canplayer (with a cangen flood beside it), then SIGTERM."""
+def _interface_faults(directory: Path, daemon: Process, captures: list[Process], events: dict, alive: list):
+    """vcan0 down 3 s then up; deleted 3 s then re-created (a second candump, bus2.log, on the new vcan0)."""
+    for went, came, fault, repair in (("down", "up", [("set", CHANNEL, "down")], [("set", CHANNEL, "up")]),
+                                      ("delete", "recreated", [("delete", CHANNEL)],
+                                       [("add", "dev", CHANNEL, "type", "vcan"), ("set", "up", CHANNEL)])):
+        events[went] = time.time()
+        for args in fault:
+            ip_link(*args)
+        time.sleep(3.0)
+        if went == "delete":
+            captures[0].stop(signal.SIGINT)  # candump exits when its interface disappears; stop it if it did not
+            ip_link(*repair[0])
+            captures.append(candump(directory, "bus2", "-D"))  # bound while the new vcan0 is still down
+            repair = repair[1:]
+        events[came] = time.time()
+        for args in repair:
+            ip_link(*args)
+        time.sleep(3.0)
+        alive.append(daemon.alive())
+
+
+def _run(directory: Path, state_file: Path, *, flood: bool = False, faults: bool = False) -> Run:
+    """candump, the daemon, READY=1, canplayer (beside a cangen flood), the interface faults, SIGTERM.
+
+    One daemon start costs ~1-2 min inside the emulated VM, so each run serves several tests.
+    """
     config = write_config(directory, state_file=state_file)
     notify = NotifyListener()
-    capture = candump(directory, "bus")
+    captures = [candump(directory, "bus", "-D")]  # -D: keeps running while vcan0 is down
     daemon = start_daemon(directory, notify, config)
-    flooder = None
+    flooder, events, alive = None, {}, []
     try:
         wait_ready(daemon, notify)
         time.sleep(0.5)  # a few cycles before the inputs start: the first frames show the start-up state
@@ -66,35 +93,45 @@ def _run_with_replay(directory: Path, state_file: Path, *, flood: bool = False) 
         played = canplayer()
         ended = time.time()
         assert played.returncode == 0, played.stderr
+        if flooder is not None:
+            flooder.stop(signal.SIGINT)
         time.sleep(0.5)
-        alive = daemon.alive()
+        alive.append(daemon.alive())
+        if faults:
+            _interface_faults(directory, daemon, captures, events, alive)
     finally:
         if flooder is not None:
             flooder.stop(signal.SIGINT)
+        if subprocess.run(["ip", "link", "show", CHANNEL], capture_output=True).returncode != 0:
+            ip_link("add", "dev", CHANNEL, "type", "vcan")
+        ip_link("set", "up", CHANNEL)
         stop_requested_at = time.time()
         code = daemon.stop(signal.SIGTERM)
-        capture.stop(signal.SIGINT)
+        for capture in captures:
+            capture.stop(signal.SIGINT)
         notify.close()
-    return Run(directory, read_capture(capture.output_path), notify.notes, (started, ended), alive,
-               stop_requested_at, code, daemon.text())
+    second = directory / "bus2.log"
+    return Run(directory, read_capture(directory / "bus.log"), notify.notes, (started, ended), events,
+               read_capture(second) if second.exists() else [], alive, stop_requested_at, code, daemon.text())
 
 
 @pytest.fixture(scope="module")
-def replay(tmp_path_factory) -> Run:
-    directory = tmp_path_factory.mktemp("replay")
-    return _run_with_replay(directory, directory / "state.json")
+def first_run(tmp_path_factory) -> Run:
+    """Replay the 90 km/h lane change (learning), then the interface faults, then SIGTERM (state saved)."""
+    directory = tmp_path_factory.mktemp("first")
+    return _run(directory, directory / "state.json", faults=True)
 
 
 @pytest.fixture(scope="module")
-def restart(replay, tmp_path_factory) -> tuple[Run, dict]:
+def restart(first_run, tmp_path_factory) -> tuple[Run, dict]:
     """A second daemon on the state file the first one wrote at SIGTERM, with a cangen flood beside the replay."""
-    state_file = replay.directory / "state.json"
-    assert state_file.exists(), f"the first run wrote no state file at SIGTERM:\n{replay.output[-3000:]}"
+    state_file = first_run.directory / "state.json"
+    assert state_file.exists(), f"the first run wrote no state file at SIGTERM:\n{first_run.output[-3000:]}"
     saved = json.loads(state_file.read_text())
     directory = tmp_path_factory.mktemp("restart")
     copy = directory / "state.json"
     copy.write_text(state_file.read_text())
-    return _run_with_replay(directory, copy, flood=True), saved
+    return _run(directory, copy, flood=True), saved
 
 
 def _truth_at_end() -> dict[str, float]:
@@ -103,31 +140,37 @@ def _truth_at_end() -> dict[str, float]:
     return {key: float(rows[-1][key]) for key in ("cf_n_per_rad", "cr_n_per_rad")}
 
 
-def test_replay_sd_notify_e2e_and_cantools_decode(replay):
-    assert replay.alive_before_stop and replay.exit_code == 0, replay.output[-3000:]
-    texts = [text for _, text in replay.notes]
+def _before_faults(run: Run) -> list[Frame]:
+    return [f for f in run.frames if f.t < run.events.get("down", math.inf)]
+
+
+def test_replay_sd_notify_e2e_and_cantools_decode(first_run):
+    run = first_run
+    assert all(run.alive) and run.exit_code == 0, run.output[-3000:]
+    texts = [text for _, text in run.notes]
     ready = next(i for i, text in enumerate(texts) if text.startswith("READY=1\nSTATUS=mode="))
     assert any(text == "WATCHDOG=1" for text in texts[ready + 1:]), texts[:20]
     assert texts[-1].startswith("STOPPING=1\nSTATUS=")
 
-    est = outputs(replay.frames)
-    assert len(outputs(replay.frames, STIFFNESS_ID)) >= 2 * (replay.played[1] - replay.played[0])  # not stalled
-    assert not e2e_problems(replay.frames), e2e_problems(replay.frames)[:10]
+    frames = _before_faults(run)
+    assert len(outputs(frames, STIFFNESS_ID)) >= 2 * (run.played[1] - run.played[0])  # not stalled
+    assert not e2e_problems(frames), e2e_problems(frames)[:10]
 
     # the real cantools CLI on the capture decodes every EST_* frame
-    with (replay.directory / "bus.log").open() as capture:
+    with (run.directory / "bus.log").open() as capture:
         decode = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", "--no-decode-choices",
                                  str(ESTIMATOR_DBC)], stdin=capture, capture_output=True, text=True, timeout=300)
     assert decode.returncode == 0, decode.stderr
     decoded = [m for m in map(_DECODED.search, decode.stdout.splitlines()) if m]
-    assert len(decoded) == len(est)
+    assert len(decoded) == len(outputs(run.frames))
     assert {m[1] for m in decoded} == {"EST_STIFFNESS", "EST_SIDESLIP", "EST_STATUS"}
     stiffness = [dict(field.split(": ") for field in m[2].split(", ")) for m in decoded if m[1] == "EST_STIFFNESS"]
-    assert all(math.isfinite(float(s["CF"].split()[0])) for s in stiffness)
+    assert all(2000.0 <= float(s["CF"].split()[0]) <= 120000.0 for s in stiffness)
 
 
-def test_replay_estimates_finite_and_valid(replay):
-    stiffness, sideslip, status = (replay.decoded(i) for i in (STIFFNESS_ID, SIDESLIP_ID, STATUS_ID))
+def test_replay_estimates_finite_and_valid(first_run):
+    down = first_run.events["down"]
+    stiffness, sideslip, status = (first_run.decoded(i, down) for i in (STIFFNESS_ID, SIDESLIP_ID, STATUS_ID))
     for message in stiffness:
         assert 2000.0 <= message["CF"] <= 120000.0 and 2000.0 <= message["CR"] <= 120000.0, message
     assert all(math.isfinite(m["BETA"]) and abs(m["BETA"]) < 30.0 for m in sideslip)
@@ -138,25 +181,46 @@ def test_replay_estimates_finite_and_valid(replay):
 
 
 @pytest.mark.realtime
-def test_replay_output_rate_and_accuracy(replay):
-    start, end = replay.played
-    inside = [f for f in outputs(replay.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
+def test_replay_output_rate_and_accuracy(first_run):
+    start, end = first_run.played
+    inside = [f for f in outputs(first_run.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
     rate = len(inside) / (end - start - 1.0)
     assert abs(rate / RATE_HZ - 1.0) <= 0.05, rate
-    truth, last = _truth_at_end(), replay.decoded(STIFFNESS_ID)
-    valid = [m for m in last if m["CF_VALID"] and m["CR_VALID"]][-1]
+    truth = _truth_at_end()
+    valid = [m for m in first_run.decoded(STIFFNESS_ID, end) if m["CF_VALID"] and m["CR_VALID"]][-1]
     assert valid["CF"] == pytest.approx(truth["cf_n_per_rad"], rel=0.10)
     assert valid["CR"] == pytest.approx(truth["cr_n_per_rad"], rel=0.10)
 
 
-def test_sigterm_saves_and_restart_comes_up_with_the_learned_stiffness(replay, restart):
+def _after(frames: list[Frame], t: float, until: float = math.inf) -> list[Frame]:
+    return [f for f in outputs(frames) if t <= f.t < until]
+
+
+def test_interface_down_up_and_deleted_recreated_without_a_restart(first_run):
+    run, events = first_run, first_run.events
+    assert all(run.alive) and run.exit_code == 0, run.output[-3000:]
+    assert run.output.count("running robust mode") == 1, run.output[-3000:]  # one start-up: no restart
+    faults = [t for t, text in run.notes if text.startswith("STATUS=") and "BUS_FAULT" in text]
+    for went, came in (("down", "up"), ("delete", "recreated")):
+        assert any(events[went] <= t <= events[came] + 1.0 for t in faults), (went, run.notes)
+    for frames, back, until in ((run.frames, events["up"], events["delete"]),
+                                (run.after_recreate, events["recreated"], math.inf)):
+        resumed = _after(frames, back, until)
+        assert len(resumed) >= 3 * 5, (back, len(resumed))  # sending again after the interface returned
+        assert not e2e_problems(resumed), e2e_problems(resumed)[:10]
+        status = [DB.decode_message(f.frame_id, f.data) for f in resumed if f.frame_id == STATUS_ID]
+        assert status[0]["BUS_FAULT"] == 1, status[:3]  # the first status after the fault reports it
+        assert status[-1]["BUS_FAULT"] == 0 and status[-1]["BUS_ERRORS"] >= 1
+
+
+def test_sigterm_saves_and_restart_comes_up_with_the_learned_stiffness(first_run, restart):
     run, saved = restart
-    assert saved["saved_unix_s"] >= replay.stop_requested_at - 0.5  # written at SIGTERM (save interval 60 s)
+    assert saved["saved_unix_s"] >= first_run.stop_requested_at - 0.5  # written at SIGTERM (save interval 60 s)
     front, rear = saved["front_stiffness_n_per_rad"], saved["rear_stiffness_n_per_rad"]
     assert abs(front - COLD_START_N_PER_RAD) > 1000.0 and abs(rear - COLD_START_N_PER_RAD) > 1000.0, saved
+    assert outputs(run.frames)[0].frame_id == STIFFNESS_ID  # the capture starts with the daemon's first frame
     first = run.decoded(STIFFNESS_ID)[:3]
     assert len(first) == 3
-    assert outputs(run.frames)[0].frame_id == STIFFNESS_ID  # the capture starts with the daemon's first frame
     for message in first:
         assert message["CF"] == pytest.approx(front, abs=2.0) and message["CR"] == pytest.approx(rear, abs=2.0)
     assert run.exit_code == 0
@@ -174,6 +238,7 @@ def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
     assert any(m["CF_VALID"] and m["CR_VALID"] for m in stiffness)
     status = [DB.decode_message(f.frame_id, f.data, decode_choices=False) for f in inside if f.frame_id == STATUS_ID]
     assert all(m["E2E_ERRORS"] == 0 for m in status)
+    assert all(run.alive) and run.exit_code == 0
 
 
 @pytest.mark.realtime
@@ -185,61 +250,3 @@ def test_flood_keeps_rate_and_inputs(restart):
     status = [DB.decode_message(f.frame_id, f.data, decode_choices=False)
               for f in outputs(run.frames, STATUS_ID) if start + 0.5 <= f.t <= end - 0.5]
     assert all(m["TIMEOUT_MASK"] == 0 for m in status)  # every input got through beside the flood
-
-
-def _after(frames: list[Frame], t: float, until: float = math.inf) -> list[Frame]:
-    return [f for f in outputs(frames) if t <= f.t < until]
-
-
-def test_interface_down_up_and_deleted_recreated_without_a_restart(tmp_path):
-    notify = NotifyListener()
-    first = candump(tmp_path, "bus1", "-D")  # -D: keeps running while vcan0 is down
-    daemon = start_daemon(tmp_path, notify, write_config(tmp_path, state_file=tmp_path / "state.json"))
-    events = {}
-    second = None
-    try:
-        wait_ready(daemon, notify)
-        time.sleep(1.5)
-        events["down"] = time.time()
-        ip_link("set", CHANNEL, "down")
-        time.sleep(3.0)
-        events["up"] = time.time()
-        ip_link("set", CHANNEL, "up")
-        time.sleep(3.0)
-        alive_after_down = daemon.alive()
-        events["delete"] = time.time()
-        ip_link("delete", CHANNEL)
-        time.sleep(3.0)
-        first.stop(signal.SIGINT)  # candump exits when its interface disappears; stop it if it did not
-        ip_link("add", "dev", CHANNEL, "type", "vcan")
-        second = candump(tmp_path, "bus2", "-D")  # bound while vcan0 is still down
-        events["recreated"] = time.time()
-        ip_link("set", "up", CHANNEL)
-        time.sleep(3.0)
-        alive_after_delete = daemon.alive()
-    finally:
-        if subprocess.run(["ip", "link", "show", CHANNEL], capture_output=True).returncode != 0:
-            ip_link("add", "dev", CHANNEL, "type", "vcan")
-        ip_link("set", "up", CHANNEL)
-        code = daemon.stop(signal.SIGTERM)
-        first.stop(signal.SIGINT)
-        if second is not None:
-            second.stop(signal.SIGINT)
-        notify.close()
-    output = daemon.text()[-3000:]
-    assert alive_after_down and alive_after_delete and code == 0, output
-    assert output.count("running robust mode") == 1, output  # one start-up: no restart
-
-    faults = [(t, text) for t, text in notify.notes if "BUS_FAULT" in text and text.startswith("STATUS=")]
-    for went, came in (("down", "up"), ("delete", "recreated")):
-        assert any(events[went] <= t <= events[came] + 1.0 for t, _ in faults), (went, notify.notes)
-
-    bus1, bus2 = read_capture(tmp_path / "bus1.log"), read_capture(tmp_path / "bus2.log")
-    assert _after(bus1, 0.0, events["down"]), "no frames before the fault"
-    for frames, back, until in ((bus1, events["up"], events["delete"]), (bus2, events["recreated"], math.inf)):
-        resumed = _after(frames, back, until)
-        assert len(resumed) >= 3 * 5, (back, len(resumed))  # sending again after the interface returned
-        assert not e2e_problems(resumed), e2e_problems(resumed)[:10]
-        status = [DB.decode_message(f.frame_id, f.data) for f in resumed if f.frame_id == STATUS_ID]
-        assert status[0]["BUS_FAULT"] == 1, status[:3]  # the first status after the fault reports it
-        assert status[-1]["BUS_FAULT"] == 0 and status[-1]["BUS_ERRORS"] >= 1

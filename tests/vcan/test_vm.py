@@ -36,6 +36,8 @@ def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
     junit = tmp_path / "junit.xml"
     guest_env = {vmkit.GUEST_ENV: "1", vmkit.EMULATED_ENV: "1", "NUMBA_CPU_NAME": "generic", "REQUIRE_VCAN": "1",
                  "PYTHONUNBUFFERED": "1", "HOME": str(tmp_path)}
+    if os.environ.get("PYTHONPATH"):
+        guest_env["PYTHONPATH"] = os.environ["PYTHONPATH"]
     inner = " && ".join([
         "modprobe vcan",
         f"ip link add dev {vmkit.CHANNEL} type vcan",
@@ -56,13 +58,16 @@ def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
                             env={**env, "PATH": vng_dir + os.pathsep + os.environ.get("PATH", "")})
         wall = time.monotonic() - start
     output = (vm.stdout + vm.stderr)[-6000:]
-    print(f"VM wall time {wall:.0f} s (boot + guest pytest), exit {vm.returncode}\n{output}")
-    assert junit.exists(), f"the guest pytest wrote no JUnit XML (VM exit {vm.returncode}):\n{output}"
+    assert junit.exists(), f"the guest pytest wrote no JUnit XML (VM exit {vm.returncode}, {wall:.0f} s):\n{output}"
     suite = ET.parse(junit).getroot()
     suite = suite if suite.tag == "testsuite" else suite.find("testsuite")
     counts = {key: int(suite.get(key, 0)) for key in ("tests", "failures", "errors", "skipped")}
+    passed = counts["tests"] - counts["failures"] - counts["errors"] - counts["skipped"]
     failed = [case.get("name") for case in suite.iter("testcase")
               if case.find("failure") is not None or case.find("error") is not None]
-    passed = counts["tests"] - counts["failures"] - counts["errors"] - counts["skipped"]
+    vmkit.VM_SUMMARY.append(f"VM wall time {wall:.0f} s (boot + guest pytest), exit {vm.returncode}: {passed} passed, "
+                            f"{counts['skipped']} skipped, {len(failed)} failed {failed}")
+    vmkit.VM_SUMMARY.extend(f"  skipped in the VM: {case.get('name')}: {case.find('skipped').get('message')}"
+                            for case in suite.iter("testcase") if case.find("skipped") is not None)
     assert vm.returncode == 0 and not failed, f"inside the VM: {counts}, failed {failed}:\n{output}"
     assert passed >= 1, f"inside the VM nothing passed: {counts}\n{output}"

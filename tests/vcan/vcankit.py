@@ -102,10 +102,12 @@ class NotifyListener:
 class Process:
     """A child process with its output in a file; stop() sends a signal and waits."""
 
-    def __init__(self, command: list[str], output: Path, **kwargs):
+    def __init__(self, command: list[str], output: Path, *, errors: Path | None = None, **kwargs):
         self.command, self.output_path = command, output
         self._output = output.open("w")
-        self.popen = subprocess.Popen(command, stdout=self._output, stderr=subprocess.STDOUT, **kwargs)
+        self._errors = errors.open("w") if errors is not None else None
+        self.popen = subprocess.Popen(command, stdout=self._output, stderr=self._errors or subprocess.STDOUT,
+                                      **kwargs)
 
     def alive(self) -> bool:
         return self.popen.poll() is None
@@ -119,6 +121,8 @@ class Process:
             self.popen.kill()
             code = self.popen.wait()
         self._output.close()
+        if self._errors is not None:
+            self._errors.close()
         return code
 
     def text(self) -> str:
@@ -156,7 +160,8 @@ def wait_ready(daemon: Process, notify: NotifyListener) -> None:
 
 def candump(directory: Path, name: str, *extra: str) -> Process:
     """candump -L vcan0 into <name>.log; give it a moment to bind before traffic starts."""
-    process = Process(["candump", "-L", *extra, CHANNEL], directory / f"{name}.log")
+    process = Process(["candump", "-L", *extra, CHANNEL], directory / f"{name}.log",
+                      errors=directory / f"{name}.err")
     time.sleep(0.5)
     return process
 

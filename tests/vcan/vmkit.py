@@ -16,6 +16,7 @@ EMULATED_ENV = "ESTIMATOR_VCAN_EMULATED"  # set inside a TCG VM: `realtime` chec
 RUNNER_NAME = "test_vcan_tests_inside_one_vm"
 RUNNER_NODEID = f"tests/vcan/test_vm.py::{RUNNER_NAME}"
 ROOT = Path(__file__).resolve().parents[2]
+VM_SUMMARY: list[str] = []  # filled by the VM runner, printed in the terminal summary
 
 
 def required() -> bool:
