@@ -67,7 +67,7 @@ class TuningConfig:
     relaxation_length_m: float = 0.4
     min_speed_mps: float = 3.0
     force_observer_cutoff_rad_s: float = 60.0
-    beta_lpf_time_constant_s: float = 0.03
+    beta_lpf_time_constant_s: float = 0.005
     rls_forgetting: float = 0.995
     rls_p0: float = 1.0e8
     stiffness_min_n_per_rad: float = 2000.0
@@ -75,7 +75,7 @@ class TuningConfig:
     stiffness_init_n_per_rad: float = 30000.0
     gate_steer_rad: float = 0.005
     gate_yaw_rate_rad_s: float = 0.02
-    gate_lat_accel_mps2: float = 0.5
+    gate_lat_accel_mps2: float = 1.0
     dd1_q_beta_rad: float = 0.01
     dd1_q_yaw_rate_rad_s: float = 0.05
     dd1_q_force_n: float = 500.0
@@ -87,18 +87,18 @@ class TuningConfig:
     valid_stiffness_rel_std: float = 0.10
     valid_beta_std_rad: float = 0.01
     valid_excitation_hold_s: float = 2.0
-    robust_q_beta_rad: float = 0.01
+    robust_q_beta_rad: float = 0.001
     robust_q_stiffness_rel: float = 0.05
     robust_q_gyro_bias_rad_s: float = 1.0e-4
-    robust_r_force_rel: float = 0.03
+    robust_r_force_rel: float = 0.05
     robust_r_force_abs_n: float = 30.0
-    robust_friction_utilisation: float = 0.7
+    robust_friction_utilisation: float = 0.55
     robust_p0_stiffness_rel: float = 0.5
     robust_p0_gyro_bias_rad_s: float = 0.005
-    robust_spare_0: float = 0.0
-    robust_spare_1: float = 0.0
-    robust_spare_2: float = 0.0
-    robust_spare_3: float = 0.0
+    robust_r_steer_rad: float = 0.003
+    robust_r_lat_accel_mps2: float = 0.05
+    robust_tire_curvature_init: float = 0.2
+    robust_tire_shape_std: float = 0.3
 
 
 # TuningConfig field -> params slot (values are SI already).
@@ -137,10 +137,10 @@ _TUNING_SLOTS: dict[str, P] = {
     "robust_friction_utilisation": P.ROBUST_FRICTION_UTILISATION,
     "robust_p0_stiffness_rel": P.ROBUST_P0_STIFFNESS_REL,
     "robust_p0_gyro_bias_rad_s": P.ROBUST_P0_GYRO_BIAS,
-    "robust_spare_0": P.ROBUST_SPARE_0,
-    "robust_spare_1": P.ROBUST_SPARE_1,
-    "robust_spare_2": P.ROBUST_SPARE_2,
-    "robust_spare_3": P.ROBUST_SPARE_3,
+    "robust_r_steer_rad": P.ROBUST_R_STEER,
+    "robust_r_lat_accel_mps2": P.ROBUST_R_LAT_ACCEL,
+    "robust_tire_curvature_init": P.ROBUST_TIRE_CURVATURE_INIT,
+    "robust_tire_shape_std": P.ROBUST_TIRE_SHAPE_STD,
 }
 
 _VEHICLE_SLOTS: dict[str, P] = {
@@ -155,8 +155,6 @@ _VEHICLE_SLOTS: dict[str, P] = {
     "steering_ratio": P.STEERING_RATIO,
 }
 
-# Keys whose value may be zero or negative; every other number must be > 0.
-_MAY_BE_ZERO = {"robust_spare_0", "robust_spare_1", "robust_spare_2", "robust_spare_3"}
 _MODES = {m.name.lower(): m for m in Mode}
 
 
@@ -230,7 +228,7 @@ def _check_section(name: str, cls: type, values: Any) -> Any:
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"{where}: expected a finite number, got {value!r}")
             value = float(value)
-            if key not in _MAY_BE_ZERO and value <= 0.0:
+            if value <= 0.0:
                 raise ConfigError(f"{where}: expected a number > 0, got {value!r}")
         checked[key] = value
     return cls(**checked)

@@ -20,14 +20,11 @@ DEG = math.pi / 180.0
 # force noise that covers a sensor gain spread, a (51) low-pass that does not lag the already smooth
 # filter output, and stiffness learning only above 1 m/s^2 of lateral acceleration (gentle steering wander
 # at 0.5 m/s^2 pulled C down by 10-20 %).
-ROBUST_TUNING = {"robust_q_beta_rad": 0.001, "robust_spare_0": 0.003, "robust_spare_1": 0.05,
-                 "robust_spare_2": 0.2, "robust_spare_3": 0.3, "robust_friction_utilisation": 0.55,
-                 "robust_r_force_rel": 0.05, "beta_lpf_time_constant_s": 0.005, "gate_lat_accel_mps2": 1.0}
 
 
 def robust_config(**vehicle):
-    """The default config in robust mode with ROBUST_TUNING, optional [vehicle] overrides."""
-    cfg = config.default().with_mode("robust").with_values("tuning", **ROBUST_TUNING)
+    """The shipped default config in robust mode, optional [vehicle] overrides."""
+    cfg = config.default().with_mode("robust")
     return cfg.with_values("vehicle", **vehicle) if vehicle else cfg
 
 

@@ -61,11 +61,11 @@ heavy car, 60-150 km/h; tests/test_accuracy.py holds the thresholds):
 * Cost: one cycle_step in robust mode measured 1.05x the paper mode (3.4 vs 3.3 us in run_batch).
 
 Params: the sensor noise the kinematics integrate is modelled, not tuned: P.DD1_R_YAW_RATE is the gyro noise
-std [rad/s]; the spare slots are: P.ROBUST_SPARE_0 the road-wheel steering-angle noise std [rad] including
-the frame-timing jitter against the force frames (config key robust_spare_0, 0.003), P.ROBUST_SPARE_1 the IMU
-lateral-acceleration noise std [m/s^2] (robust_spare_1, 0.05), P.ROBUST_SPARE_2 the initial tire-curve
-curvature s [-] (robust_spare_2, 0.2), P.ROBUST_SPARE_3 the std [-] and random walk [1/sqrt(s)] of the
-tire-shape coefficients s and q (robust_spare_3, 0.3).
+std [rad/s]; P.ROBUST_R_STEER the road-wheel steering-angle noise std [rad] including
+the frame-timing jitter against the force frames (config key robust_r_steer_rad), P.ROBUST_R_LAT_ACCEL the IMU
+lateral-acceleration noise std [m/s^2] (robust_r_lat_accel_mps2), P.ROBUST_TIRE_CURVATURE_INIT the initial
+tire-curve curvature s [-] (robust_tire_curvature_init), P.ROBUST_TIRE_SHAPE_STD the std [-] and random walk
+[1/sqrt(s)] of the tire-shape coefficients s and q (robust_tire_shape_std).
 State region (state[ROBUST_STATE_OFFSET:][...]): the _ST_* offsets below; the _W_* block is scratch.
 """
 import math
@@ -74,10 +74,10 @@ from numba import njit
 
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE
 
-_STEER_NOISE_SLOT = P.ROBUST_SPARE_0  # [rad]
-_LAT_ACCEL_NOISE_SLOT = P.ROBUST_SPARE_1  # [m/s^2]
-_CURVATURE_INIT_SLOT = P.ROBUST_SPARE_2  # [-]
-_SHAPE_STD_SLOT = P.ROBUST_SPARE_3  # [-] and [1/sqrt(s)]
+_STEER_NOISE_SLOT = P.ROBUST_R_STEER  # [rad]
+_LAT_ACCEL_NOISE_SLOT = P.ROBUST_R_LAT_ACCEL  # [m/s^2]
+_CURVATURE_INIT_SLOT = P.ROBUST_TIRE_CURVATURE_INIT  # [-]
+_SHAPE_STD_SLOT = P.ROBUST_TIRE_SHAPE_STD  # [-] and [1/sqrt(s)]
 
 N_X = 9  # filter states
 N_Y = 3  # measurements (gyro, front and rear axle lateral force)

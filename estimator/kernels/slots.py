@@ -71,10 +71,10 @@ class P(IntEnum):
     ROBUST_FRICTION_UTILISATION = 42  # [-] |F_y|/(mu F_z) above which force measurements are down-weighted
     ROBUST_P0_STIFFNESS_REL = 43  # [-] initial relative std of C_f, C_r
     ROBUST_P0_GYRO_BIAS = 44  # [rad/s] initial std of the gyro bias
-    ROBUST_SPARE_0 = 45  # [-] reserved for kernels/robust.py (documented there)
-    ROBUST_SPARE_1 = 46  # [-]
-    ROBUST_SPARE_2 = 47  # [-]
-    ROBUST_SPARE_3 = 48  # [-]
+    ROBUST_R_STEER = 45  # [rad] road-wheel steering-angle noise std incl. frame-timing jitter
+    ROBUST_R_LAT_ACCEL = 46  # [m/s^2] IMU lateral-acceleration noise std
+    ROBUST_TIRE_CURVATURE_INIT = 47  # [-] initial tire-curve curvature s
+    ROBUST_TIRE_SHAPE_STD = 48  # [-] initial std, and [1/sqrt(s)] random walk, of the tire-shape states s, q
 
 
 N_PARAMS = len(P)

@@ -38,10 +38,10 @@ class RobustReference:
         p = self.p
         self.x = np.zeros(N)
         self.x[LN_CF] = self.x[LN_CR] = math.log(p[P.STIFFNESS_INIT])
-        self.x[CURVATURE] = p[P.ROBUST_SPARE_2]
+        self.x[CURVATURE] = p[P.ROBUST_TIRE_CURVATURE_INIT]
         beta0 = p[P.DD1_P0_BETA]
         stiff0 = p[P.ROBUST_P0_STIFFNESS_REL]
-        shape0 = p[P.ROBUST_SPARE_3]
+        shape0 = p[P.ROBUST_TIRE_SHAPE_STD]
         self.s = np.diag([beta0, 10.0 * p[P.DD1_R_YAW_RATE], beta0, beta0, stiff0, stiff0,
                           p[P.ROBUST_P0_GYRO_BIAS], shape0, shape0])
         self.prev: tuple | None = None
@@ -126,14 +126,14 @@ class RobustReference:
         mass = p[P.MASS]
         axle_noise = math.sqrt(2.0) * p[P.ROBUST_R_FORCE_ABS] + p[P.ROBUST_R_FORCE_REL] * abs(ay) * mass * 0.5
         q = np.zeros(N)
-        q[BETA] = math.sqrt(p[P.ROBUST_Q_BETA] ** 2 * dt + (dt * p[P.ROBUST_SPARE_1] / vx) ** 2)
+        q[BETA] = math.sqrt(p[P.ROBUST_Q_BETA] ** 2 * dt + (dt * p[P.ROBUST_R_LAT_ACCEL] / vx) ** 2)
         q[GAMMA] = (dt * math.hypot(p[P.LF], p[P.LR]) * axle_noise / p[P.YAW_INERTIA] if forces_ok
                     else p[P.DD1_Q_YAW_RATE] * math.sqrt(dt))
-        q[ALPHA_F] = (1.0 - math.exp(-dt * vx / p[P.RELAXATION_LENGTH])) * p[P.ROBUST_SPARE_0]
+        q[ALPHA_F] = (1.0 - math.exp(-dt * vx / p[P.RELAXATION_LENGTH])) * p[P.ROBUST_R_STEER]
         walk = {LN_CF: (p[P.ROBUST_Q_STIFFNESS_REL], p[P.ROBUST_P0_STIFFNESS_REL]),
                 LN_CR: (p[P.ROBUST_Q_STIFFNESS_REL], p[P.ROBUST_P0_STIFFNESS_REL]),
-                CURVATURE: (p[P.ROBUST_SPARE_3], p[P.ROBUST_SPARE_3]),
-                LOAD_SENS: (p[P.ROBUST_SPARE_3], p[P.ROBUST_SPARE_3])}
+                CURVATURE: (p[P.ROBUST_TIRE_SHAPE_STD], p[P.ROBUST_TIRE_SHAPE_STD]),
+                LOAD_SENS: (p[P.ROBUST_TIRE_SHAPE_STD], p[P.ROBUST_TIRE_SHAPE_STD])}
         for i, (density, cap) in walk.items():  # random walks that stop at their initial std
             q[i] = math.sqrt(min(density ** 2 * dt, max(cap ** 2 - prior_var[i], 0.0)))
         q[BIAS] = p[P.ROBUST_Q_GYRO_BIAS] * math.sqrt(dt)
