@@ -126,7 +126,8 @@ class Process:
         return code
 
     def text(self) -> str:
-        self._output.flush()
+        if not self._output.closed:
+            self._output.flush()
         return self.output_path.read_text(errors="replace")
 
 
