@@ -311,7 +311,7 @@ def errata_citations() -> list[tuple[str, str]]:
                 if any(needle in line for needle in needles):
                     where.append(f"{path.relative_to(REPO)}:{number}")
                     break
-        found.append((erratum, ", ".join(where[:3]) if where else "no comment citing it found in estimator/kernels"))
+        found.append((erratum, ", ".join(where[:3]) if where else "no comment cites it in estimator/kernels"))
     return found
 
 
@@ -322,6 +322,9 @@ def docs_summary(table: dict, model: dict, seeds: int, thresholds: list, elapsed
     cr = {k: v["cr_bias_pct"] for k, v in lc.items()}
     met = sum(1 for r in thresholds if r[3])
     failed = [r for r in thresholds if not r[3]]
+    coupled_cf = sorted(table[k]["coupled"]["cf_bias_pct"] for k in LANE_CHANGES)[::3]
+    coupled_cr = sorted(table[k]["coupled"]["cr_bias_pct"] for k in LANE_CHANGES)[::3]
+    robust_worst = max(abs(table[k]["robust"][f"{axle}_bias_pct"]) for k in LANE_CHANGES for axle in ("cf", "cr"))
     lines = [
         "# Paper reproduction: results",
         "",
@@ -349,8 +352,10 @@ def docs_summary(table: dict, model: dict, seeds: int, thresholds: list, elapsed
         f"{_fmt(cr['lc60'], 0, signed=True)} %), are close only near 90 km/h, where the paper tested, and "
         f"**over-estimate** at 150 km/h (C_f {_fmt(cf['lc150'], 0, signed=True)} %, C_r {_fmt(cr['lc150'], 0, signed=True)} %). "
         "The paper's Fig 14 claim that speed does not influence the rear estimate does not hold. The coupled "
-        "(9)+(12) mode has no speed trend but sits low and converges slowly; the default `robust` mode is the "
-        "one meant to hold at every speed.",
+        f"(9)+(12) mode has no speed trend but sits low (C_f {_fmt(coupled_cf[0], 1, signed=True)} to "
+        f"{_fmt(coupled_cf[1], 1, signed=True)} %, C_r {_fmt(coupled_cr[0], 1, signed=True)} to "
+        f"{_fmt(coupled_cr[1], 1, signed=True)} % over the four speeds); the default `robust` mode stays within "
+        f"{_fmt(robust_worst, 1)} % there.",
         "",
         "## All three modes side by side",
         "",
@@ -367,8 +372,8 @@ def docs_summary(table: dict, model: dict, seeds: int, thresholds: list, elapsed
     else:
         lines.append("Every threshold is met on every seed.")
     lines += ["", "## Errata", "",
-              "Every misprint listed in [paper-notes.md](paper-notes.md) is fixed in the code, which cites the "
-              "equation next to the fix (found by `estimator paper` in the sources):", ""]
+              "Every misprint listed in [paper-notes.md](paper-notes.md) is fixed in the code. Where a comment "
+              "cites the fix next to the equation, `estimator paper` lists the place it found in the sources:", ""]
     lines += [f"- {erratum}: {where}" for erratum, where in errata_citations()]
     return "\n".join(lines) + "\n"
 
