@@ -54,7 +54,7 @@ def test_written_log_is_transmit_on_the_given_clock(tmp_path, frames):
     assert lines[5] == f"(12.550000) vcan3 130#{bytes(frames[2][5]).hex().upper()} T"
 
 
-@pytest.mark.parametrize("suffix", [".asc", ".trc", ".csv", ".blf", ".log.gz", ".asc.gz", ".csv.gz"])
+@pytest.mark.parametrize("suffix", [".asc", ".trc", ".csv", ".blf", ".mf4", ".log.gz", ".asc.gz", ".csv.gz"])
 def test_every_python_can_format(tmp_path, frames, suffix):
     path = tmp_path / f"in{suffix}"
     with can.Logger(str(path)) as writer:
@@ -68,18 +68,6 @@ def test_every_python_can_format(tmp_path, frames, suffix):
     # some formats store time relative to the first frame: compare the clock's steps
     np.testing.assert_allclose(np.diff(log.timestamps), np.diff(timestamps), atol=2e-4)
     assert not log.problems
-
-
-def test_mf4_without_its_optional_package_is_a_clear_error(tmp_path):
-    try:
-        import asammdf  # noqa: F401
-    except ImportError:
-        path = tmp_path / "in.mf4"
-        path.write_bytes(b"MDF     4.10    " + bytes(64))
-        with pytest.raises(LogError, match="asammdf"):
-            logio.read_log(path)
-    else:
-        pytest.skip("asammdf installed: .mf4 is read through python-can like the other formats")
 
 
 def test_corrupt_lines_are_reported_with_their_line_numbers_and_reading_goes_on(tmp_path, frames, caplog):
