@@ -305,6 +305,8 @@ def _paper_filters(params, inputs, state, outputs, dt, usable):
         y[2] = rear_force
         y[3] = front_stiffness  # pseudo-measurements y4, y5: C_f, C_r from RLS
         y[4] = rear_stiffness
+        # DD1 initialisation (6.4) corrected: P0 and Q are 6x6 (one entry per state), R is 5x5 (one per
+        # measurement); the paper printed 7, 6 and 5 entries. Diagonal square roots S_v, S_w of (41).
         sq = state[L.DD1_SQ:L.DD1_SQ + _NX]
         root_dt = math.sqrt(dt)
         sq[0] = params[P.DD1_Q_BETA] * root_dt
