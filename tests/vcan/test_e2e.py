@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import re
 import signal
 import subprocess
@@ -22,13 +23,16 @@ import pytest
 from vcankit import (RATE_HZ, SIDESLIP_ID, STATUS_ID, STIFFNESS_ID, TRUTH, Frame, NotifyListener, Process,
                      candump, canplayer, e2e_problems, ip_link, outputs, read_capture, start_daemon, wait_ready,
                      write_config)
-from vmkit import CHANNEL, ROOT
+from vmkit import CHANNEL, EMULATED_ENV, ROOT
 
 pytestmark = pytest.mark.vcan
 
 ESTIMATOR_DBC = ROOT / "dbc" / "estimator.dbc"
 DB = cantools.database.load_file(ESTIMATOR_DBC)
 COLD_START_N_PER_RAD = 30000.0  # [tuning] stiffness_init_n_per_rad default
+# cangen gap [ms]: 1 natively (~1000 frames/s); 10 in the emulated VM, where each frame costs ~10x the CPU
+# (a 1 ms flood there left the daemon ~1 cycle/s of its 25 Hz)
+FLOOD_GAP_MS = 10 if os.environ.get(EMULATED_ENV) else 1
 _DECODED = re.compile(r"::\s+(EST_\w+)\((.*)\)\s*$")
 
 
@@ -86,9 +90,9 @@ def _run(directory: Path, state_file: Path, *, flood: bool = False, faults: bool
     try:
         wait_ready(daemon, notify)
         time.sleep(0.5)  # a few cycles before the inputs start: the first frames show the start-up state
-        if flood:  # unrelated ID 0x7FF every 1 ms: the kernel filter must keep it away from the daemon
-            flooder = Process(["cangen", CHANNEL, "-g", "1", "-I", "7FF", "-L", "8", "-D", "i", "-p", "10"],
-                              directory / "cangen.out")
+        if flood:  # unrelated ID 0x7FF, back to back: the kernel filter must keep it away from the daemon
+            flooder = Process(["cangen", CHANNEL, "-g", str(FLOOD_GAP_MS), "-I", "7FF", "-L", "8", "-D", "i",
+                               "-p", "10"], directory / "cangen.out")
         started = time.time()
         played = canplayer()
         ended = time.time()
@@ -230,7 +234,7 @@ def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
     run, _ = restart
     start, end = run.played
     flood = [f for f in run.frames if f.frame_id == 0x7FF and start <= f.t <= end]
-    assert len(flood) >= 50 * (end - start), len(flood)  # a real load (~1000 frames/s natively)
+    assert len(flood) >= 0.5 * (end - start) * 1000.0 / FLOOD_GAP_MS, len(flood)  # the flood was real
     inside = [f for f in outputs(run.frames) if start <= f.t <= end]
     assert len(inside) >= 3 * 2 * (end - start)  # still sending under the flood
     assert not e2e_problems(run.frames), e2e_problems(run.frames)[:10]
