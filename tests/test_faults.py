@@ -241,6 +241,23 @@ def test_each_input_silent_times_out_then_comes_back(name):
         assert len(set(held)) == 1, "outputs of invalid inputs must hold their value"
 
 
+def test_default_mode_without_any_wheel_speed_flags_invalid_and_holds():
+    """All four MOTOR_* silent: v_x is unknown, so the robust filter must neither publish nor learn."""
+    motors = {name for name in INPUT_NAMES if name.startswith("MOTOR")}
+    silent = range(WARM, WARM + 100)
+
+    def fault(car, cycle, frames):
+        return _clean(car, [(name, values) for name, values in frames if not (name in motors and cycle in silent)])
+    records = _car_with(fault, cfg=config.default()).run(WARM + 100)
+    assert_healthy_outputs(records)
+    during = records[WARM + 4:WARM + 100]
+    for record in during:
+        assert _valid_flags(record) == (0, 0, 0)
+    published = {(r.decoded["EST_STIFFNESS"]["CF"], r.decoded["EST_STIFFNESS"]["CR"],
+                  r.decoded["EST_SIDESLIP"]["BETA"], r.decoded["EST_SIDESLIP"]["BETA_RAW"]) for r in during}
+    assert len(published) == 1, "estimates must hold while v_x is unknown"
+
+
 def test_frozen_sensor_value_passes_e2e_and_stays_finite():
     frozen = {}
 

@@ -393,7 +393,14 @@ def _step(params, inputs, state, outputs):
     speed_measured = _preprocess(params, inputs, state, outputs, dt)
     usable = (speed_measured and _lateral_inputs_valid(inputs) and outputs[OUT.VX] >= params[P.MIN_SPEED])
     if mode == _ROBUST:
-        robust_update(params, inputs, state, outputs)
+        if speed_measured:
+            robust_update(params, inputs, state, outputs)
+        else:  # no wheel speed: v_x is a held guess, so the filter neither runs nor learns
+            outputs[OUT.CF_VALID] = 0.0
+            outputs[OUT.CR_VALID] = 0.0
+            outputs[OUT.BETA_VALID] = 0.0
+            for slot in (OUT.CF_STD, OUT.CR_STD, OUT.BETA_STD):
+                outputs[slot] = held[slot]
         if not _robust_region_finite(state):
             robust_reset(params, state)
             state[L.RESETS] += 1.0
@@ -402,6 +409,13 @@ def _step(params, inputs, state, outputs):
             outputs[OUT.BETA_VALID] = 0.0
     else:
         _paper_filters(params, inputs, state, outputs, dt, usable)
+    # every mode: an invalid estimate publishes its last published value (it holds, never drifts)
+    if outputs[OUT.CF_VALID] < 0.5:
+        outputs[OUT.CF] = held[OUT.CF]
+    if outputs[OUT.CR_VALID] < 0.5:
+        outputs[OUT.CR] = held[OUT.CR]
+    if outputs[OUT.BETA_VALID] < 0.5:
+        outputs[OUT.BETA_RAW] = held[OUT.BETA_RAW]
     # (51) on the raw sideslip; an invalid beta holds
     if outputs[OUT.BETA_VALID] > 0.5 and math.isfinite(outputs[OUT.BETA_RAW]):
         outputs[OUT.BETA] = lowpass51(held[OUT.BETA], outputs[OUT.BETA_RAW], params[P.BETA_LPF_TIME_CONSTANT], dt)
