@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from estimator import config
 from estimator.kernels import state_layout as L
-from estimator.kernels import step
-from estimator.kernels.slots import IN, N_INPUTS, N_OUTPUTS, OUT, Mode, P
+from estimator.kernels import robust, step
+from estimator.kernels.slots import IN, N_INPUTS, N_OUTPUTS, OUT, ROBUST_STATE_OFFSET, Mode, P
 
 DT = 0.01
 
@@ -261,8 +261,18 @@ def _random_rows(rng, n, scale):
     return rows
 
 
-@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31 - 1), scale=st.floats(0.01, 1.0), mode=st.sampled_from([Mode.PAPER, Mode.COUPLED]))
+def _sqrt_covariance(state, mode):
+    """The filter's lower-triangular covariance square root: the paper DD1's or the robust filter's."""
+    if mode == Mode.ROBUST:
+        start, n = ROBUST_STATE_OFFSET + robust._ST_S, robust.N_X
+    else:
+        start, n = L.DD1_S, L.NX
+    return state[start:start + n * n].reshape(n, n)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), scale=st.floats(0.01, 1.0),
+       mode=st.sampled_from([Mode.PAPER, Mode.COUPLED, Mode.ROBUST]))
 def test_random_bounded_inputs_for_1e5_steps_keep_everything_finite_and_p_positive_definite(seed, scale, mode):
     rng = np.random.default_rng(seed)
     params = config.default_params(mode)
@@ -273,7 +283,7 @@ def test_random_bounded_inputs_for_1e5_steps_keep_everything_finite_and_p_positi
         step.run_batch(params, rows, state, out)
         assert np.all(np.isfinite(out))
         assert np.all(np.isfinite(state))
-        s = state[L.DD1_S:L.DD1_S + 36].reshape(6, 6)
+        s = _sqrt_covariance(state, mode)
         assert np.all(np.diag(s) > 0.0)  # lower-triangular factor with positive diagonal: P = S S^T is PD
         assert np.all(np.triu(s, 1) == 0.0)
         p = s @ s.T

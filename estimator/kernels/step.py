@@ -409,6 +409,9 @@ def _step(params, inputs, state, outputs):
             outputs[OUT.BETA_VALID] = 0.0
     else:
         _paper_filters(params, inputs, state, outputs, dt, usable)
+    # every mode: published stiffness within the configured physical bounds [C_min, C_max]
+    for slot in (OUT.CF, OUT.CR):
+        outputs[slot] = min(max(outputs[slot], params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
     # every mode: an invalid estimate publishes its last published value (it holds, never drifts)
     if outputs[OUT.CF_VALID] < 0.5:
         outputs[OUT.CF] = held[OUT.CF]
