@@ -10,16 +10,15 @@ EST_STIFFNESS, EST_SIDESLIP and EST_STATUS with COUNTER (+1 mod 16) and CHECKSUM
 """
 from __future__ import annotations
 
-import hashlib
 import math
 from array import array
 from enum import IntEnum, unique
-from pathlib import Path
 
 import numpy as np
 from numba import njit
 
 from estimator import codec as codec_module
+from estimator import kernelcache
 from estimator.codec import (FRAME_LENGTH, MAX_SIGNALS, MSG, N_SOURCES, NO_SLOT, SIG, STATUS, Codec, decode_values,
                              e2e_crc, encode_frame)
 from estimator.config import Config
@@ -252,35 +251,7 @@ def log_kernel(period, timestamps, ids, dlcs, flags, data,
     return timeout_mask, invalid_mask
 
 
-def _drop_stale_kernel_caches() -> None:
-    """Recompile this module's kernels when a file they inline changed.
-
-    numba's on-disk cache only tracks each function's own source file, but these kernels inline codec.py and
-    estimator/kernels/*.py: a fingerprint of those files is kept beside the cache, and a changed fingerprint
-    flushes the cache index (a plain recompile, as after editing this file).
-    """
-    here = Path(__file__).resolve().parent
-    sources = sorted([here / "codec.py", *(here / "kernels").glob("*.py")])
-    digest = hashlib.sha256(b"".join(p.name.encode() + p.read_bytes() for p in sources)).hexdigest()
-    for dispatcher in (_ingest, cycle_kernel, log_kernel):
-        cache = getattr(dispatcher, "_cache", None)
-        directory = getattr(cache, "_cache_path", None)
-        if directory is None:  # caching unavailable: numba compiles in memory anyway
-            continue
-        stamp = Path(directory) / f"{__name__}.{dispatcher.__name__}.sources"
-        try:
-            current = stamp.read_text()
-        except OSError:
-            current = None
-        if current != digest:
-            cache.flush()
-            try:
-                stamp.write_text(digest)
-            except OSError:
-                pass
-
-
-_drop_stale_kernel_caches()
+kernelcache.refresh_estimator_caches()  # numba tracks only each function's own file
 
 
 class Estimator:

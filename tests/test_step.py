@@ -313,27 +313,6 @@ def test_a_motor_that_comes_back_restarts_its_observer_without_a_kick():
         np.testing.assert_allclose(out[OUT.FX_FL:OUT.FX_RR + 1], 60.0 / params[P.WHEEL_RADIUS], rtol=1e-9)
 
 
-def test_caches_are_refreshed_when_a_kernel_source_changes():
-    """numba's cache ignores the files a function calls into; the step stamps all kernel sources."""
-    from pathlib import Path
-
-    from numba import njit
-
-    @njit(cache=False)
-    def tiny(x):
-        return x + 1.0
-
-    tiny(1.0)
-    stamp = Path(step.cycle_step._cache._cache_path) / "test-refresh.sha1"
-    stamp.unlink(missing_ok=True)
-    assert step.refresh_stale_caches([tiny], stamp.name) is True
-    assert stamp.read_text().strip() == step.kernel_sources_digest()
-    assert step.refresh_stale_caches([tiny], stamp.name) is False
-    stamp.write_text("digest of older sources\n")
-    assert step.refresh_stale_caches([tiny], stamp.name) is True
-    stamp.unlink()
-
-
 @pytest.mark.parametrize("mode", [Mode.PAPER, Mode.COUPLED, Mode.ROBUST])
 def test_beta_is_the_lowpass_51_of_beta_raw_and_holds_while_invalid(mode):
     params = config.default_params(mode)

@@ -25,6 +25,7 @@ import numpy as np
 from numba import njit
 
 from estimator import config
+from estimator import kernelcache
 from estimator.kernels import step
 from estimator.kernels.dd1 import dd1_step
 from estimator.kernels.model import VEHICLE_MODEL
@@ -90,7 +91,7 @@ def _dd1_loop(params, inputs, ys, dt, x, sqrt_cov, sq, sr, compound, syx, gain, 
                  point, value, innovation)
 
 
-step.refresh_stale_caches([_dd1_loop], "benchmark-kernel-sources.sha1")
+kernelcache.refresh_stale_caches([_dd1_loop, *kernelcache.loaded_dispatchers()])
 
 
 def _median_time(fn, repeats: int, setup=None) -> float:

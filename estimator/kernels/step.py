@@ -14,14 +14,10 @@ measurements y4, y5 of DD1 on (31)/(32) -> beta. COUPLED: the same with the 2-pa
 corrected (12). ROBUST: kernels/robust.py. Then (51) on BETA_RAW -> BETA, CONVERGED, and the guard that
 replaces any non-finite output by the last published value.
 """
-import hashlib
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 from numba import njit
-from numba.core.dispatcher import Dispatcher
 
 from estimator.kernels import state_layout as L
 from estimator.kernels.dd1 import dd1_step
@@ -445,49 +441,3 @@ def run_batch(params, inputs_matrix, state, outputs_matrix):
     """cycle_step over the rows of inputs_matrix[n, N_INPUTS] into outputs_matrix[n, N_OUTPUTS]."""
     for k in range(inputs_matrix.shape[0]):
         _step(params, inputs_matrix[k], state, outputs_matrix[k])
-
-
-# ---------------------------------------------------------------- cache coherence
-_KERNEL_MODULES = ("slots", "state_layout", "model", "observers", "rls", "dd1", "robust", "step")
-
-
-def kernel_sources_digest() -> str:
-    """SHA-1 of the source files of every kernel module."""
-    digest = hashlib.sha1()
-    here = Path(__file__).resolve().parent
-    for name in _KERNEL_MODULES:
-        digest.update((here / f"{name}.py").read_bytes())
-    return digest.hexdigest()
-
-
-def refresh_stale_caches(dispatchers, stamp_name: str) -> bool:
-    """Drop the numba caches of ``dispatchers`` when any kernel source changed since they were stamped.
-
-    numba's cache checks only the file that defines a function, not the files of the functions it calls
-    (a cached cycle_step would keep an old robust.py). Returns True when the caches were flushed.
-    """
-    try:
-        digest = kernel_sources_digest()
-        stamp = Path(cycle_step._cache._cache_path) / stamp_name
-        if stamp.is_file() and stamp.read_text().strip() == digest:
-            return False
-        for dispatcher in dispatchers:
-            if dispatcher._cache is not None:
-                dispatcher._cache.flush()
-        stamp.parent.mkdir(parents=True, exist_ok=True)
-        stamp.write_text(digest + "\n")
-        return True
-    except (OSError, AttributeError):  # read-only or no cache: numba then compiles or uses what it has
-        return False
-
-
-def _kernel_dispatchers():
-    found = []
-    for name in _KERNEL_MODULES:
-        module = sys.modules.get(f"estimator.kernels.{name}")
-        if module is not None:
-            found.extend(obj for obj in vars(module).values() if isinstance(obj, Dispatcher))
-    return found
-
-
-refresh_stale_caches(_kernel_dispatchers(), "kernel-sources.sha1")
