@@ -133,6 +133,9 @@ class CanLink:
             code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
             if code in TRANSIENT_SEND_ERRNOS or "buffer full" in str(exc).lower():
                 self.send_drops += 1
+                if self.send_drops == 1 or self.send_drops % 1000 == 0:
+                    log.warning("%s: transmit queue full, %d output cycles not sent so far (%s)",
+                                self.channel, self.send_drops, exc)
                 return False
             self._fault("send", exc)
             return False

@@ -85,9 +85,6 @@ class Daemon:
         """Stop after the current cycle (safe from a signal handler or another thread)."""
         self._stop.set()
 
-    def install_signal_handlers(self) -> None:
-        install_stop_handlers(self._stop)
-
     # ------------------------------------------------------------------ the loop
     def run(self, max_cycles: int | None = None) -> int:
         """Run until request_stop (or max_cycles); returns the exit code (0)."""
@@ -123,7 +120,7 @@ class Daemon:
                 overruns_at_ping, cycles_at_ping = self.overruns, self.cycles
                 next_watchdog = end + watchdog_interval
             if end >= next_status:
-                summary = estimator.summary()
+                summary = f"{estimator.summary()} send_drops={self.link.send_drops}"
                 notifier.status(summary)
                 log.debug("%s", summary)
                 next_status = end + STATUS_INTERVAL_S

@@ -101,7 +101,7 @@ def replay_frames(frames: logio.FrameLog, config: Config) -> ReplayResult:
     reordered = 0
     if timestamps.size > 1 and np.any(np.diff(timestamps) < 0.0):
         order = np.argsort(timestamps, kind="stable")
-        reordered = int(np.count_nonzero(order != np.arange(order.size)))
+        reordered = int(np.count_nonzero(np.diff(timestamps) < 0.0))  # frames older than the one before
         log.warning("%s: %d frames out of time order; replaying them sorted by timestamp", frames.path, reordered)
         timestamps, ids, dlcs, data, flags = timestamps[order], ids[order], dlcs[order], data[order], flags[order]
     estimator = Estimator(config)
