@@ -7,7 +7,8 @@ import pytest
 
 from estimator import config
 from estimator.kernels.dd1 import dd1_step, triangularise
-from estimator.kernels.model import LINEAR_MODEL, VEHICLE_MODEL, lateral_derivatives, transition
+from estimator.kernels.model import LINEAR_MODEL, VEHICLE_MODEL, transition
+from estimator.reference.model import lateral_derivatives
 from estimator.kernels.slots import Mode, P
 from estimator.reference import dd1 as ref
 

@@ -59,37 +59,6 @@ def yaw_moment(fx_fl, fx_fr, fx_rl, fx_rr, steer, track):
 
 # ---------------------------------------------------------------- the 6-state observer model (31)/(32)
 @njit(cache=True)
-def lateral_derivatives(params, model_inputs, x, out):
-    """Continuous-time (31), corrected, into out[6]; x = [beta, gamma, F_f, F_r, C_f, C_r] (27).
-
-    tau_f = tau_r = sigma_y / v_x (relaxation length, ERRATA "missing parameters").
-    """
-    speed = max(model_inputs[0], params[P.MIN_SPEED])
-    steer = model_inputs[1]
-    mass = params[P.MASS]
-    lf = params[P.LF]
-    lr = params[P.LR]
-    yaw_inertia = params[P.YAW_INERTIA]
-    track = params[P.TRACK]
-    tau = params[P.RELAXATION_LENGTH] / speed
-    front_stiffness = max(x[4], 0.0)  # stiffness sigma points never negative
-    rear_stiffness = max(x[5], 0.0)
-    cos_steer = math.cos(steer)
-    out[0] = -x[1] + x[2] * cos_steer / (mass * speed) + x[3] / (mass * speed)
-    # f2 corrected: - l_r x4 / I_z (printed - l_f x4 / I_z)
-    out[1] = (lf * x[2] * cos_steer - lr * x[3]
-              + 0.5 * track * (model_inputs[5] - model_inputs[4]
-                               + (model_inputs[3] - model_inputs[2]) * cos_steer)) / yaw_inertia
-    # f3 corrected: + 2 x5 u1 / tau_f (printed + 2 x3 u1 / tau_f)
-    out[2] = (-2.0 * x[0] * front_stiffness - 2.0 * lf * x[1] * front_stiffness / speed - x[2]
-              + 2.0 * front_stiffness * steer) / tau
-    # f4 corrected: + 2 l_r x2 x6 / (v_x tau_r) (printed l_f); also (24) rear uses C_r, not C_f
-    out[3] = (-2.0 * x[0] * rear_stiffness + 2.0 * lr * x[1] * rear_stiffness / speed - x[3]) / tau
-    out[4] = 0.0  # (30)
-    out[5] = 0.0
-
-
-@njit(cache=True)
 def _vehicle_transition(params, model_inputs, dt, x, out):
     """(31) discretised over dt (corrects (33), which applies the continuous f as a map).
 
@@ -119,9 +88,12 @@ def _vehicle_transition(params, model_inputs, dt, x, out):
     rear_force = x[3]
     for _ in range(n_sub):
         beta_rate = -yaw_rate + front_force * cos_steer / (mass * speed) + rear_force / (mass * speed)  # f1
-        yaw_accel = (lf * front_force * cos_steer - lr * rear_force + differential) / yaw_inertia  # f2 corrected
-        front_target = 2.0 * front_stiffness * (steer - beta - lf * yaw_rate / speed)  # f3 corrected, (6)
-        rear_target = 2.0 * rear_stiffness * (lr * yaw_rate / speed - beta)  # f4 corrected, (7)
+        # f2 corrected: - l_r x4 / I_z (printed - l_f x4 / I_z)
+        yaw_accel = (lf * front_force * cos_steer - lr * rear_force + differential) / yaw_inertia
+        # f3 corrected: + 2 x5 u1 / tau_f (printed + 2 x3 u1 / tau_f)
+        front_target = 2.0 * front_stiffness * (steer - beta - lf * yaw_rate / speed)  # (6)
+        # f4 corrected: + 2 l_r x2 x6 / (v_x tau_r) (printed l_f), and (24) rear uses C_r (printed C_f)
+        rear_target = 2.0 * rear_stiffness * (lr * yaw_rate / speed - beta)  # (7)
         front_force = front_target + (front_force - front_target) * decay
         rear_force = rear_target + (rear_force - rear_target) * decay
         beta += h * beta_rate
