@@ -233,8 +233,8 @@ def test_sigterm_saves_and_restart_comes_up_with_the_learned_stiffness(first_run
 def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
     run, _ = restart
     start, end = run.played
-    flood = [f for f in run.frames if f.frame_id == 0x7FF and start <= f.t <= end]
-    assert len(flood) >= 0.5 * (end - start) * 1000.0 / FLOOD_GAP_MS, len(flood)  # the flood was real
+    flood_seconds = {int(f.t - start) for f in run.frames if f.frame_id == 0x7FF and start <= f.t <= end}
+    assert flood_seconds >= set(range(int(end - start))), flood_seconds  # the flood ran all through the replay
     inside = [f for f in outputs(run.frames) if start <= f.t <= end]
     assert len(inside) >= 3 * 2 * (end - start)  # still sending under the flood
     assert not e2e_problems(run.frames), e2e_problems(run.frames)[:10]
@@ -249,6 +249,8 @@ def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
 def test_flood_keeps_rate_and_inputs(restart):
     run, _ = restart
     start, end = run.played
+    flood = [f for f in run.frames if f.frame_id == 0x7FF and start <= f.t <= end]
+    assert len(flood) >= 0.5 * (end - start) * 1000.0 / FLOOD_GAP_MS, len(flood)  # a real load
     inside = [f for f in outputs(run.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
     assert abs(len(inside) / (end - start - 1.0) / RATE_HZ - 1.0) <= 0.05
     status = [DB.decode_message(f.frame_id, f.data, decode_choices=False)
