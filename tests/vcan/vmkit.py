@@ -41,11 +41,11 @@ def _native_reason() -> str:
         socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
     except (OSError, AttributeError) as exc:
         return f"this kernel has no SocketCAN (socket(AF_CAN) failed: {exc})"
+    if os.geteuid() != 0:
+        return f"not root (the tests set {CHANNEL} down and up, delete and re-create it)"
     if shutil.which("ip") is None:
         return "no `ip` (iproute2)"
     if _run("ip", "link", "show", CHANNEL).returncode != 0:
-        if os.geteuid() != 0:
-            return f"no {CHANNEL} and not root, so it cannot be created"
         _run("modprobe", "vcan")
         created = _run("ip", "link", "add", "dev", CHANNEL, "type", "vcan")
         if created.returncode != 0:
