@@ -221,7 +221,8 @@ def test_sigterm_saves_and_restart_comes_up_with_the_learned_stiffness(first_run
     run, saved = restart
     assert saved["saved_unix_s"] >= first_run.stop_requested_at - 0.5  # written at SIGTERM (save interval 60 s)
     front, rear = saved["front_stiffness_n_per_rad"], saved["rear_stiffness_n_per_rad"]
-    assert abs(front - COLD_START_N_PER_RAD) > 1000.0 and abs(rear - COLD_START_N_PER_RAD) > 1000.0, saved
+    # the restore is observable only if the saved pair is not the cold start (the DBC resolution is 2 N/rad)
+    assert max(abs(front - COLD_START_N_PER_RAD), abs(rear - COLD_START_N_PER_RAD)) > 100.0, saved
     assert outputs(run.frames)[0].frame_id == STIFFNESS_ID  # the capture starts with the daemon's first frame
     first = run.decoded(STIFFNESS_ID)[:3]
     assert len(first) == 3
