@@ -21,8 +21,8 @@ import cantools
 import pytest
 
 from vcankit import (RATE_HZ, SIDESLIP_ID, STATUS_ID, STIFFNESS_ID, TRUTH, Frame, NotifyListener, Process,
-                     candump, canplayer, e2e_problems, ip_link, outputs, read_capture, start_daemon, wait_ready,
-                     write_config)
+                     candump, canplayer, capture_drops, e2e_problems, ip_link, outputs, read_capture, start_daemon,
+                     wait_ready, write_config)
 from vmkit import CHANNEL, EMULATED_ENV, ROOT
 
 pytestmark = pytest.mark.vcan
@@ -156,6 +156,7 @@ def test_replay_sd_notify_e2e_and_cantools_decode(first_run):
     assert any(text == "WATCHDOG=1" for text in texts[ready + 1:]), texts[:20]
     assert texts[-1].startswith("STOPPING=1\nSTATUS=")
 
+    assert not capture_drops(run.directory / "bus.log")
     frames = _before_faults(run)
     assert len(outputs(frames, STIFFNESS_ID)) >= 2 * (run.played[1] - run.played[0])  # not stalled
     assert not e2e_problems(frames), e2e_problems(frames)[:10]
@@ -238,6 +239,7 @@ def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
     assert flood_seconds >= set(range(int(end - start))), flood_seconds  # the flood ran all through the replay
     inside = [f for f in outputs(run.frames) if start <= f.t <= end]
     assert len(inside) >= 3 * 2 * (end - start)  # still sending under the flood
+    assert not capture_drops(run.directory / "bus.log")
     assert not e2e_problems(run.frames), e2e_problems(run.frames)[:10]
     stiffness = [DB.decode_message(f.frame_id, f.data) for f in inside if f.frame_id == STIFFNESS_ID]
     assert any(m["CF_VALID"] and m["CR_VALID"] for m in stiffness)

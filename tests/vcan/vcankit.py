@@ -44,6 +44,11 @@ def read_capture(path: Path) -> list[Frame]:
     return frames
 
 
+def capture_drops(path: Path) -> list[str]:
+    """candump's own report of frames its socket lost (then the capture cannot judge the counters)."""
+    return [line for line in path.read_text().splitlines() if "DROPCOUNT" in line]
+
+
 def outputs(frames: list[Frame], frame_id: int | None = None) -> list[Frame]:
     wanted = OUTPUT_IDS if frame_id is None else (frame_id,)
     return [f for f in frames if f.frame_id in wanted]
@@ -160,8 +165,12 @@ def wait_ready(daemon: Process, notify: NotifyListener) -> None:
 
 
 def candump(directory: Path, name: str, *extra: str) -> Process:
-    """candump -L vcan0 into <name>.log; give it a moment to bind before traffic starts."""
-    process = Process(["candump", "-L", *extra, CHANNEL], directory / f"{name}.log",
+    """candump -L vcan0 into <name>.log; give it a moment to bind before traffic starts.
+
+    -r: an 8 MB socket buffer, so candump writing to the VM's shared (slow) file system loses no frame;
+    -d: a lost frame would show as a DROPCOUNT line (see capture_drops).
+    """
+    process = Process(["candump", "-L", "-d", "-r", str(8 << 20), *extra, CHANNEL], directory / f"{name}.log",
                       errors=directory / f"{name}.err")
     time.sleep(0.5)
     return process
