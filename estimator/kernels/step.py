@@ -395,7 +395,7 @@ def _step(params, inputs, state, outputs):
             outputs[OUT.CF_VALID] = 0.0
             outputs[OUT.CR_VALID] = 0.0
             outputs[OUT.BETA_VALID] = 0.0
-            for slot in (OUT.CF_STD, OUT.CR_STD, OUT.BETA_STD):
+            for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.BETA_RAW, OUT.BETA_STD):
                 outputs[slot] = held[slot]
         if not _robust_region_finite(state):
             robust_reset(params, state)
@@ -408,13 +408,6 @@ def _step(params, inputs, state, outputs):
     # every mode: published stiffness within the configured physical bounds [C_min, C_max]
     for slot in (OUT.CF, OUT.CR):
         outputs[slot] = min(max(outputs[slot], params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
-    # every mode: an invalid estimate publishes its last published value (it holds, never drifts)
-    if outputs[OUT.CF_VALID] < 0.5:
-        outputs[OUT.CF] = held[OUT.CF]
-    if outputs[OUT.CR_VALID] < 0.5:
-        outputs[OUT.CR] = held[OUT.CR]
-    if outputs[OUT.BETA_VALID] < 0.5:
-        outputs[OUT.BETA_RAW] = held[OUT.BETA_RAW]
     # (51) on the raw sideslip; an invalid beta holds
     if outputs[OUT.BETA_VALID] > 0.5 and math.isfinite(outputs[OUT.BETA_RAW]):
         outputs[OUT.BETA] = lowpass51(held[OUT.BETA], outputs[OUT.BETA_RAW], params[P.BETA_LPF_TIME_CONSTANT], dt)
