@@ -241,8 +241,6 @@ def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
     assert len(inside) >= 3 * 2 * (end - start)  # still sending under the flood
     assert not capture_drops(run.directory / "bus.log")
     assert not e2e_problems(run.frames), e2e_problems(run.frames)[:10]
-    stiffness = [DB.decode_message(f.frame_id, f.data) for f in inside if f.frame_id == STIFFNESS_ID]
-    assert any(m["CF_VALID"] and m["CR_VALID"] for m in stiffness)
     assert all(run.alive) and run.exit_code == 0
 
 
@@ -258,3 +256,5 @@ def test_flood_keeps_rate_and_inputs(restart):
               for f in outputs(run.frames, STATUS_ID) if start + 0.5 <= f.t <= end - 0.5]
     assert all(m["TIMEOUT_MASK"] == 0 for m in status)  # every input got through beside the flood
     assert all(m["E2E_ERRORS"] == 0 for m in status)  # none lost (in the emulated VM the slow loop drops some)
+    stiffness = [DB.decode_message(f.frame_id, f.data) for f in inside]
+    assert any(m["CF_VALID"] and m["CR_VALID"] for m in stiffness)  # still learning under the flood
