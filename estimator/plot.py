@@ -76,6 +76,11 @@ def plot_run(path: str | Path, truth: dict[str, np.ndarray] | None, est: Estimat
         ax.set_ylabel("stiffness error [%]")
         ax.legend(loc="upper right", fontsize=8)
     [a for a in axes if a is not None][-1].set_xlabel("time [s]")
+    return _save(plt, fig, path, title)
+
+
+def _save(plt, fig, path: str | Path, title: str) -> Path:
+    """Title, write the PNG and free the figure."""
     if title:
         fig.suptitle(title)
     path = Path(path)
@@ -99,9 +104,4 @@ def plot_lines(path: str | Path, panels: Sequence[dict], title: str = "", xlabel
             ax.legend(loc="best", fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(xlabel)
-    if title:
-        fig.suptitle(title)
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, title)
