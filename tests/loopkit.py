@@ -143,3 +143,10 @@ def replay_traffic(frames, period_s: float):
         position[0] = i
         return out
     return traffic
+
+
+def run_simulation(result) -> tuple[VirtualCar, list[Record]]:
+    """Every frame of a firmware_sim result through a default VirtualCar, one cycle per period to its end."""
+    car = VirtualCar()
+    car.traffic = replay_traffic(result.frames, car.cfg.period_s)
+    return car, car.run(int(result.truth["t"][-1] / car.cfg.period_s))

@@ -24,7 +24,7 @@ from estimator.kernels.slots import OUT
 from estimator.daemon import Daemon
 from estimator.sdnotify import Notifier
 from framekit import ESTIMATOR, InputFrames, cornering_values, output_crc_ok
-from loopkit import VirtualCar, assert_healthy_outputs, messages, replay_traffic, status_of
+from loopkit import VirtualCar, assert_healthy_outputs, messages, run_simulation, status_of
 from test_faults import _estimator, _prior, notify_socket, wait_for
 
 CODEC = load_codec()
@@ -94,9 +94,7 @@ def test_firmware_sim_slalom_through_the_loop_tracks_the_truth():
     """Frames from firmware_sim (its own DBC encoder and E2E) through link, codec, kernels and encoder."""
     firmware_sim = pytest.importorskip("firmware_sim")
     result = firmware_sim.simulate("slalom", seed=1)
-    car = VirtualCar()
-    car.traffic = replay_traffic(result.frames, car.cfg.period_s)
-    records = car.run(int(result.truth["t"][-1] / car.cfg.period_s))
+    car, records = run_simulation(result)
     assert_healthy_outputs(records)
     t = np.arange(len(records)) * car.cfg.period_s
     truth = {key: np.interp(t, result.truth["t"], result.truth[key])

@@ -21,7 +21,7 @@ from estimator import config
 from estimator.core import Estimator
 from estimator.kernels.slots import IN, OUT
 from framekit import ID, INPUT_NAMES, InputFrames, cornering_values, with_crc
-from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, replay_traffic, status_of
+from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, run_simulation, status_of
 
 PAPER = config.default().with_mode("paper")  # validity logic of the paper mode: all three valid on this traffic
 WARM = 150  # cycles of clean cornering before a fault (all outputs valid by then in paper mode)
@@ -344,9 +344,7 @@ def test_firmware_sim_scripted_faults_show_in_the_status_bits():
     (see firmware_sim.scenarios.FAULT_SCRIPT) flags its input while it lasts and clears afterwards."""
     firmware_sim = pytest.importorskip("firmware_sim")
     result = firmware_sim.simulate("faulty_lane_change", seed=0)
-    car = VirtualCar()
-    car.traffic = replay_traffic(result.frames, car.cfg.period_s)
-    records = car.run(int(result.truth["t"][-1] / car.cfg.period_s))
+    car, records = run_simulation(result)
     assert_healthy_outputs(records)
 
     def masks(t):
