@@ -11,10 +11,12 @@ from __future__ import annotations
 import errno
 import logging
 import math
+import socket
 import time
 from collections.abc import Callable, Sequence
 
 import can
+from can.interfaces.socketcan.socketcan import build_can_frame
 
 from estimator.errors import BusError
 
@@ -22,8 +24,18 @@ log = logging.getLogger(__name__)
 
 STANDARD_ID_MASK = 0x7FF
 HEALTHY_S = 1.0  # [s] a link that failed sooner after opening keeps backing off (an interface that is down)
-# send errors that mean "try again next cycle", not "the interface is gone"
-TRANSIENT_SEND_ERRNOS = {errno.ENOBUFS, errno.EAGAIN}
+# send errors that mean "try again next cycle", not "the interface is gone": the transmit queue is full
+TRANSIENT_SEND_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK})
+
+
+def error_errno(exc: BaseException) -> int | None:
+    """The errno behind a send/receive error: OSError.errno, python-can's CanError.error_code, or the cause's."""
+    while exc is not None:
+        code = exc.errno if isinstance(exc, OSError) else getattr(exc, "error_code", None)
+        if isinstance(code, int):
+            return code
+        exc = exc.__cause__
+    return None
 
 
 class CanLink:
@@ -116,10 +128,17 @@ class CanLink:
         return count
 
     def send(self, frames: Sequence[tuple[int, bytes]]) -> bool:
-        """Send (frame_id, data) classic frames; False if any was not sent."""
+        """Send (frame_id, data) classic frames; False if any was not sent.
+
+        Errors are classified by errno: a full transmit queue (ENOBUFS, EAGAIN) drops this cycle's frames and
+        is counted in ``send_drops``; any other error is an interface fault (close, reconnect with backoff).
+        On SocketCAN the frame is written to the raw socket with MSG_DONTWAIT, so a full queue is the
+        kernel's errno (python-can's own send reports it as the text "Transmit buffer full", without errno).
+        """
         bus = self._bus
         if bus is None:
             return False
+        raw_socket = getattr(bus, "socket", None) if self._kernel_filters else None
         try:
             for frame_id, data in frames:
                 message = self._messages.get(frame_id)
@@ -128,10 +147,12 @@ class CanLink:
                                                                      data=data)
                 else:
                     message.data = bytearray(data)
-                bus.send(message, timeout=0.0)
+                if raw_socket is not None:
+                    raw_socket.send(build_can_frame(message), socket.MSG_DONTWAIT)
+                else:
+                    bus.send(message, timeout=0.0)
         except (can.CanError, OSError) as exc:
-            code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
-            if code in TRANSIENT_SEND_ERRNOS or "buffer full" in str(exc).lower():
+            if error_errno(exc) in TRANSIENT_SEND_ERRNOS:
                 self.send_drops += 1
                 if self.send_drops == 1 or self.send_drops % 1000 == 0:
                     log.warning("%s: transmit queue full, %d output cycles not sent so far (%s)",
@@ -166,3 +187,4 @@ class CanLink:
         self._retry_at = self._clock() + self._backoff
         log.warning("%s; retrying in %.2f s", reason, self._backoff)
         self._backoff = min(self._backoff * 2.0, self._backoff_max)
+

@@ -3,8 +3,8 @@
 Deadlines are absolute, on ``time.monotonic``: cycle k is due at t0 + k * period, so sleep jitter never
 accumulates. A cycle that ends after the next deadline is an overrun: the missed deadlines are counted and
 skipped. A clock jump (the monotonic clock far ahead of the schedule, e.g. after a suspend) re-anchors the
-schedule instead of replaying the missed cycles. Any exception inside a cycle is logged with the frame that
-caused it and the loop goes on. SIGTERM/SIGINT: STOPPING=1, the learned stiffness is saved, exit 0.
+schedule instead of replaying the missed cycles. Any exception inside a cycle (reopen, drain, step, send, fault
+bookkeeping) is logged with the frame that caused it, if any, and the loop goes on. SIGTERM/SIGINT: STOPPING=1, the learned stiffness is saved, exit 0.
 """
 from __future__ import annotations
 
@@ -154,7 +154,10 @@ class Daemon:
     def cycle(self, now: float) -> None:
         """One full cycle at now [s]: reconnect if due, drain the bus, step, send the EST_* frames."""
         estimator, link = self.estimator, self.link
-        link.poll()
+        try:
+            link.poll()
+        except Exception:  # noqa: BLE001 - a driver raising something unexpected on open must not stop the loop
+            self._failed(f"reopening the interface in cycle {self.cycles}", None)
         try:
             link.drain(functools.partial(estimator.handle_message, now), QUEUE_CAPACITY, self._frame_failed)
             frames = estimator.run_cycle(now)
@@ -164,12 +167,18 @@ class Daemon:
             return
         self.cycles += 1
         self.full_cycles += 1  # frames drained, the kernel stepped, outputs produced
-        if link.send(frames):
-            estimator.status_sent()
-        for _ in range(link.take_new_faults()):
-            estimator.note_link_error()
-        if not link.is_up:
-            estimator.note_link_down()
+        try:
+            if link.send(frames):
+                estimator.status_sent()
+        except Exception:  # noqa: BLE001 - a driver raising something unexpected must not stop the loop
+            self._failed(f"send in cycle {self.cycles - 1}", None)
+        try:
+            for _ in range(link.take_new_faults()):
+                estimator.note_link_error()
+            if not link.is_up:
+                estimator.note_link_down()
+        except Exception:  # noqa: BLE001
+            self._failed(f"fault bookkeeping in cycle {self.cycles - 1}", None)
 
     # ------------------------------------------------------------------ persistence and stop
     def _save(self, *, background: bool) -> None:

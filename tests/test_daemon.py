@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import can
+from can.interfaces.virtual import VirtualBus
 import numpy as np
 import pytest
 
@@ -283,3 +284,56 @@ def test_unknown_interface_is_an_error_exit_1():
     lines = stderr.strip().splitlines()
     assert lines[-1].startswith("estimator: error: cannot open CAN interface no-such-interface:x")
     assert "Traceback" not in stderr
+
+
+# ------------------------------------------------------------------ send errors (issue 14 item 2)
+
+class _FailingSendBus(VirtualBus):
+    """python-can's virtual bus whose send raises `error` on the cycles in `failing` (a driver misbehaving)."""
+
+    def __init__(self, channel, car, failing, error):
+        super().__init__(channel=channel)
+        self.car, self.failing, self.error = car, failing, error
+
+    def send(self, msg, timeout=None):
+        if self.car.cycle in self.failing:
+            raise self.error
+        super().send(msg, timeout)
+
+
+def _with_failing_send(failing, error):
+    def install(car):
+        car.link._bus.shutdown()
+        car.link._bus = _FailingSendBus(car.link.channel, car, failing, error)
+    return install
+
+
+def test_an_unexpected_exception_from_send_is_logged_and_the_loop_goes_on(caplog):
+    car = VirtualCar(events={20: _with_failing_send(range(50, 53), RuntimeError("driver bug"))})
+    records = car.run(100)  # before the fix the RuntimeError ended Daemon.run at cycle 50
+    assert len(records) == 100 and car.daemon.cycles == 100
+    assert car.daemon.cycle_exceptions == 3
+    assert "send in cycle 50 failed (no single frame)" in caplog.text and "RuntimeError: driver bug" in caplog.text
+    assert [k for k, r in enumerate(records) if not r.frames] == [50, 51, 52]
+    assert_healthy_outputs(records[53:])
+
+
+def test_send_errors_are_classified_by_errno_not_by_message_text():
+    import errno as errno_module
+    # a full transmit queue (ENOBUFS) drops that cycle's frames and keeps the interface
+    full = can.CanOperationError("Failed to transmit: No buffer space available", errno_module.ENOBUFS)
+    car = VirtualCar(events={20: _with_failing_send({50}, full)})
+    car.run(100)
+    assert car.link.send_drops == 1 and car.link.faults == 0
+    # an error without an errno is an interface fault, whatever its text says (it used to be a drop)
+    vague = can.CanOperationError("Transmit buffer full")
+    car = VirtualCar(events={20: _with_failing_send({50}, vague)})
+    records = car.run(100)
+    assert car.link.send_drops == 0 and car.link.faults == 1
+    back = next(k for k, r in enumerate(records) if k > 50 and r.frames)
+    assert status_of(records[back])["BUS_FAULT"] == 1
+    # ENETDOWN is a fault too (reconnect with backoff)
+    down = can.CanOperationError("Failed to transmit: Network is down", errno_module.ENETDOWN)
+    car = VirtualCar(events={20: _with_failing_send({50}, down)})
+    car.run(100)
+    assert car.link.send_drops == 0 and car.link.faults == 1
