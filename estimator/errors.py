@@ -5,6 +5,7 @@
      +-- DbcError (ValueError)      a DBC that breaks the frame contract; the message names message/signal
      +-- BusError (OSError)         the CAN interface could not be opened or used
      +-- LogError (ValueError)      an unreadable input log
+     +-- SignalTableError (ValueError)  a bad signal table or map (replay --signals); names column and row
 
 Each is also a subclass of the matching built-in, and is raised ``from`` its cause.
 """
@@ -28,3 +29,7 @@ class BusError(EstimatorError, OSError):
 
 class LogError(EstimatorError, ValueError):
     """An input log could not be read."""
+
+
+class SignalTableError(EstimatorError, ValueError):
+    """A signal table or its map (``estimator replay --signals``) is wrong; the message names column and row."""
