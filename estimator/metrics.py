@@ -371,3 +371,129 @@ def print_table(report: dict, title: str = "accuracy against truth", console=Non
     for name, value in table_rows(report):
         table.add_row(name, value)
     (console or Console()).print(table)
+
+
+# ---------------------------------------------------------------- real data (a measured run, truth = beta only)
+
+LAT_ACCEL_BANDS_MPS2 = ((0.0, 4.0), (4.0, 8.0), (8.0, math.inf))  # [m/s^2] bands of the measured |a_y|
+STIFFNESS_SETTLE_S = 30.0  # [s] C_f, C_r figures from this long after the first estimate
+STIFFNESS_PERCENTILES = (1, 5, 50, 95, 99)
+CLAMP_TOLERANCE_REL = 1e-6  # an estimate this close to a clamp touches it
+MEDIAN_BAND_REL = 0.15  # share of C within +/-15 % of its own median
+
+
+def _band_label(lo: float, hi: float) -> str:
+    return f"<{hi:g}" if lo == 0.0 else (f">{lo:g}" if not math.isfinite(hi) else f"{lo:g}-{hi:g}")
+
+
+def _beta_figures(error_deg: np.ndarray, valid: np.ndarray, std_deg: np.ndarray) -> dict:
+    n = int(error_deg.size)
+    consistent = np.abs(error_deg[valid]) <= 3.0 * std_deg[valid]
+    return {
+        "samples": n,
+        "rmse_deg": _round(float(np.sqrt(np.mean(error_deg ** 2)))) if n else None,
+        "max_abs_deg": _round(float(np.max(np.abs(error_deg)))) if n else None,
+        "valid_fraction": _round(float(np.mean(valid)), 4) if n else None,
+        "valid_samples": int(valid.sum()),
+        "rmse_valid_deg": _round(float(np.sqrt(np.mean(error_deg[valid] ** 2)))) if valid.any() else None,
+        "within_3std_of_valid": _round(float(np.mean(consistent)), 4) if valid.any() else None,
+    }
+
+
+def _stiffness_figures(c: np.ndarray, bounds: tuple[float, float] | None) -> dict:
+    if c.size == 0:
+        return {"samples": 0}
+    median = float(np.median(c))
+    out = {"samples": int(c.size),
+           **{f"p{p}_n_per_rad": _round(float(np.percentile(c, p)), 1) for p in STIFFNESS_PERCENTILES},
+           "min_n_per_rad": _round(float(np.min(c)), 1), "max_n_per_rad": _round(float(np.max(c)), 1),
+           "within_15pct_of_median": _round(float(np.mean(np.abs(c - median) <= MEDIAN_BAND_REL * abs(median))), 4)}
+    if bounds is not None:
+        lo, hi = bounds
+        at_lo = c <= lo * (1.0 + CLAMP_TOLERANCE_REL)
+        at_hi = c >= hi * (1.0 - CLAMP_TOLERANCE_REL)
+        out.update({"clamp_min_n_per_rad": lo, "clamp_max_n_per_rad": hi,
+                    "touches_clamp": bool(at_lo.any() or at_hi.any()),
+                    "at_min_fraction": _round(float(np.mean(at_lo)), 4),
+                    "at_max_fraction": _round(float(np.mean(at_hi)), 4)})
+    return out
+
+
+def real_data_metrics(est: Estimates, truth_t, truth_beta_rad, lat_accel_mps2=None, *,
+                      stiffness_bounds: tuple[float, float] | None = None,
+                      settle_s: float = STIFFNESS_SETTLE_S) -> dict:
+    """Accuracy on a measured run whose only truth is beta (a JSON-ready dict; units in the key names).
+
+    ``truth_t`` [s], ``truth_beta_rad`` [rad] and ``lat_accel_mps2`` (the measured a_y, or None) share one time
+    grid; they are interpolated linearly to every published estimate's instant inside the truth's span. The error
+    is ``e = BETA - beta_true`` [deg] over every sample (valid or not): RMSE and max |e|, overall and in bands of
+    the measured |a_y| (< 4, 4-8, > 8 m/s^2); the share of samples with BETA_VALID = 1; the share of the valid
+    ones with |e| <= 3 BETA_STD. C_f, C_r: percentiles and the clamp contacts of every estimate from ``settle_s``
+    after the first one (``stiffness_bounds`` = the config's clamps).
+    """
+    truth_t = np.asarray(truth_t, dtype=np.float64)
+    inside = (est.t >= truth_t[0] - 1e-9) & (est.t <= truth_t[-1] + 1e-9)
+    if not inside.any():
+        raise EstimatorError("the estimates do not overlap the truth in time")
+    t = est.t[inside]
+    error = est.beta_deg[inside] - np.degrees(np.interp(t, truth_t, np.asarray(truth_beta_rad, dtype=np.float64)))
+    valid, std = est.beta_valid[inside], est.beta_std_deg[inside]
+    report: dict = {"definitions": {
+        "e": "BETA - beta_true [deg], truth interpolated linearly to each output cycle, every sample (valid or not)",
+        "bands": "by the measured |a_y| (the column feeding IMU.LAT_ACCEL) at the same instant [m/s^2]",
+        "within_3std_of_valid": "share of the BETA_VALID = 1 samples with |e| <= 3 BETA_STD",
+        "stiffness": f"every published C_f, C_r from {settle_s:g} s after the first estimate; touches_clamp: within "
+                     f"{CLAMP_TOLERANCE_REL:g} (relative) of [tuning] stiffness_min/max_n_per_rad"},
+        "compared_s": [_round(float(t[0]), 3), _round(float(t[-1]), 3)],
+        "estimates_outside_truth": int((~inside).sum()),
+        "beta": _beta_figures(error, valid, std)}
+    bands = {}
+    if lat_accel_mps2 is not None:
+        ay = np.abs(np.interp(t, truth_t, np.asarray(lat_accel_mps2, dtype=np.float64)))
+        for lo, hi in LAT_ACCEL_BANDS_MPS2:
+            mask = (ay >= lo) & (ay < hi) if lo == 0.0 else ((ay >= lo) & (ay <= hi) if math.isfinite(hi) else ay > lo)
+            bands[_band_label(lo, hi)] = _beta_figures(error[mask], valid[mask], std[mask])
+    report["beta_bands_lat_accel_mps2"] = bands
+    settled = est.t >= est.t[0] + settle_s
+    report["cf"] = _stiffness_figures(est.cf[settled], stiffness_bounds)
+    report["cr"] = _stiffness_figures(est.cr[settled], stiffness_bounds)
+    return report
+
+
+def real_data_rows(report: dict) -> list[tuple[str, str]]:
+    """(figure, value) pairs of :func:`real_data_metrics` for a printed table."""
+    def fmt(value, digits=3):
+        return "n/a" if value is None else f"{value:.{digits}f}"
+
+    def beta_row(label, b):
+        return (label, f"{fmt(b['rmse_deg'])} / {fmt(b['max_abs_deg'], 2)} deg, n {b['samples']}, valid "
+                       f"{fmt(100 * b['valid_fraction'] if b['valid_fraction'] is not None else None, 1)} %, "
+                       f"|e|<=3std {fmt(100 * b['within_3std_of_valid'] if b['within_3std_of_valid'] is not None else None, 1)} %")
+
+    rows = [beta_row("beta RMSE / max |e|, all", report["beta"])]
+    rows += [beta_row(f"  |a_y| {label} m/s^2", b) for label, b in report["beta_bands_lat_accel_mps2"].items()]
+    for axle, label in (("cf", "C_f"), ("cr", "C_r")):
+        c = report[axle]
+        if not c["samples"]:
+            rows.append((f"{label} after {STIFFNESS_SETTLE_S:g} s", "no samples"))
+            continue
+        clamp = ("" if "touches_clamp" not in c else
+                 f", {'TOUCHES' if c['touches_clamp'] else 'off'} the clamps (min {100 * c['at_min_fraction']:.1f} %,"
+                 f" max {100 * c['at_max_fraction']:.1f} %)")
+        rows.append((f"{label} p5 / p50 / p95 after {STIFFNESS_SETTLE_S:g} s",
+                     f"{c['p5_n_per_rad']:.0f} / {c['p50_n_per_rad']:.0f} / {c['p95_n_per_rad']:.0f} N/rad, "
+                     f"{100 * c['within_15pct_of_median']:.1f} % within 15 % of the median{clamp}"))
+    return rows
+
+
+def print_real_data_table(report: dict, title: str = "accuracy on real data", console=None) -> None:
+    """The real-data metrics as a rich table."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for name, value in real_data_rows(report):
+        table.add_row(name, value)
+    (console or Console(width=160)).print(table)

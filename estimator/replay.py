@@ -90,6 +90,9 @@ class ReplayResult:
             m = self.report["metrics"]
             line += (f"; vs truth: beta RMS {m['beta']['rms_deg']} deg, C_f bias {m['cf']['bias_pct']} %, "
                      f"C_r bias {m['cr']['bias_pct']} %")
+        if self.report and self.report.get("real_data"):
+            b = self.report["real_data"]["beta"]
+            line += f"; vs truth: beta RMSE {b['rmse_deg']:.3f} deg, max {b['max_abs_deg']:.2f} deg"
         return line
 
 
@@ -162,6 +165,25 @@ def _stage(bar, description: str, total: float | None = 1.0):
     return task, (lambda fraction: bar.update(task, completed=fraction))
 
 
+def write_outputs(result: ReplayResult, input_name: str, *, output: str | Path | None = None,
+                  report: str | Path | None = None, plot: str | Path | None = None,
+                  truth_data: dict[str, np.ndarray] | None = None, bar=None) -> None:
+    """The output log, report JSON and plot of a replay whose report is built."""
+    if output is not None:
+        task, advance = _stage(bar, f"writing {Path(output).name}")
+        logio.write_candump(output, result.out_timestamps, result.out_ids, result.out_data,
+                            channel=result.frames.channel, is_rx=False, progress=advance)
+        if bar is not None:
+            bar.update(task, completed=1.0)
+    if report is not None:
+        Path(report).write_text(json.dumps(result.report, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    if plot is not None:
+        from estimator import plot as plotting
+
+        plotting.plot_run(plot, truth_data, result.estimates(),
+                          title=f"{input_name}: mode {result.config.estimator.mode}")
+
+
 def replay(input_path: str | Path, config: Config, *, output: str | Path | None = None,
            truth: str | Path | None = None, report: str | Path | None = None, plot: str | Path | None = None,
            progress: bool | None = None) -> ReplayResult:
@@ -182,20 +204,26 @@ def replay(input_path: str | Path, config: Config, *, output: str | Path | None 
         result = replay_frames(frames, config)
         if bar is not None:
             bar.update(task, total=1.0, completed=1.0)
-        if output is not None:
-            task, advance = _stage(bar, f"writing {Path(output).name}")
-            logio.write_candump(output, result.out_timestamps, result.out_ids, result.out_data,
-                                channel=frames.channel, is_rx=False, progress=advance)
-            if bar is not None:
-                bar.update(task, completed=1.0)
+        truth_data = metrics.load_truth(truth) if truth is not None else None
+        result.report = build_report(result, truth_data, str(output) if output is not None else None)
+        write_outputs(result, input_path.name, output=output, report=None, plot=None, bar=bar)
     result.total_s = time.perf_counter() - started
-    truth_data = metrics.load_truth(truth) if truth is not None else None
-    result.report = build_report(result, truth_data, str(output) if output is not None else None)
-    if report is not None:
-        Path(report).write_text(json.dumps(result.report, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    if plot is not None:
-        from estimator import plot as plotting
+    result.report["total_s"] = round(result.total_s, 4)
+    write_outputs(result, input_path.name, report=report, plot=plot, truth_data=truth_data)
+    return result
 
-        plotting.plot_run(plot, truth_data, result.estimates(),
-                          title=f"{input_path.name}: mode {config.estimator.mode}")
+
+def replay_signals(table_path: str | Path, map_path: str | Path, config: Config, *,
+                   output: str | Path | None = None, truth_column: str | None = None, truth_unit: str = "rad",
+                   report: str | Path | None = None, plot: str | Path | None = None) -> ReplayResult:
+    """A signal table + map (estimator.signals) -> frames -> the same estimator pass as a log -> outputs."""
+    from estimator import signals
+
+    started = time.perf_counter()
+    result = signals.replay_table(table_path, map_path, config, truth_column=truth_column, truth_unit=truth_unit)
+    result.report["output"] = str(output) if output is not None else None
+    write_outputs(result, Path(table_path).name, output=output)
+    result.total_s = time.perf_counter() - started
+    result.report["total_s"] = round(result.total_s, 4)
+    write_outputs(result, Path(table_path).name, report=report, plot=plot)
     return result
