@@ -54,7 +54,7 @@ class EstimatorConfig:
     bad_frames_to_invalid: int = 5  # consecutive rejected frames that mark an input invalid
     state_file: str = ""  # "" -> $STATE_DIRECTORY/estimator-state.json, or no persistence if unset
     save_interval_s: float = 60.0
-    prior_variance_inflation: float = 4.0  # restored stiffness variance is multiplied by this
+    prior_variance_inflation: float = 4.0  # the filters start from the restored variance x this (never saved so)
 
 
 @dataclass(frozen=True)

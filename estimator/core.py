@@ -444,7 +444,11 @@ class Estimator:
             self._last_valid["rear"] = (float(o[OUT.CR]), float(o[OUT.CR_STD]) ** 2)
 
     def learned_stiffness(self) -> tuple[float, float, float, float] | None:
-        """(C_f, C_r [N/rad], var C_f, var C_r [(N/rad)^2]) as last valid (or as restored), None if never."""
+        """(C_f, C_r [N/rad], var C_f, var C_r [(N/rad)^2]) as last valid, None if never.
+
+        An axle without a valid estimate in this run gives the restored prior as it was saved (its variance
+        not inflated), so restarts without excitation never widen the saved prior.
+        """
         front, rear = self._last_valid["front"], self._last_valid["rear"]
         if self._prior is not None:
             front = front or (self._prior[0], self._prior[2])
@@ -454,7 +458,13 @@ class Estimator:
         return front[0], rear[0], front[1], rear[1]
 
     def restore(self, front_stiffness: float, rear_stiffness: float, front_variance: float,
-                rear_variance: float) -> None:
-        """Use persisted C_f, C_r [N/rad] with their variances [(N/rad)^2] as the prior (variance as given)."""
+                rear_variance: float, inflation: float = 1.0) -> None:
+        """Use persisted C_f, C_r [N/rad] with their variances [(N/rad)^2] as the prior.
+
+        The filters start from the variances x inflation (the road may have changed since the save); what is
+        saved again is the filters' own learned variance, or, for an axle never valid in this run, the
+        variance as given here (never the inflated one).
+        """
         self._prior = (front_stiffness, rear_stiffness, front_variance, rear_variance)
-        step.restore_prior(self.params, self.state, front_stiffness, rear_stiffness, front_variance, rear_variance)
+        step.restore_prior(self.params, self.state, front_stiffness, rear_stiffness, front_variance * inflation,
+                           rear_variance * inflation)

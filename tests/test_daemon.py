@@ -24,7 +24,7 @@ from estimator.core import Estimator
 from estimator.kernels.slots import OUT
 from estimator.daemon import Daemon
 from estimator.sdnotify import Notifier
-from framekit import ESTIMATOR, InputFrames, cornering_values, output_crc_ok
+from framekit import ESTIMATOR, InputFrames, cornering_values, output_crc_ok, straight_values
 from loopkit import VirtualCar, assert_healthy_outputs, messages, run_simulation, status_of
 from test_faults import _estimator, _prior, notify_socket, wait_for
 
@@ -256,6 +256,43 @@ def test_restored_prior_is_on_the_bus_from_the_first_frame_with_inflated_varianc
     assert first["CF_STD"] == pytest.approx(math.sqrt(4.0 * 4.0e6), abs=400)  # inflated x4, 400 N/rad steps
     assert first["CR_STD"] == pytest.approx(math.sqrt(4.0 * 9.0e6), abs=400)
     assert json.loads(state.read_text())["saved_unix_s"] > 0.0  # saved again on the way out
+
+
+def test_restarts_without_excitation_never_widen_the_saved_prior(tmp_path):
+    """Three ignition cycles through `estimator run` with no input traffic (nothing to learn from): the saved
+    std stays the first one (it used to be saved inflated, x4 variance at every restart: 64x after three)."""
+    state = tmp_path / "state.json"
+    _prior(state, front=41000.0, rear=52000.0)  # variances 4e6, 9e6
+    (tmp_path / "c.toml").write_text(f'[estimator]\nstate_file = "{state}"\nprior_variance_inflation = 4.0\n')
+    handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    saved = []
+    try:
+        for restart in range(3):
+            args = argparse.Namespace(config=str(tmp_path / "c.toml"), interface="virtual",
+                                      channel=f"restart-{restart}", mode=None, cycles=5)
+            assert run_command.run(args) == 0
+            document = json.loads(state.read_text())
+            saved.append((document["front_variance_n2_per_rad2"], document["rear_variance_n2_per_rad2"]))
+    finally:
+        signal.signal(signal.SIGTERM, handlers[0])
+        signal.signal(signal.SIGINT, handlers[1])
+    assert saved == [(4.0e6, 9.0e6)] * 3
+
+
+@pytest.mark.parametrize("mode", ["robust", "paper", "coupled"])
+def test_restarts_with_straight_driving_never_widen_the_saved_prior(mode):
+    """Restore (inflated x4 in the filters) -> 3 s of straight driving (no excitation) -> save, three times."""
+    cfg = config.default().with_mode(mode)
+    learned = (41000.0, 52000.0, 4.0e6, 9.0e6)
+    stds = []
+    for _ in range(3):
+        car = VirtualCar(cfg)
+        car.estimator.restore(*learned, inflation=cfg.estimator.prior_variance_inflation)
+        car.traffic = lambda cycle, t, car=car: messages(car.kit.all(straight_values(25.0)))
+        car.run(300)
+        learned = car.estimator.learned_stiffness()
+        stds.append((math.sqrt(learned[2]), math.sqrt(learned[3])))
+    assert all(f <= 2000.0 * 1.0001 and r <= 3000.0 * 1.0001 for f, r in stds), stds
 
 
 def test_sigterm_on_a_real_subprocess_exits_0_after_stopping_and_saving(tmp_path):

@@ -51,9 +51,8 @@ def run(args: argparse.Namespace) -> int:
     if state_file is not None:
         learned = persistence.load(state_file, cfg)
         if learned is not None:
-            inflation = cfg.estimator.prior_variance_inflation
-            estimator.restore(learned.front_stiffness, learned.rear_stiffness,
-                              learned.front_variance * inflation, learned.rear_variance * inflation)
+            estimator.restore(learned.front_stiffness, learned.rear_stiffness, learned.front_variance,
+                              learned.rear_variance, inflation=cfg.estimator.prior_variance_inflation)
     else:
         log.info("no state_file and no $STATE_DIRECTORY: learned stiffness is not persisted")
     link = CanLink(cfg.can.interface, cfg.can.channel, codec.input_ids, bitrate=cfg.can.bitrate)
