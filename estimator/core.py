@@ -22,9 +22,13 @@ from estimator import kernelcache
 from estimator.codec import (FRAME_LENGTH, MAX_SIGNALS, MSG, N_SOURCES, NO_SLOT, SIG, STATUS, Codec, decode_values,
                              e2e_crc, encode_frame)
 from estimator.config import Config
-from estimator.errors import LogError
+from estimator.errors import EstimatorError, LogError
 from estimator.kernels import step
-from estimator.kernels.slots import FIRST_OK_SLOT, IN, INPUT_MESSAGES, N_INPUTS, N_OUTPUTS, OUT, P
+from estimator.kernels.slots import FIRST_OK_SLOT, IN, INPUT_MESSAGES, N_INPUTS, N_OUTPUTS, N_PARAMS, N_STATE, OUT, P
+
+class KernelArrayError(EstimatorError, ValueError):
+    """An array handed to the jitted kernels has the wrong dtype, shape, layout or index values."""
+
 
 QUEUE_CAPACITY = 4096  # frames per cycle; more are dropped and counted (a CAN bus carries < 100 per 10 ms)
 CAN_ERR_BUSOFF = 0x40  # SocketCAN error class bit in the error frame's ID (linux/can/error.h)
@@ -299,6 +303,72 @@ class Estimator:
         self._invalid_mask = 0
         self._last_valid = {"front": None, "rear": None}  # (C [N/rad], variance [(N/rad)^2]) when last valid
         self._prior: tuple[float, float, float, float] | None = None
+        self._check_kernel_boundary()
+
+    def _check_kernel_boundary(self) -> None:
+        """Check once, at start-up, every array the kernels will index (numba does no bounds checks: a short
+        or mistyped array would corrupt memory silently). Raises KernelArrayError naming the array."""
+        c = self.codec
+        n_in, n_out = len(INPUT_MESSAGES), len(c.output_ids)
+        if n_out != 3:
+            raise KernelArrayError(f"codec: expected 3 output messages, got {n_out}")
+        cols_msg, cols_sig, cols_scale = len(codec_module.MSG), len(codec_module.SIG), len(codec_module.SCALE)
+        expected = (
+            ("frame queue t", self._q_t, np.float64, (QUEUE_CAPACITY,)),
+            ("frame queue id", self._q_id, np.int64, (QUEUE_CAPACITY,)),
+            ("frame queue dlc", self._q_dlc, np.int64, (QUEUE_CAPACITY,)),
+            ("frame queue flags", self._q_flags, np.int64, (QUEUE_CAPACITY,)),
+            ("frame queue data", self._q_data, np.uint8, (QUEUE_CAPACITY, FRAME_LENGTH)),
+            ("codec id_to_input", c.id_to_input, np.int64, (codec_module.MAX_STANDARD_ID + 1,)),
+            ("codec dec_msg", c.dec_msg, np.int64, (n_in, cols_msg)),
+            ("codec dec_sig", c.dec_sig, np.int64, (n_in, MAX_SIGNALS, cols_sig)),
+            ("codec dec_scale", c.dec_scale, np.float64, (n_in, MAX_SIGNALS, cols_scale)),
+            ("codec enc_msg", c.enc_msg, np.int64, (n_out, cols_msg)),
+            ("codec enc_sig", c.enc_sig, np.int64, (n_out, MAX_SIGNALS, cols_sig)),
+            ("codec enc_scale", c.enc_scale, np.float64, (n_out, MAX_SIGNALS, cols_scale)),
+            ("codec crc_table", c.crc_table, np.uint8, (256,)),
+            ("timeouts", self._timeouts, np.float64, (n_in,)),
+            ("params", self.params, np.float64, (N_PARAMS,)),
+            ("inputs", self.inputs, np.float64, (N_INPUTS,)),
+            ("state", self.state, np.float64, (N_STATE,)),
+            ("outputs", self.outputs, np.float64, (N_OUTPUTS,)),
+            ("track", self._track, np.float64, (n_in, len(TRK))),
+            ("counters", self._counters, np.int64, (N_COUNTERS,)),
+            ("clock", self._clock, np.float64, (len(CLK),)),
+            ("out_counters", self._out_counters, np.int64, (n_out,)),
+            ("held_raw", self._held_raw, np.int64, (n_out, MAX_SIGNALS)),
+            ("sources", self._sources, np.float64, (N_SOURCES,)),
+            ("values", self._values, np.float64, (MAX_SIGNALS,)),
+            ("in_range", self._in_range, np.float64, (MAX_SIGNALS,)),
+            ("out_data", self._out_data, np.uint8, (n_out, FRAME_LENGTH)),
+        )
+        for name, value, dtype, shape in expected:
+            if not isinstance(value, np.ndarray):
+                raise KernelArrayError(f"{name}: expected a numpy array, got {type(value).__name__}")
+            if value.dtype != dtype or value.shape != shape or not value.flags.c_contiguous:
+                raise KernelArrayError(
+                    f"{name}: expected {np.dtype(dtype).name}{list(shape)} C-contiguous, got "
+                    f"{value.dtype.name}{list(value.shape)}{'' if value.flags.c_contiguous else ' non-contiguous'}")
+        if FIRST_OK_SLOT + n_in > N_INPUTS:
+            raise KernelArrayError(f"inputs: {n_in} availability slots from {FIRST_OK_SLOT} exceed {N_INPUTS}")
+        # the index values the kernels use to address other arrays
+        if c.id_to_input.min() < -1 or c.id_to_input.max() >= n_in:
+            raise KernelArrayError(f"codec id_to_input: values must be -1 or 0 .. {n_in - 1}")
+        for name, msg, sig, slots in (("dec", c.dec_msg, c.dec_sig, N_INPUTS), ("enc", c.enc_msg, c.enc_sig,
+                                                                                 N_SOURCES)):
+            n_signals = msg[:, codec_module.MSG.N_SIGNALS]
+            if n_signals.min() < 0 or n_signals.max() > MAX_SIGNALS:
+                raise KernelArrayError(f"codec {name}_msg: N_SIGNALS must be 0 .. {MAX_SIGNALS}")
+            for k in range(msg.shape[0]):
+                used = sig[k, :n_signals[k]]
+                start, length = used[:, codec_module.SIG.START], used[:, codec_module.SIG.LENGTH]
+                slot, ok_slot = used[:, codec_module.SIG.SLOT], used[:, codec_module.SIG.OK_SLOT]
+                if used.size and (start.min() < 0 or length.min() < 1 or (start + length).max() > 64):
+                    raise KernelArrayError(f"codec {name}_sig[{k}]: bit field outside the 64-bit frame")
+                if used.size and (slot.min() < 0 or slot.max() >= slots):
+                    raise KernelArrayError(f"codec {name}_sig[{k}]: SLOT outside 0 .. {slots - 1}")
+                if name == "dec" and used.size and ((ok_slot != NO_SLOT) & ((ok_slot < 0) | (ok_slot >= N_INPUTS))).any():
+                    raise KernelArrayError(f"codec dec_sig[{k}]: OK_SLOT outside 0 .. {N_INPUTS - 1}")
 
     # ---------------------------------------------------------------- frames and cycles
     def handle_frame(self, t: float, arbitration_id: int, data: bytes, *, is_extended: bool = False,

@@ -1,6 +1,7 @@
 """Estimator core: frames in -> one jitted cycle -> EST_* frames out; run_log is the same path as run_cycle."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -166,3 +167,49 @@ def test_summary_is_one_line():
     _drive(estimator, 5)
     line = estimator.summary()
     assert "\n" not in line and line.startswith("mode=robust cycles=5 ")
+
+
+# ------------------------------------------------------------------ the kernel boundary (issue 14 item 5)
+
+def _corrupt(name, make):
+    from estimator.codec import load_codec
+    codec = load_codec()
+    return dataclasses.replace(codec, **{name: make(getattr(codec, name).copy())})
+
+
+def _non_contiguous(a):
+    wide = np.zeros(a.shape[:-1] + (2 * a.shape[-1],), dtype=a.dtype)
+    wide[..., ::2] = a
+    return wide[..., ::2]
+
+
+def _slot_out_of_range(sig):
+    from estimator.codec import SIG
+    sig[0, 0, SIG.SLOT] = 10_000  # the kernel would write inputs[10000]
+    return sig
+
+
+def _id_out_of_range(table):
+    table[0x123] = 99  # the kernel would read track[99]
+    return table
+
+
+@pytest.mark.parametrize("name, make, message", [
+    ("dec_msg", lambda a: a.astype(np.int32), "codec dec_msg: expected int64[10, 4] C-contiguous, got int32[10, 4]"),
+    ("crc_table", lambda a: a[:255], "codec crc_table: expected uint8[256] C-contiguous, got uint8[255]"),
+    ("dec_scale", _non_contiguous, "codec dec_scale: expected float64[10, 8, 7] C-contiguous, got float64[10, 8, 7] "
+                                   "non-contiguous"),
+    ("enc_msg", lambda a: a[:2], "codec enc_msg: expected int64[3, 4] C-contiguous, got int64[2, 4]"),
+    ("dec_sig", _slot_out_of_range, "codec dec_sig[0]: SLOT outside 0 .. "),
+    ("id_to_input", _id_out_of_range, "codec id_to_input: values must be -1 or 0 .. 9"),
+])
+def test_kernel_boundary_rejects_bad_arrays_at_start_up(name, make, message):
+    from estimator.core import KernelArrayError
+    codec = _corrupt(name, make)
+    with pytest.raises(KernelArrayError) as raised:
+        Estimator(config.default(), codec)
+    assert str(raised.value).startswith(message)
+
+
+def test_kernel_boundary_accepts_the_real_arrays():
+    Estimator(config.default())._check_kernel_boundary()  # what every start runs; must not raise
