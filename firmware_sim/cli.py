@@ -21,7 +21,7 @@ def _params(items: list[str]) -> dict:
     for item in items or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise SimError(f"--param {item!r}: expected key=value")
+            raise SimError(f"{item!r}: expected key=value")
         out[key.strip()] = _value(value.strip())
     return out
 
@@ -38,13 +38,20 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gyro-bias", type=float, default=0.0, help="gyro bias [rad/s]")
     p.add_argument("--force-gain-error", type=float, default=0.0,
                    help="lateral-force sensor gain error, relative (0.05 = +5 %%)")
+    p.add_argument("--sensor", action="append", metavar="KEY=VALUE",
+                   help="whole-run sensor error (repeatable): ay_offset_mps2, ax_offset_mps2, steer_offset_rad, "
+                        "gyro_drift_rad_s2, imu_delay_cycles, steering_delay_cycles, gyro_bias_rad_s, "
+                        "force_gain_error")
+    p.add_argument("--roll", choices=("on", "off"), default=None,
+                   help="roll dynamics of the sprung mass (default: the scenario's, else the vehicle file's)")
 
 
 def _simulate(args, progress=None):
     from .sim import simulate
     return simulate(args.scenario, speed_kmh=args.speed, seed=args.seed, vehicle=args.vehicle,
                     duration_s=args.duration, faults=args.fault or (), gyro_bias_rad_s=args.gyro_bias,
-                    force_gain_error=args.force_gain_error, progress=progress, **_params(args.param))
+                    force_gain_error=args.force_gain_error, progress=progress, sensor=_params(args.sensor),
+                    roll_dynamics=None if args.roll is None else args.roll == "on", **_params(args.param))
 
 
 class _LazyBar:

@@ -27,10 +27,23 @@ E2E_SIGNALS = ("CHECKSUM", "COUNTER")
 
 @dataclass(frozen=True)
 class SensorOptions:
-    """Sensor faults common to all runs: gyro bias [rad/s], lateral-force gain error (0.05 = +5 %)."""
+    """Whole-run sensor errors (all zero by default): gyro bias [rad/s] and drift (the bias grows by
+    ``gyro_drift_rad_s2`` per second from t = 0), lateral-force gain error on all hubs (0.05 = +5 %),
+    accelerometer offsets [m/s^2], steering offset at the road wheel [rad] (sent x steering ratio), and an
+    extra latency of the IMU / STEERING frames in their own cycles (each frame carries the value sampled
+    that many cycles earlier)."""
 
     gyro_bias_rad_s: float = 0.0
     force_gain_error: float = 0.0
+    gyro_drift_rad_s2: float = 0.0
+    ay_offset_mps2: float = 0.0
+    ax_offset_mps2: float = 0.0
+    steer_offset_rad: float = 0.0
+    imu_delay_cycles: int = 0
+    steering_delay_cycles: int = 0
+
+    def delay_cycles(self, message_name: str) -> int:
+        return {"IMU": self.imu_delay_cycles, "STEERING": self.steering_delay_cycles}.get(message_name, 0)
 
 
 def _wheel_of(message_name: str) -> int | None:
@@ -44,8 +57,9 @@ def _unit_factor(unit: str | None) -> float:
 
 
 def signal_source(message_name: str, signal_name: str, sensors: np.ndarray, vehicle: Vehicle,
-                  options: SensorOptions, rng: np.random.Generator) -> np.ndarray:
-    """True value plus sensor model for one signal at the sampled plant steps, SI units."""
+                  options: SensorOptions, rng: np.random.Generator, sample_t: np.ndarray | None = None) -> np.ndarray:
+    """True value plus sensor model for one signal at the sampled plant steps, SI units (``sample_t``: the
+    sample times [s], for the gyro drift)."""
     cfg = vehicle.sensors
     w = _wheel_of(message_name)
 
@@ -74,13 +88,15 @@ def signal_source(message_name: str, signal_name: str, sensors: np.ndarray, vehi
         v = wheel(S.FZ_FL)
         return v + noise(cfg["vertical_force_noise_rel"] * np.abs(v) + cfg["vertical_force_noise_n"])
     if signal_name == "STEER_WHEEL_ANGLE":  # noise at the road wheel, sent via the steering ratio
-        return (sensors[:, S.STEER] + noise(cfg["steer_noise_rad"])) * vehicle[VP.STEERING_RATIO]
+        return (sensors[:, S.STEER] + options.steer_offset_rad + noise(cfg["steer_noise_rad"])) \
+            * vehicle[VP.STEERING_RATIO]
     if signal_name == "YAW_RATE":
-        return sensors[:, S.YAW_RATE] + options.gyro_bias_rad_s + noise(cfg["gyro_noise_rad_s"])
+        drift = 0.0 if sample_t is None or not options.gyro_drift_rad_s2 else options.gyro_drift_rad_s2 * sample_t
+        return sensors[:, S.YAW_RATE] + options.gyro_bias_rad_s + drift + noise(cfg["gyro_noise_rad_s"])
     if signal_name == "LAT_ACCEL":
-        return sensors[:, S.AY] + noise(cfg["accel_noise_mps2"])
+        return sensors[:, S.AY] + options.ay_offset_mps2 + noise(cfg["accel_noise_mps2"])
     if signal_name == "LONG_ACCEL":
-        return sensors[:, S.AX] + noise(cfg["accel_noise_mps2"])
+        return sensors[:, S.AX] + options.ax_offset_mps2 + noise(cfg["accel_noise_mps2"])
     raise DbcContractError(f"{message_name}.{signal_name}: no simulated sensor for this signal")
 
 
@@ -133,23 +149,37 @@ class Ecu:
         steps = np.minimum((sample_t / dt + 1e-9).astype(np.int64), sensors.shape[0] - 1)
         latency = vehicle.sensors["latency_s"] + rng.uniform(0.0, vehicle.sensors["latency_jitter_s"], n)
         stamps = np.round(sample_t + latency, 6)
+        mine = [f for f in faults if f.applies_to(self.name)]
+        windows = {id(f): (sample_t >= f.start_s) & (sample_t < f.end_s) for f in mine}
+        # latency beyond the transport: the frame carries the value sampled `cycles` of its own cycles earlier
+        delay = np.full(n, options.delay_cycles(self.name), dtype=np.int64)
+        for f in mine:
+            if f.kind == "delay":
+                delay[windows[id(f)]] += int(f.param("cycles"))
+        if delay.any():
+            steps = np.maximum(steps - np.round(delay * self.cycle_s / dt).astype(np.int64), 0)
         sampled = sensors[steps]
         phys = np.empty((n, len(self.data_signals)))
         for j, sig in enumerate(self.data_signals):
-            phys[:, j] = signal_source(self.name, sig.name, sampled, vehicle, options, rng) * _unit_factor(sig.unit)
-        mine = [f for f in faults if f.applies_to(self.name)]
-        windows = {id(f): (sample_t >= f.start_s) & (sample_t < f.end_s) for f in mine}
+            phys[:, j] = signal_source(self.name, sig.name, sampled, vehicle, options, rng,
+                                       sample_t) * _unit_factor(sig.unit)
         for f in mine:
             inside = windows[id(f)]
-            if f.kind in ("bias", "gain"):
+            if f.kind in ("bias", "gain", "drift"):
                 j = self.data_signals.index(self.signal(f.param("signal")))
                 value = float(f.param("value"))
-                phys[inside, j] = phys[inside, j] + value if f.kind == "bias" else phys[inside, j] * value
+                if f.kind == "bias":
+                    phys[inside, j] += value
+                elif f.kind == "gain":
+                    phys[inside, j] *= value
+                else:  # drift: value per second since start_s
+                    phys[inside, j] += value * (sample_t[inside] - f.start_s)
             elif f.kind == "freeze" and inside.any():
                 cols = ([self.data_signals.index(self.signal(f.param("signal")))] if f.param("signal")
                         else list(range(len(self.data_signals))))
                 first = int(np.argmax(inside))
-                phys[np.ix_(inside, cols)] = phys[first, cols]
+                held = phys[first, cols] if f.param("value") is None else float(f.param("value"))
+                phys[np.ix_(inside, cols)] = held
         word = np.zeros(n, dtype=np.uint64)
         for j, sig in enumerate(self.data_signals):
             word |= self._raw(sig, phys[:, j])
@@ -232,11 +262,12 @@ def check_faults(ecus: list[Ecu], faults: list[Fault]) -> None:
     """Every fault must name a known ECU (and signal, where it takes one)."""
     by_name = {e.name: e for e in ecus}
     for f in faults:
-        if f.ecu != "*" and f.ecu not in by_name:
+        matched = [e for e in ecus if f.applies_to(e.name)]
+        if not matched:
             raise FaultSpecError(f"fault {f.kind!r}: unknown ECU {f.ecu!r}; known: {', '.join(by_name)}")
         sig = f.params.get("signal")
         if sig:
-            for e in ecus if f.ecu == "*" else [by_name[f.ecu]]:
+            for e in matched:
                 e.signal(sig)
 
 

@@ -1,27 +1,38 @@
 """Fault injection for the simulated ECUs, each scriptable by time.
 
-A :class:`Fault` names an ECU by its DBC message name (``IMU``, ``TIRE_FL``, ... or ``*`` for all) and a
-window [start_s, end_s) of sample time. Kinds:
+A :class:`Fault` names an ECU by its DBC message name (``IMU``, ``TIRE_FL``, ...), or a shell-style pattern
+of names (``*`` all, ``TIRE_*`` every hub, ``TIRE_F?`` the front axle's two), and a window [start_s, end_s)
+of sample time. Kinds:
 
 ==============  ======================================================================  ===============
 kind            effect in the window                                                    parameters
 ==============  ======================================================================  ===============
 drop            each frame lost with probability ``p`` (the counter still advances)     p=0.3
 silence         the ECU sends nothing                                                   -
-freeze          signal values held at their value at start_s (counter, CRC stay valid)  signal=all
+freeze          signal values held at their value at start_s, or at ``value`` (counter  signal=all,
+                and CRC stay valid: a stuck sensor on a live ECU)                       value=held
 stuck_counter   the E2E counter stops advancing                                         -
 bad_crc         the CHECKSUM byte is corrupted (xor 0xFF)                               -
 wrong_dlc       the frame is truncated to ``dlc`` bytes                                 dlc=6
 bias            ``value`` added to a signal, in the DBC's physical unit                  signal, value
 gain            a signal multiplied by ``value``                                        signal, value
+drift           ``value`` x (t - start_s) added to a signal (value per second)          signal, value
+delay           each frame carries the value sampled ``cycles`` of its cycles earlier   cycles=1
 flood           burst: the last frame repeated at ``rate_hz`` (babbling ECU)            rate_hz=2000
 ==============  ======================================================================  ===============
 
 Text form (CLI ``--fault``): ``kind:ECU[:start-end][:key=value,...]``, e.g. ``bad_crc:IMU:2-3``,
 ``bias:IMU:5-:signal=YAW_RATE,value=0.5``, ``drop:TIRE_FL::p=0.5``.
+
+Hub (TIRE_*) faults, per tire with a window: silent ``silence:TIRE_FL:2-4``; stuck value with a live counter
+``freeze:TIRE_FL:2-4:signal=FY`` (or ``...:signal=FY,value=0``); gain error ``gain:TIRE_FL:2-4:signal=FY,
+value=1.15``; offset ``bias:TIRE_FL:2-4:signal=FY,value=400`` (N); one tire disagreeing with its axle
+partner: a gain or bias on that tire only (``gain:TIRE_RR:2-4:signal=FY,value=0.7``); a whole axle:
+``silence:TIRE_F?:2-4``.
 """
 from __future__ import annotations
 
+import fnmatch
 import math
 from dataclasses import dataclass, field
 
@@ -30,12 +41,14 @@ from .errors import FaultSpecError
 KINDS = {
     "drop": {"p": 0.3},
     "silence": {},
-    "freeze": {"signal": None},
+    "freeze": {"signal": None, "value": None},
     "stuck_counter": {},
     "bad_crc": {},
     "wrong_dlc": {"dlc": 6},
     "bias": {"signal": None, "value": 0.0},
     "gain": {"signal": None, "value": 1.0},
+    "drift": {"signal": None, "value": 0.0},
+    "delay": {"cycles": 1},
     "flood": {"rate_hz": 2000.0},
 }
 
@@ -59,12 +72,16 @@ class Fault:
                                  f"accepted: {', '.join(KINDS[self.kind]) or 'none'}")
         if not self.end_s > self.start_s:
             raise FaultSpecError(f"fault {self.kind!r} on {self.ecu}: end {self.end_s} <= start {self.start_s}")
-        if self.kind in ("bias", "gain") and not self.params.get("signal"):
+        if self.kind in ("bias", "gain", "drift") and not self.params.get("signal"):
             raise FaultSpecError(f"fault {self.kind!r} on {self.ecu}: needs signal=NAME")
         if self.kind == "drop" and not 0.0 <= float(self.param("p")) <= 1.0:
             raise FaultSpecError(f"fault drop on {self.ecu}: p={self.param('p')!r} outside [0, 1]")
         if self.kind == "wrong_dlc" and not 0 <= int(self.param("dlc")) <= 8:
             raise FaultSpecError(f"fault wrong_dlc on {self.ecu}: dlc={self.param('dlc')!r} outside 0..8")
+        if self.kind == "delay" and not (float(self.param("cycles")) == int(self.param("cycles"))
+                                         and 0 <= int(self.param("cycles")) <= 100):
+            raise FaultSpecError(f"fault delay on {self.ecu}: cycles={self.param('cycles')!r} must be an integer "
+                                 f"0..100")
         if self.kind == "flood" and not float(self.param("rate_hz")) > 0:
             raise FaultSpecError(f"fault flood on {self.ecu}: rate_hz must be > 0")
 
@@ -72,7 +89,7 @@ class Fault:
         return self.params.get(key, KINDS[self.kind][key])
 
     def applies_to(self, ecu: str) -> bool:
-        return self.ecu in ("*", ecu)
+        return self.ecu == ecu or fnmatch.fnmatchcase(ecu, self.ecu)
 
 
 def _number(text: str, what: str) -> float:

@@ -3,7 +3,9 @@
 Bodies and axes: ISO (x forward, y left, z up, yaw anticlockwise positive), SI units, wheels ordered
 FL, FR, RL, RR. States (slots :class:`X`): body velocities v_x, v_y, yaw rate; wheel spin speeds
 (I_w omega_dot = T - r Fx); relaxed slip angles (first-order lateral relaxation, rate |v_x,wheel| / sigma_y);
-lagged longitudinal and front/rear lateral load transfer; pose (X, Y, heading) and travelled distance.
+lagged longitudinal and front/rear lateral load transfer; pose (X, Y, heading) and travelled distance; the
+sprung mass' roll angle and rate (1-DOF, when [chassis] roll_dynamics is on). Road bank and grade by distance:
+gravity acts on the kinematics, the accelerometer reads the specific force (see :func:`derivatives`).
 Fixed-step RK4 with inputs held over the step; a discrete PI speed controller distributes drive torque to
 the four motors, optionally with a yaw moment from a left/right torque difference (paper eq (3)).
 """
@@ -35,9 +37,11 @@ class X(IntEnum):
     POS_Y = 15  # [m]
     HEADING = 16  # [rad]
     DISTANCE = 17  # travelled distance [m]
+    ROLL = 18  # roll angle phi of the sprung mass relative to the road plane [rad], > 0 right side down
+    ROLL_RATE = 19  # [rad/s]
 
 
-N_X = 18
+N_X = 20
 
 
 @unique
@@ -49,9 +53,9 @@ class S(IntEnum):
     FY_FL = 8  # tire-frame lateral force [N] (8..11)
     FZ_FL = 12  # vertical load [N] (12..15)
     STEER = 16  # road-wheel angle [rad]
-    YAW_RATE = 17  # [rad/s]
-    AY = 18  # lateral acceleration at the CG [m/s^2]
-    AX = 19  # longitudinal acceleration at the CG [m/s^2]
+    YAW_RATE = 17  # what a z-gyro on the sprung mass sees: gamma cos(phi) [rad/s]
+    AY = 18  # what a y-accelerometer on the sprung mass sees (specific force, tilted by roll) [m/s^2]
+    AX = 19  # longitudinal specific force at the CG (no pitch model) [m/s^2]
 
 
 N_S = 20
@@ -66,8 +70,8 @@ class TR(IntEnum):
     VY = 2  # [m/s]
     YAW_RATE = 3  # [rad/s]
     BETA = 4  # sideslip atan(v_y / v_x) [rad]
-    AY = 5  # [m/s^2]
-    AX = 6  # [m/s^2]
+    AY = 5  # lateral specific force in the road plane, sum F_y / m [m/s^2] (= kinematic on a level road)
+    AX = 6  # longitudinal specific force in the road plane [m/s^2]
     STEER = 7  # road-wheel angle [rad]
     CF = 8  # mean front cornering stiffness per tire [N/rad]
     CR = 9  # mean rear cornering stiffness per tire [N/rad]
@@ -83,9 +87,16 @@ class TR(IntEnum):
     KAPPA_FL = 34  # slip ratio [-] (34..37)
     OMEGA_FL = 38  # wheel speed [rad/s] (38..41)
     TORQUE_FL = 42  # motor torque [N m] (42..45)
+    ROLL = 46  # roll angle of the sprung mass relative to the road [rad], > 0 right side down
+    ROLL_RATE = 47  # [rad/s]
+    BANK = 48  # road bank [rad], > 0 left side low: gravity pulls toward +y with g sin(bank)
+    GRADE = 49  # road grade [rad], > 0 uphill: gravity pulls toward -x with g sin(grade)
+    AY_IMU = 50  # the IMU's true a_y (sprung mass, tilted by roll) before noise/offset [m/s^2]
+    AY_KIN = 51  # kinematic lateral acceleration dv_y/dt + gamma v_x = AY + g_y [m/s^2]
+    AX_KIN = 52  # kinematic longitudinal acceleration dv_x/dt - gamma v_y = AX + g_x [m/s^2]
 
 
-N_TR = 46
+N_TR = 53
 
 
 @njit(cache=True)
@@ -102,16 +113,34 @@ def _wheel_geometry(vp, xw, yw):
 
 
 @njit(cache=True)
-def wheel_loads(vp, x, fz):
-    """Vertical load per wheel [N] from the static split and the lagged load-transfer states."""
+def roll_arm(vp):
+    """(sprung mass [kg], height e of its CG above the roll axis [m], IMU height above the roll axis [m]).
+    The unsprung mass sits at the wheel centres, so the sprung CG is at (m h - m_u r) / m_s; the IMU is on
+    the sprung mass at the car's CG height."""
+    share = vp[VP.SPRUNG_SHARE]
+    h_s = (vp[VP.CG_HEIGHT] - (1.0 - share) * vp[VP.WHEEL_RADIUS]) / share
+    return vp[VP.MASS] * share, h_s - vp[VP.ROLL_AXIS_HEIGHT], vp[VP.CG_HEIGHT] - vp[VP.ROLL_AXIS_HEIGHT]
+
+
+@njit(cache=True)
+def wheel_loads(vp, x, fz, gn):
+    """Vertical load per wheel [N]: the static split of m g_n (g_n = g cos(bank) cos(grade), the gravity
+    normal to the road), the lagged load-transfer states and, with roll dynamics, the elastic lateral
+    transfer through the suspension (K_phi phi + C_phi phi'), split by roll_stiffness_front_share."""
     m, lf, lr = vp[VP.MASS], vp[VP.LF], vp[VP.LR]
     wheelbase = lf + lr
-    front = m * GRAVITY * lr / wheelbase * 0.5 - 0.5 * x[X.LOAD_LONG]
-    rear = m * GRAVITY * lf / wheelbase * 0.5 + 0.5 * x[X.LOAD_LONG]
-    fz[0] = max(front - x[X.LOAD_LAT_F], 0.0)
-    fz[1] = max(front + x[X.LOAD_LAT_F], 0.0)
-    fz[2] = max(rear - x[X.LOAD_LAT_R], 0.0)
-    fz[3] = max(rear + x[X.LOAD_LAT_R], 0.0)
+    front = m * gn * lr / wheelbase * 0.5 - 0.5 * x[X.LOAD_LONG]
+    rear = m * gn * lf / wheelbase * 0.5 + 0.5 * x[X.LOAD_LONG]
+    lat_f = x[X.LOAD_LAT_F]
+    lat_r = x[X.LOAD_LAT_R]
+    if vp[VP.ROLL_ON] > 0.5:
+        elastic = (vp[VP.ROLL_STIFFNESS] * x[X.ROLL] + vp[VP.ROLL_DAMPING] * x[X.ROLL_RATE]) / vp[VP.TRACK]
+        lat_f += vp[VP.ROLL_SHARE_FRONT] * elastic
+        lat_r += (1.0 - vp[VP.ROLL_SHARE_FRONT]) * elastic
+    fz[0] = max(front - lat_f, 0.0)
+    fz[1] = max(front + lat_f, 0.0)
+    fz[2] = max(rear - lat_r, 0.0)
+    fz[3] = max(rear + lat_r, 0.0)
 
 
 @njit(cache=True)
@@ -123,12 +152,18 @@ def resistance_force(vp, vx):
 
 
 @njit(cache=True)
-def derivatives(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kappa, xw, yw):
-    """dx/dt of the two-track model; fills per-wheel force/slip arrays; returns (a_x, a_y) at the CG."""
+def derivatives(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kappa, xw, yw, gx, gy, gn):
+    """dx/dt of the two-track model; fills per-wheel force/slip arrays; returns the specific forces
+    (a_x, a_y) at the CG in the road plane (what a level accelerometer on the car reads: forces / m).
+
+    Road frame: x along the car's heading in the road plane, z normal to it. Gravity there is
+    (g_x, g_y, -g_n): g_x = -g sin(grade), g_y = g cos(grade) sin(bank), g_n = g cos(grade) cos(bank). It
+    acts on the kinematics (v_y' = a_y - gamma v_x + g_y) but not on the accelerometer, which measures
+    the specific force. The load transfers and the roll are driven by the specific forces."""
     m = vp[VP.MASS]
     radius = vp[VP.WHEEL_RADIUS]
     vx, vy, r = x[X.VX], x[X.VY], x[X.YAW_RATE]
-    wheel_loads(vp, x, fz)
+    wheel_loads(vp, x, fz, gn)
     sum_fx = 0.0
     sum_fy = 0.0
     sum_mz = 0.0
@@ -155,15 +190,30 @@ def derivatives(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kapp
         dx[X.OMEGA_FL + w] = (torque[w] - radius * f_long) / vp[VP.WHEEL_INERTIA]  # I_w w' = T - r Fx
     ax = (sum_fx - resistance_force(vp, vx)) / m
     ay = sum_fy / m
-    dx[X.VX] = ax + r * vy
-    dx[X.VY] = ay - r * vx
+    dx[X.VX] = ax + gx + r * vy
+    dx[X.VY] = ay + gy - r * vx
     dx[X.YAW_RATE] = sum_mz / vp[VP.YAW_INERTIA]
     tau = vp[VP.LOAD_TAU]
     h = vp[VP.CG_HEIGHT]
     share = vp[VP.ROLL_SHARE_FRONT]
+    # lateral load-transfer moment not carried by the suspension springs: all of m a_y h for a rigid body;
+    # with roll, m a_y h - m_s e a_y (the roll-centre and unsprung share), the rest through K_phi phi
+    lat_moment = m * ay * h
+    if vp[VP.ROLL_ON] > 0.5:
+        m_s, arm, _ = roll_arm(vp)
+        lat_moment -= m_s * arm * ay
+        phi = x[X.ROLL]
+        # I_x phi'' = m_s e (a_y cos(phi) + g_n sin(phi)) - K_phi phi - C_phi phi'
+        drive = m_s * arm * (ay * math.cos(phi) + gn * math.sin(phi))
+        dx[X.ROLL] = x[X.ROLL_RATE]
+        dx[X.ROLL_RATE] = (drive - vp[VP.ROLL_STIFFNESS] * phi - vp[VP.ROLL_DAMPING] * x[X.ROLL_RATE]) \
+            / vp[VP.ROLL_INERTIA]
+    else:
+        dx[X.ROLL] = 0.0
+        dx[X.ROLL_RATE] = 0.0
     dx[X.LOAD_LONG] = (m * ax * h / (vp[VP.LF] + vp[VP.LR]) - x[X.LOAD_LONG]) / tau
-    dx[X.LOAD_LAT_F] = (share * m * ay * h / vp[VP.TRACK] - x[X.LOAD_LAT_F]) / tau
-    dx[X.LOAD_LAT_R] = ((1.0 - share) * m * ay * h / vp[VP.TRACK] - x[X.LOAD_LAT_R]) / tau
+    dx[X.LOAD_LAT_F] = (share * lat_moment / vp[VP.TRACK] - x[X.LOAD_LAT_F]) / tau
+    dx[X.LOAD_LAT_R] = ((1.0 - share) * lat_moment / vp[VP.TRACK] - x[X.LOAD_LAT_R]) / tau
     psi = x[X.HEADING]
     dx[X.POS_X] = vx * math.cos(psi) - vy * math.sin(psi)
     dx[X.POS_Y] = vx * math.sin(psi) + vy * math.cos(psi)
@@ -197,12 +247,13 @@ def road_under_wheels(x, xw, road_s, road_mu, road_k, tire_k, mu_w, k_w):
 
 @njit(cache=True)
 def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_moment, tire_k, road_s, road_mu,
-              road_k, yaw_feedback_s, truth_every, record_sensors, sensors, truth):
+              road_k, geo_s, geo, yaw_feedback_s, truth_every, record_sensors, sensors, truth):
     """Integrate len(steer) RK4 steps of dt [s] from x0 and the controller state ctrl (both modified in
     place, so a run can continue in chunks; ``first_step`` is the global index of steer[0]).
 
     Inputs per step: road-wheel angle [rad], target speed [m/s] and its derivative [m/s^2], direct yaw
-    moment [N m], tire stiffness scale [n, 4]; a driver adds ``-yaw_feedback_s * yaw_rate`` to the steer
+    moment [N m], tire stiffness scale [n, 4]; road bank and grade [rad] (columns of ``geo``) by travelled
+    distance (knots ``geo_s``), read at the CG at each step's start; a driver adds ``-yaw_feedback_s * yaw_rate`` to the steer
     (counter-steer, 0 = open loop). Motor torques are limited per wheel to the tire's friction (ideal
     traction control / ABS), so a wheel on ice neither spins up nor reverses. Fills sensors[n, N_S] (if record_sensors) with the state at
     each step's start, and truth[i // truth_every, N_TR] every truth_every steps.
@@ -237,15 +288,22 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
     t_max = vp[VP.MOTOR_MAX_TORQUE]
     motor_gain = 1.0 - math.exp(-dt / vp[VP.MOTOR_TAU])
     motor = ctrl[1:5]
+    roll_on = vp[VP.ROLL_ON] > 0.5
+    imu_arm = roll_arm(vp)[2]
     for i in range(n):
         for w in range(4):
             tire_k_now[w] = tire_k[i, w]
         road_under_wheels(x, xw, road_s, road_mu, road_k, tire_k_now, mu_w, k_w)
-        wheel_loads(vp, x, fz)
+        bank = _interp(geo_s, geo, 0, x[X.DISTANCE])
+        grade = _interp(geo_s, geo, 1, x[X.DISTANCE])
+        gx = -GRAVITY * math.sin(grade)
+        gy = GRAVITY * math.cos(grade) * math.sin(bank)
+        gn = GRAVITY * math.cos(grade) * math.cos(bank)
+        wheel_loads(vp, x, fz, gn)
         # speed controller (discrete PI + feed-forward), left/right split for the yaw moment (eq (3))
         error = v_target[i] - x[X.VX]
         accel_cmd = accel_ff[i] + vp[VP.SPEED_KP] * error + vp[VP.SPEED_KI] * ctrl[0]
-        drive = (m * accel_cmd + resistance_force(vp, x[X.VX])) * radius / 4.0
+        drive = (m * accel_cmd + resistance_force(vp, x[X.VX]) - m * gx) * radius / 4.0  # the driver knows the hill
         split = radius * yaw_moment[i] / (2.0 * vp[VP.TRACK])
         saturated = False
         for w in range(4):
@@ -262,7 +320,17 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
         if not saturated:
             ctrl[0] += error * dt
         delta = steer[i] - yaw_feedback_s * x[X.YAW_RATE]
-        ax, ay = derivatives(vp, x, delta, torque, mu_w, k_w, k1, sfx, sfy, sfz, salpha, skappa, xw, yw)
+        ax, ay = derivatives(vp, x, delta, torque, mu_w, k_w, k1, sfx, sfy, sfz, salpha, skappa, xw, yw, gx, gy,
+                             gn)
+        # the IMU on the sprung mass, its axes rolled by phi about x: a_y reads the specific force's y
+        # component, f_y cos(phi) + g_n sin(phi), plus the roll acceleration at its height above the roll
+        # axis; the z-gyro reads gamma cos(phi). Without roll (or on a level road at rest) it is (a_y, gamma).
+        ay_imu = ay
+        gyro = x[X.YAW_RATE]
+        if roll_on:
+            phi = x[X.ROLL]
+            ay_imu = ay * math.cos(phi) + gn * math.sin(phi) - imu_arm * k1[X.ROLL_RATE]
+            gyro = x[X.YAW_RATE] * math.cos(phi)
         if record_sensors:
             for w in range(4):
                 sensors[first_step + i, S.TORQUE_FL + w] = torque[w]
@@ -270,8 +338,8 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
                 sensors[first_step + i, S.FY_FL + w] = sfy[w]
                 sensors[first_step + i, S.FZ_FL + w] = sfz[w]
             sensors[first_step + i, S.STEER] = delta
-            sensors[first_step + i, S.YAW_RATE] = x[X.YAW_RATE]
-            sensors[first_step + i, S.AY] = ay
+            sensors[first_step + i, S.YAW_RATE] = gyro
+            sensors[first_step + i, S.AY] = ay_imu
             sensors[first_step + i, S.AX] = ax
         if (first_step + i) % truth_every == 0:
             row = (first_step + i) // truth_every
@@ -287,6 +355,13 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
             truth[row, TR.POS_X] = x[X.POS_X]
             truth[row, TR.POS_Y] = x[X.POS_Y]
             truth[row, TR.HEADING] = x[X.HEADING]
+            truth[row, TR.ROLL] = x[X.ROLL]
+            truth[row, TR.ROLL_RATE] = x[X.ROLL_RATE]
+            truth[row, TR.BANK] = bank
+            truth[row, TR.GRADE] = grade
+            truth[row, TR.AY_IMU] = ay_imu
+            truth[row, TR.AY_KIN] = ay + gy
+            truth[row, TR.AX_KIN] = ax + gx
             cf = 0.0
             cr = 0.0
             for w in range(4):
@@ -308,13 +383,13 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
         # RK4, inputs held over the step
         for j in range(nx):
             xs[j] = x[j] + 0.5 * dt * k1[j]
-        derivatives(vp, xs, delta, torque, mu_w, k_w, k2, fx, fy, fz, alpha, kappa, xw, yw)
+        derivatives(vp, xs, delta, torque, mu_w, k_w, k2, fx, fy, fz, alpha, kappa, xw, yw, gx, gy, gn)
         for j in range(nx):
             xs[j] = x[j] + 0.5 * dt * k2[j]
-        derivatives(vp, xs, delta, torque, mu_w, k_w, k3, fx, fy, fz, alpha, kappa, xw, yw)
+        derivatives(vp, xs, delta, torque, mu_w, k_w, k3, fx, fy, fz, alpha, kappa, xw, yw, gx, gy, gn)
         for j in range(nx):
             xs[j] = x[j] + dt * k3[j]
-        derivatives(vp, xs, delta, torque, mu_w, k_w, k4, fx, fy, fz, alpha, kappa, xw, yw)
+        derivatives(vp, xs, delta, torque, mu_w, k_w, k4, fx, fy, fz, alpha, kappa, xw, yw, gx, gy, gn)
         for j in range(nx):
             x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
 

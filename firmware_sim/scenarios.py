@@ -3,7 +3,12 @@
 A scenario builds a :class:`Plan` at the plant rate: steering segments (unit shapes whose amplitudes are
 calibrated by :mod:`firmware_sim.sim` to hit a lateral-acceleration target), target speed, direct yaw
 moment, road tables by travelled distance (friction and stiffness scale, left/right) and a per-wheel tire
-stiffness scale over time. Scenario times are converted to road distance at the initial speed.
+stiffness scale over time, and the road's bank and grade by travelled distance. Scenario times are converted
+to road distance at the initial speed (or, with a speed profile, at the planned speed).
+
+Speed-profile scenarios (``corner_brake``, ``track``) are keyframe tables (time, speed, lateral specific
+force, bank, grade), linear in between, driven by a closed-loop driver (:func:`driven_plan`): feed-forward
+steer of the linear bicycle model on the planned path curvature plus yaw-rate feedback.
 """
 from __future__ import annotations
 
@@ -18,7 +23,8 @@ from .vehicle import VP, Vehicle
 KMH = 1.0 / 3.6
 
 #: road surfaces: name -> (friction scale, cornering/slip stiffness scale)
-SURFACES = {"dry": (1.0, 1.0), "wet": (0.6, 0.8), "snow": (0.35, 0.6), "ice": (0.15, 0.45)}
+SURFACES = {"dry": (1.0, 1.0), "wet": (0.6, 0.8), "snow": (0.35, 0.6), "ice": (0.15, 0.45),
+            "race": (1.3, 1.0)}  # race: high-grip track tarmac (warm tires), same stiffness as dry
 
 
 @dataclass
@@ -32,6 +38,8 @@ class SteerSegment:
     target_ay: float | None = None
     metric: str = "peak"
     amplitude: float | None = None
+    yaw_ref: np.ndarray | None = None  # closed-loop driver: yaw-rate reference [rad/s], learned by iteration
+    yaw_gain: np.ndarray | None = None  # steady yaw-rate gain per road-wheel angle along the plan [1/s]
 
 
 @dataclass
@@ -49,6 +57,9 @@ class Plan:
     road_k: np.ndarray  # [K, 2] left, right stiffness scale
     faults: list = field(default_factory=list)
     yaw_feedback_s: float = 0.0  # driver counter-steer on yaw rate [rad per rad/s]; 0 = open loop
+    geo_s: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0]))  # [G] distance knots [m]
+    geo: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))  # [G, 2] bank, grade [rad]
+    roll_dynamics: bool | None = None  # None: the vehicle file's [chassis] roll_dynamics
 
     @property
     def dt(self) -> float:
@@ -148,6 +159,64 @@ def _double_lane_change_shape(t, t0, period, hold):
 
 def _duration(duration_s, default):
     return float(default if duration_s is None else duration_s)
+
+
+def _geometry(s_knots, bank_deg, grade_deg):
+    """Bank and grade tables [rad] over distance knots [m] (merged where knots coincide)."""
+    s_knots = np.asarray(s_knots, float)
+    keep = np.concatenate(([True], np.diff(s_knots) > 1e-6))
+    geo = np.column_stack([np.radians(np.asarray(bank_deg, float)), np.radians(np.asarray(grade_deg, float))])
+    s_knots, geo = s_knots[keep], geo[keep]
+    if s_knots.shape[0] == 1:
+        s_knots = np.array([s_knots[0], s_knots[0] + 1.0])
+        geo = np.vstack([geo, geo])
+    return s_knots, geo
+
+
+#: driver yaw-rate feedback gain [rad of road-wheel angle per rad/s] of the closed-loop driver
+DRIVER_YAW_GAIN_S = 0.25
+
+
+def driven_plan(vehicle: Vehicle, t: np.ndarray, keys: np.ndarray, *, surface: str = "dry",
+                roll_dynamics: bool | None = None) -> Plan:
+    """A plan from keyframes ``keys`` [K, 5]: time [s], speed [m/s], lateral specific force f_y [m/s^2]
+    (what a level accelerometer reads; + left), bank [deg] (+ left side low), grade [deg] (+ uphill); all
+    linear between keyframes. The path curvature is (f_y + g cos(grade) sin(bank)) / v^2; the driver steers
+    the linear bicycle model's feed-forward (L kappa + K_us f_y) plus DRIVER_YAW_GAIN_S (gamma_ref - gamma)."""
+    from .tires import cornering_stiffness
+    from .vehicle import GRAVITY
+    kt = keys[:, 0]
+    v = np.interp(t, kt, keys[:, 1])
+    fy = np.interp(t, kt, keys[:, 2])
+    bank = np.radians(np.interp(t, kt, keys[:, 3]))
+    grade = np.radians(np.interp(t, kt, keys[:, 4]))
+    kappa = (fy + GRAVITY * np.cos(grade) * np.sin(bank)) / np.maximum(v, 1.0) ** 2
+    fz = vehicle.static_loads_n()
+    cf = 2 * cornering_stiffness(vehicle.params, fz[0], 1.0)
+    cr = 2 * cornering_stiffness(vehicle.params, fz[2], 1.0)
+    m, lf, lr = vehicle[VP.MASS], vehicle[VP.LF], vehicle[VP.LR]
+    wheelbase = lf + lr
+    understeer = m / wheelbase * (lr / cf - lf / cr)  # [rad per m/s^2]
+    steer = wheelbase * kappa + understeer * fy + DRIVER_YAW_GAIN_S * v * kappa
+    # road geometry by the planned distance at the keyframes (the speed controller holds the plan closely)
+    dt = float(t[1] - t[0])
+    s_plan = np.concatenate(([0.0], np.cumsum(v[:-1]) * dt))
+    s_keys = np.interp(kt, t, s_plan, right=s_plan[-1] + (kt[-1] - t[-1]) * v[-1])
+    gain = v / (wheelbase + understeer * v * v)
+    seg = SteerSegment(steer, 0.0, float(t[-1]), amplitude=1.0, yaw_ref=v * kappa, yaw_gain=gain)
+    plan = _plan(t, float(keys[0, 1]), [seg], v_target=v, road=((0.0, surface),))
+    plan.yaw_feedback_s = DRIVER_YAW_GAIN_S
+    plan.geo_s, plan.geo = _geometry(s_keys, keys[:, 3], keys[:, 4])
+    plan.roll_dynamics = roll_dynamics
+    return plan
+
+
+def _keyframes(rows, start_speed) -> np.ndarray:
+    """(duration from the previous keyframe [s], speed [m/s], f_y, bank, grade) rows -> absolute keyframes."""
+    out = [(0.0, start_speed, 0.0, 0.0, 0.0)]
+    for dt_row, *rest in rows:
+        out.append((out[-1][0] + dt_row, *rest))
+    return np.asarray(out, float)
 
 
 # ---------------------------------------------------------------- scenarios
@@ -307,6 +376,133 @@ FAULT_SCRIPT = (
     ("drop", "TIRE_FR", 4.5, 5.5, {"p": 0.3}),
     ("flood", "MOTOR_FL", 5.0, 5.05, {"rate_hz": 4000.0}),
 )
+
+
+def _roll_flag(value) -> bool | None:
+    if value in (None, "vehicle"):
+        return None
+    if isinstance(value, str):
+        if value.lower() not in ("true", "false", "on", "off", "1", "0"):
+            raise ScenarioError(f"roll_dynamics {value!r}: expected true, false or vehicle")
+        return value.lower() in ("true", "on", "1")
+    return bool(value)
+
+
+@register("corner_brake", "brake at decel_mps2 into a corner (trail braking), brake through its entry, hold "
+          "ay_target, accelerate out at accel_mps2; closed-loop driver, optional bank", 100.0,
+          decel_mps2=6.0, ay_target=7.0, corner_speed_kmh=60.0, accel_mps2=3.0, corner_s=3.0, bank_deg=0.0,
+          grade_deg=0.0, direction="left", straight_s=2.0, surface="dry", roll_dynamics=True)
+def corner_brake(*, vehicle, speed, dt, duration_s, rng, decel_mps2, ay_target, corner_speed_kmh, accel_mps2,
+                 corner_s, bank_deg, grade_deg, direction, straight_s, surface, roll_dynamics):
+    if direction not in ("left", "right"):
+        raise ScenarioError(f"corner_brake: direction must be 'left' or 'right', got {direction!r}")
+    if not 0.5 <= decel_mps2 <= 10.0 or not 0.5 <= accel_mps2 <= 6.0:
+        raise ScenarioError("corner_brake: decel_mps2 must be in [0.5, 10], accel_mps2 in [0.5, 6]")
+    sign = 1.0 if direction == "left" else -1.0
+    v_c = corner_speed_kmh * KMH
+    if not 3.0 <= v_c < speed:
+        raise ScenarioError(f"corner_brake: corner_speed_kmh {corner_speed_kmh!r} must be below the start speed")
+    # braking: the first 70 % of the speed drop at decel on the straight, the rest (trail braking, at
+    # decel / 2) while the lateral force builds to 70 % of the target; then the corner at constant speed
+    v_trail = v_c + 0.3 * (speed - v_c)
+    t_brake = (speed - v_trail) / decel_mps2
+    t_trail = (v_trail - v_c) / (0.5 * decel_mps2)
+    v_out = min(speed, v_c + accel_mps2 * 4.0)
+    b, g = sign * bank_deg, grade_deg
+    rows = [(straight_s, speed, 0.0, 0.0, g),
+            (t_brake, v_trail, 0.0, 0.5 * b, g),
+            (t_trail, v_c, sign * 0.7 * ay_target, b, g),
+            (0.5, v_c, sign * ay_target, b, g),
+            (corner_s, v_c, sign * ay_target, b, g),
+            (1.5, v_c + 1.5 * accel_mps2, sign * 0.4 * ay_target, 0.5 * b, g),  # accelerating out, unwinding
+            (1.0, v_c + 2.5 * accel_mps2, 0.0, 0.0, g),
+            (max((v_out - v_c - 2.5 * accel_mps2) / accel_mps2, 0.0) + 1.0, v_out, 0.0, 0.0, g)]
+    keys = _keyframes(rows, speed)
+    t = _timeline(_duration(duration_s, keys[-1, 0]), dt)
+    return driven_plan(vehicle, t, keys, surface=surface, roll_dynamics=_roll_flag(roll_dynamics))
+
+
+#: the ``track`` lap: (duration [s], speed [m/s], f_y [m/s^2], bank [deg], grade [deg]) from the previous
+#: keyframe; corners left (+) and right (-) at 8-10.5 m/s^2 on "race" grip, braking zones at 5-7.5 m/s^2
+#: with trail braking into the corner, acceleration out at ~3 m/s^2; the last corner's hold closes the lap.
+TRACK_LAP = (
+    (4.0, 42.0, 0.0, 0.0, 0.0),       # start/finish straight, accelerating from 30 m/s
+    (2.0, 43.0, 0.0, 0.0, 2.0),       # a rise
+    (2.0, 31.0, 0.0, 0.0, 0.0),       # braking zone, 6 m/s^2
+    (1.2, 25.0, 6.0, 1.5, 0.0),       # trail braking into T1 (left, banked)
+    (0.8, 24.0, 10.0, 3.0, 0.0),
+    (5.0, 24.0, 10.0, 3.0, 0.0),      # T1: long banked left
+    (1.2, 27.5, 5.0, 1.5, 0.0),       # exit, accelerating
+    (1.0, 30.5, 0.0, 0.0, 0.0),
+    (3.5, 41.0, 0.0, 0.0, -1.5),      # straight, downhill
+    (2.6, 21.5, 0.0, 0.0, 0.0),       # braking zone, 7.5 m/s^2
+    (1.2, 17.5, -5.0, 0.0, 0.0),      # trail braking into T2 (right hairpin)
+    (0.6, 17.0, -8.5, 0.0, 0.0),
+    (3.5, 17.0, -8.5, 0.0, 0.0),      # T2 hairpin
+    (1.5, 21.5, -4.0, 0.0, 0.0),
+    (1.0, 24.5, 0.0, 0.0, 0.0),
+    (4.5, 38.0, 0.0, 0.0, 0.0),       # straight
+    (1.0, 38.0, 5.0, 0.0, 0.0),       # T3: fast left sweeper, flat out
+    (4.0, 38.0, 9.0, 0.0, 0.0),
+    (1.0, 37.0, 0.0, 0.0, 0.0),
+    (1.0, 31.0, 0.0, 0.0, 0.0),       # short braking, 6 m/s^2
+    (1.0, 27.0, -7.0, -2.0, 0.0),     # trail braking into T4 (right, banked)
+    (0.6, 26.0, -10.5, -4.0, 0.0),
+    (3.0, 26.0, -10.5, -4.0, 0.0),    # T4
+    (1.2, 29.0, -5.0, -2.0, 0.0),
+    (1.0, 32.0, 0.0, 0.0, 0.0),
+    (2.0, 38.0, 0.0, 0.0, 0.0),
+    (3.0, 21.0, 0.0, 0.0, 0.0),       # braking zone, 5.7 m/s^2
+    (1.0, 20.0, 6.0, 0.0, 0.0),       # T5 (left)
+    (4.0, 20.0, 9.5, 0.0, 0.0),
+    (1.2, 23.5, 4.0, 0.0, 0.0),
+    (1.0, 26.5, 0.0, 0.0, 0.0),
+    (4.5, 40.0, 0.0, 0.0, 0.0),       # back straight
+    (2.4, 30.0, 0.0, 0.0, 0.0),       # braking zone, 4.2 m/s^2
+    (1.0, 29.0, 6.0, 1.0, 0.0),       # T6 (left, slightly banked): its hold closes the lap
+    (0.5, 29.0, 10.0, 2.0, 0.0),
+    (None, 29.0, 10.0, 2.0, 0.0),
+    (1.2, 31.0, 5.0, 1.0, 0.0),
+    (1.0, 30.0, 0.0, 0.0, 0.0),       # back on the start/finish straight at the start speed
+)
+
+
+def _track_keys(lap=TRACK_LAP, start_speed: float = 30.0) -> np.ndarray:
+    """Keyframes of one lap with the open hold (None) set so the planned heading turns exactly 2 pi."""
+    from .vehicle import GRAVITY
+
+    def heading(hold):
+        keys = _keyframes([(hold if r[0] is None else r[0], *r[1:]) for r in lap], start_speed)
+        tt = np.arange(0.0, keys[-1, 0], 0.005)
+        v = np.interp(tt, keys[:, 0], keys[:, 1])
+        fy = np.interp(tt, keys[:, 0], keys[:, 2])
+        bank = np.radians(np.interp(tt, keys[:, 0], keys[:, 3]))
+        return float(np.sum((fy + GRAVITY * np.sin(bank)) / v) * 0.005), keys
+
+    h0, _ = heading(0.0)
+    h1, _ = heading(1.0)
+    hold = (2 * np.pi - h0) / (h1 - h0)
+    if not 0.5 <= hold <= 20.0:
+        raise ScenarioError(f"track: the lap does not close with a hold of {hold:.2f} s")
+    return heading(hold)[1]
+
+
+@register("track", "closed race-track lap (~75 s): six corners at 8-10.5 m/s^2, two banked, braking zones "
+          "at 4-7.5 m/s^2 with trail braking, 17-43 m/s, grades; race grip, closed-loop driver", 108.0,
+          surface="race", roll_dynamics=True, laps=1)
+def track(*, vehicle, speed, dt, duration_s, rng, surface, roll_dynamics, laps):
+    if abs(speed - 30.0) > 1e-9:
+        raise ScenarioError("track: the lap starts at 108 km/h (its speed profile is fixed)")
+    if int(laps) < 1:
+        raise ScenarioError(f"track: laps {laps!r} must be >= 1")
+    lap = _track_keys()
+    keys = lap.copy()
+    for _ in range(int(laps) - 1):  # further laps: the same keyframes shifted in time
+        nxt = lap[1:].copy()
+        nxt[:, 0] += keys[-1, 0]
+        keys = np.vstack([keys, nxt])
+    t = _timeline(_duration(duration_s, keys[-1, 0]), dt)
+    return driven_plan(vehicle, t, keys, surface=surface, roll_dynamics=_roll_flag(roll_dynamics))
 
 
 def linear_steer_gain(vehicle: Vehicle, speed: float) -> float:

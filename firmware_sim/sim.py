@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import threading
 import time
@@ -18,7 +19,7 @@ from .errors import ScenarioError
 from .faults import Fault, as_fault
 from .plant import N_S, N_TR, TR, initial_controller, initial_state, run_plant
 from .scenarios import Plan, build_plan, linear_steer_gain
-from .vehicle import Vehicle, load_vehicle
+from .vehicle import VP, Vehicle, load_vehicle
 
 TRUTH_RATE_HZ = 100.0
 MAX_STEER_RAD = 0.6
@@ -39,6 +40,13 @@ _SCALAR_COLUMNS = {
     "x_m": (TR.POS_X, 1.0),
     "y_m": (TR.POS_Y, 1.0),
     "heading_rad": (TR.HEADING, 1.0),
+    "roll_deg": (TR.ROLL, math.degrees(1.0)),
+    "roll_rate_deg_s": (TR.ROLL_RATE, math.degrees(1.0)),
+    "bank_deg": (TR.BANK, math.degrees(1.0)),
+    "grade_deg": (TR.GRADE, math.degrees(1.0)),
+    "ay_imu_mps2": (TR.AY_IMU, 1.0),
+    "ay_kin_mps2": (TR.AY_KIN, 1.0),
+    "ax_kin_mps2": (TR.AX_KIN, 1.0),
 }
 _WHEEL_COLUMNS = {  # name pattern -> first TR slot
     "mu_{w}": TR.MU_FL, "fx_{w}_n": TR.FX_FL, "fy_{w}_n": TR.FY_FL, "fz_{w}_n": TR.FZ_FL,
@@ -103,7 +111,7 @@ class _PlantRun:
         p = self.plan
         run_plant(self.vp, p.dt, self.x, self.ctrl, i0, self.steer[i0:i1], p.v_target[i0:i1],
                   self.accel_ff[i0:i1], p.yaw_moment[i0:i1], p.tire_k[i0:i1], p.road_s, p.road_mu, p.road_k,
-                  p.yaw_feedback_s, self.truth_every, self.record, self.sensors, self.truth)
+                  p.geo_s, p.geo, p.yaw_feedback_s, self.truth_every, self.record, self.sensors, self.truth)
         self.done = i1
 
 
@@ -123,7 +131,10 @@ def calibrate_steering(vehicle: Vehicle, plan: Plan, truth_every: int, iteration
     steer = np.zeros_like(plan.t)
     gain = linear_steer_gain(vehicle, plan.speed_mps)
     for seg in plan.segments:
-        if seg.amplitude is not None:
+        if seg.yaw_ref is not None:
+            seg.shape = learn_driver_steer(vehicle, plan, seg, steer, truth_every)
+            amp = 1.0
+        elif seg.amplitude is not None:
             amp = seg.amplitude
         elif seg.t0 >= plan.t[-1]:  # the run ends before this segment starts
             amp = 0.0
@@ -144,16 +155,40 @@ def calibrate_steering(vehicle: Vehicle, plan: Plan, truth_every: int, iteration
     return amplitudes
 
 
+def learn_driver_steer(vehicle: Vehicle, plan: Plan, seg, base: np.ndarray, truth_every: int,
+                       iterations: int = 3, lead_s: float = 0.1, rate: float = 0.7) -> np.ndarray:
+    """The closed-loop driver's feed-forward steer refined by iterative learning: each pass runs the plant and
+    adds ``rate`` x (yaw-rate error ``lead_s`` ahead) / steady yaw gain, smoothed over 0.2 s, so the car
+    follows the planned yaw rate (the lateral acceleration targets) also where the tires are nonlinear."""
+    shape = seg.shape.copy()
+    dt = plan.dt
+    lead = int(round(lead_s / dt))
+    width = max(int(round(0.2 / dt)), 1)
+    kernel = np.ones(width) / width
+    for _ in range(iterations):
+        run = _PlantRun(vehicle, plan, base + shape, truth_every, record=False)
+        run.advance(run.n)
+        yaw = np.interp(plan.t, run.truth[:, TR.T], run.truth[:, TR.YAW_RATE])
+        error = seg.yaw_ref - yaw
+        error = np.concatenate((error[lead:], np.full(lead, error[-1])))
+        shape += rate * np.convolve(error / np.maximum(seg.yaw_gain, 0.5), kernel, mode="same")
+    return shape
+
+
 def simulate(scenario: str, *, speed_kmh: float | None = None, seed: int = 0,
              vehicle: str | Path | Vehicle | None = None, duration_s: float | None = None,
              faults: Iterable = (), plant_hz: float = 1000.0, gyro_bias_rad_s: float = 0.0,
              force_gain_error: float = 0.0, progress: Callable[[float], None] | None = None,
+             sensor: dict | SensorOptions | None = None, roll_dynamics: bool | None = None,
              **params) -> SimResult:
     """Run a scenario: calibrated plant at ``plant_hz`` (>= 1 kHz, RK4), ECU frames and 100 Hz truth.
 
     ``faults``: Fault objects, spec strings (see :mod:`firmware_sim.faults`) or dicts; ``gyro_bias_rad_s``
     and ``force_gain_error`` (relative, on all four hubs) are sensor faults for the whole run; ``params`` are
-    the scenario's own parameters (see ``firmware-sim list``). Same arguments -> identical frames.
+    the scenario's own parameters (see ``firmware-sim list``). ``sensor``: further whole-run sensor errors,
+    :class:`~firmware_sim.ecus.SensorOptions` fields (a_y / a_x / steering offsets, gyro drift, IMU and
+    steering latency in cycles). ``roll_dynamics``: True/False overrides the scenario's and the vehicle
+    file's switch. Same arguments -> identical frames.
     """
     if plant_hz < 1000.0:
         raise ScenarioError(f"plant_hz {plant_hz!r}: the plant runs at >= 1 kHz")
@@ -164,6 +199,11 @@ def simulate(scenario: str, *, speed_kmh: float | None = None, seed: int = 0,
     rng = np.random.default_rng([seed, 0])  # scenario randomness; each ECU has its own stream
     dt = 1.0 / plant_hz
     plan = build_plan(scenario, veh, speed_kmh=speed_kmh, dt=dt, duration_s=duration_s, rng=rng, **params)
+    roll = roll_dynamics if roll_dynamics is not None else plan.roll_dynamics
+    if roll is not None and bool(roll) != (veh[VP.ROLL_ON] > 0.5):
+        p = veh.params.copy()
+        p[VP.ROLL_ON] = float(bool(roll))
+        veh = dataclasses.replace(veh, params=p)
     fault_list: list[Fault] = [f if isinstance(f, Fault) else Fault(*f) for f in plan.faults]
     fault_list += [as_fault(f) for f in faults]
     amplitudes = calibrate_steering(veh, plan, truth_every)
@@ -179,11 +219,33 @@ def simulate(scenario: str, *, speed_kmh: float | None = None, seed: int = 0,
             progress(plant_share * run.done / run.n)
     duration = run.n * dt
     ecus = build_ecus(load_vehicle_dbc())
-    options = SensorOptions(gyro_bias_rad_s=gyro_bias_rad_s, force_gain_error=force_gain_error)
+    options = sensor_options(sensor, gyro_bias_rad_s=gyro_bias_rad_s, force_gain_error=force_gain_error)
     frames = all_frames(ecus, run.sensors, dt, duration, veh, options, fault_list, seed,
                         None if progress is None else lambda f: progress(plant_share + (1 - plant_share) * f))
     return SimResult(frames=frames, truth=truth_dict(run.truth), scenario=scenario, seed=seed, vehicle=veh,
                      duration_s=duration, steer_amplitudes_rad=amplitudes)
+
+
+def sensor_options(sensor: dict | SensorOptions | None = None, **extra) -> SensorOptions:
+    """SensorOptions from a dict of its fields (unknown keys are a ScenarioError), plus ``extra`` non-zero
+    fields (the legacy gyro_bias_rad_s / force_gain_error arguments) added on top."""
+    if isinstance(sensor, SensorOptions):
+        base = dataclasses.asdict(sensor)
+    else:
+        base = dict(sensor or {})
+        known = {f.name for f in dataclasses.fields(SensorOptions)}
+        unknown = set(base) - known
+        if unknown:
+            raise ScenarioError(f"sensor setting(s) {', '.join(sorted(unknown))} unknown; known: "
+                                f"{', '.join(sorted(known))}")
+    for key, value in extra.items():
+        if value:
+            base[key] = base.get(key, 0.0) + value
+    try:
+        return SensorOptions(**{k: float(v) if k not in ("imu_delay_cycles", "steering_delay_cycles") else int(v)
+                                for k, v in base.items()})
+    except (TypeError, ValueError) as exc:
+        raise ScenarioError(f"sensor settings {base!r}: {exc}") from None
 
 
 def write_log(path: str | Path, frames: Iterable[can.Message], channel: str = "vcan0") -> None:

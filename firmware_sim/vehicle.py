@@ -5,6 +5,7 @@ The ``[vehicle]`` table uses exactly the estimator's ``[vehicle]`` keys; ``[tire
 """
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from enum import IntEnum, unique
@@ -51,6 +52,12 @@ class VP(IntEnum):
     MOTOR_TAU = 29  # [s]
     SPEED_KP = 30  # [1/s]
     SPEED_KI = 31  # [1/s^2]
+    ROLL_ON = 32  # 1: 1-DOF roll of the sprung mass (IMU tilted, elastic load transfer); 0: rigid body
+    ROLL_STIFFNESS = 33  # total roll stiffness of both axles [N m/rad]
+    ROLL_DAMPING = 34  # total roll damping [N m s/rad]
+    ROLL_INERTIA = 35  # sprung-mass roll inertia about the roll axis [kg m^2]
+    ROLL_AXIS_HEIGHT = 36  # roll-axis height at the CG [m]
+    SPRUNG_SHARE = 37  # sprung mass / total mass [-]
 
 
 N_VP = len(VP)
@@ -76,6 +83,9 @@ _TABLES: dict[str, dict[str, VP | None]] = {
         "drag_area_m2": VP.DRAG_AREA, "air_density_kg_m3": VP.AIR_DENSITY,
         "motor_torque_constant_nm_per_a": VP.MOTOR_KT, "motor_max_torque_nm": VP.MOTOR_MAX_TORQUE,
         "motor_time_constant_s": VP.MOTOR_TAU, "speed_kp_per_s": VP.SPEED_KP, "speed_ki_per_s2": VP.SPEED_KI,
+        "roll_dynamics": VP.ROLL_ON, "roll_stiffness_nm_per_rad": VP.ROLL_STIFFNESS,
+        "roll_damping_nms_per_rad": VP.ROLL_DAMPING, "roll_inertia_kgm2": VP.ROLL_INERTIA,
+        "roll_axis_height_m": VP.ROLL_AXIS_HEIGHT, "sprung_mass_share": VP.SPRUNG_SHARE,
     },
     "sensors": dict.fromkeys((
         "gyro_noise_rad_s", "steer_noise_rad", "lateral_force_noise_rel", "lateral_force_noise_n",
@@ -85,7 +95,9 @@ _TABLES: dict[str, dict[str, VP | None]] = {
 }
 _POSITIVE = {VP.MASS, VP.LF, VP.LR, VP.TRACK, VP.YAW_INERTIA, VP.WHEEL_RADIUS, VP.WHEEL_INERTIA, VP.K_PEAK,
              VP.K_PEAK_LOAD, VP.LAT_SHAPE, VP.MU, VP.NOMINAL_LOAD, VP.SLIP_STIFF_PER_LOAD, VP.LONG_SHAPE,
-             VP.RELAX_LENGTH, VP.LOAD_TAU, VP.MOTOR_KT, VP.MOTOR_MAX_TORQUE, VP.MOTOR_TAU, VP.STEERING_RATIO}
+             VP.RELAX_LENGTH, VP.LOAD_TAU, VP.MOTOR_KT, VP.MOTOR_MAX_TORQUE, VP.MOTOR_TAU, VP.STEERING_RATIO,
+             VP.ROLL_STIFFNESS, VP.ROLL_INERTIA, VP.SPRUNG_SHARE}
+_BOOLEAN = {VP.ROLL_ON}
 
 
 @dataclass(frozen=True)
@@ -104,6 +116,11 @@ class Vehicle:
     def estimator_vehicle(self) -> dict[str, float]:
         """The ``[vehicle]`` table (the estimator's own keys), e.g. for ``config.default_params(**...)``."""
         return {key: float(self.params[slot]) for key, slot in _TABLES["vehicle"].items()}
+
+    @property
+    def roll_gradient_deg_per_g(self) -> float:
+        """Steady-state roll gradient [deg/g] of the roll model (whether or not it is switched on)."""
+        return math.degrees(roll_gradient_rad_per_mps2(self.params)) * GRAVITY
 
     @property
     def wheelbase_m(self) -> float:
@@ -152,6 +169,11 @@ def load_vehicle(vehicle: str | Path | Vehicle | None = None) -> Vehicle:
             if key not in section:
                 raise VehicleFileError(f"{path}: [{table}] missing key {key!r}")
             value = section[key]
+            if slot in _BOOLEAN:
+                if not isinstance(value, bool):
+                    raise VehicleFileError(f"{path}: [{table}] {key}: expected true or false, got {value!r}")
+                params[slot] = float(value)
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
                 raise VehicleFileError(f"{path}: [{table}] {key}: expected a finite number, got {value!r}")
             if slot is None:
@@ -165,4 +187,28 @@ def load_vehicle(vehicle: str | Path | Vehicle | None = None) -> Vehicle:
     if not 0.0 <= params[VP.ROLL_SHARE_FRONT] <= 1.0:
         raise VehicleFileError(f"{path}: [chassis] roll_stiffness_front_share: expected 0..1, "
                                f"got {params[VP.ROLL_SHARE_FRONT]!r}")
+    if not 0.0 < params[VP.SPRUNG_SHARE] <= 1.0:
+        raise VehicleFileError(f"{path}: [chassis] sprung_mass_share: expected (0, 1], got "
+                               f"{params[VP.SPRUNG_SHARE]!r}")
+    if not 0.0 <= params[VP.ROLL_AXIS_HEIGHT] < sprung_cg_height(params):
+        raise VehicleFileError(f"{path}: [chassis] roll_axis_height_m: expected 0 <= it < the sprung-mass CG "
+                               f"height {sprung_cg_height(params):.3f} m, got {params[VP.ROLL_AXIS_HEIGHT]!r}")
+    m_s, arm = params[VP.MASS] * params[VP.SPRUNG_SHARE], sprung_cg_height(params) - params[VP.ROLL_AXIS_HEIGHT]
+    if params[VP.ROLL_STIFFNESS] <= m_s * GRAVITY * arm:
+        raise VehicleFileError(f"{path}: [chassis] roll_stiffness_nm_per_rad: {params[VP.ROLL_STIFFNESS]!r} "
+                               f"does not hold the body up (needs > m_s g e = {m_s * GRAVITY * arm:.0f})")
     return Vehicle(name=path.stem, params=params, sensors=sensors, source=str(path))
+
+
+def sprung_cg_height(params: np.ndarray) -> float:
+    """Height of the sprung mass' CG [m]: the unsprung mass (1 - share) sits at the wheel centres, and the
+    whole car's CG is at ``cg_height_m``, so m h = m_s h_s + m_u r."""
+    share = params[VP.SPRUNG_SHARE]
+    return float((params[VP.CG_HEIGHT] - (1.0 - share) * params[VP.WHEEL_RADIUS]) / share)
+
+
+def roll_gradient_rad_per_mps2(params: np.ndarray) -> float:
+    """Steady-state roll angle per lateral specific force [rad per m/s^2]: m_s e / (K_phi - m_s g e)."""
+    m_s = params[VP.MASS] * params[VP.SPRUNG_SHARE]
+    arm = sprung_cg_height(params) - params[VP.ROLL_AXIS_HEIGHT]
+    return float(m_s * arm / (params[VP.ROLL_STIFFNESS] - m_s * GRAVITY * arm))

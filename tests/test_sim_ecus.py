@@ -98,7 +98,7 @@ def test_signals_track_truth_with_latency(lane):
     sample_t = ts - LATENCY_S - 0.0001
     err = np.radians(sig["YAW_RATE"]) - np.radians(truth_at(tr, "yaw_rate_deg_s", sample_t))
     assert np.std(err) == pytest.approx(0.005, rel=0.15)
-    err = sig["LAT_ACCEL"] - truth_at(tr, "ay_mps2", sample_t)
+    err = sig["LAT_ACCEL"] - truth_at(tr, "ay_imu_mps2", sample_t)  # the IMU on the sprung mass, tilted by roll
     assert np.std(err) < 0.1
     ts, sig = decoded(lane.frames, "TIRE_RR")
     fy = truth_at(tr, "fy_rr_n", ts - LATENCY_S - 0.0001)
@@ -226,3 +226,99 @@ def test_scripted_faults_of_the_faulty_lane_change():
     assert inside and not any(crc_ok(m) for m in inside) and all(crc_ok(m) for m in outside)
     _, inside, _ = _window(res.frames, "MOTOR_RR", 3.5, 3.6)
     assert inside and all(len(m.data) == 6 for m in inside)
+
+
+def test_sensor_offsets_drift_and_latency():
+    sensor = {"ay_offset_mps2": 0.2, "ax_offset_mps2": -0.1, "steer_offset_rad": 0.002, "gyro_drift_rad_s2": 0.001}
+    res = simulate("straight_cruise", duration_s=10.0, sensor=sensor, seed=2)
+    ts, imu = decoded(res.frames, "IMU")
+    assert np.mean(imu["LAT_ACCEL"]) == pytest.approx(0.2, abs=0.01)
+    assert np.mean(imu["LONG_ACCEL"]) == pytest.approx(-0.1, abs=0.02)
+    late = ts > 9.0
+    assert np.mean(np.radians(imu["YAW_RATE"][late])) == pytest.approx(0.0095, abs=0.001)  # 0.001 rad/s per s
+    _, steering = decoded(res.frames, "STEERING")
+    assert np.mean(np.radians(steering["STEER_WHEEL_ANGLE"]) / 16.0) == pytest.approx(0.002, abs=0.0002)
+    with pytest.raises(Exception, match="no_such"):
+        simulate("lane_change", duration_s=0.5, sensor={"no_such": 1.0})
+    # IMU latency of 3 cycles (10 ms each): the same values, 30 ms later, same timestamps
+    lane = simulate("lane_change", seed=1)
+    late_run = simulate("lane_change", seed=1, sensor={"imu_delay_cycles": 3})
+    t0, a = decoded(lane.frames, "IMU")
+    t1, b = decoded(late_run.frames, "IMU")
+    assert np.array_equal(t0, t1)
+    lag = [np.mean(np.abs(b["YAW_RATE"][k:] - a["YAW_RATE"][: len(a["YAW_RATE"]) - k])) for k in range(6)]
+    assert int(np.argmin(lag)) == 3
+    _, s0 = decoded(lane.frames, "STEERING")
+    _, s1 = decoded(late_run.frames, "STEERING")
+    assert np.array_equal(s0["STEER_WHEEL_ANGLE"], s1["STEER_WHEEL_ANGLE"])  # only the IMU is late
+
+
+def test_drift_and_delay_faults_in_their_window():
+    ref = simulate("lane_change", seed=3)
+    res = simulate("lane_change", seed=3, faults=["drift:IMU:2-4:signal=LAT_ACCEL,value=0.5",
+                                                  "delay:STEERING:2-4:cycles=2"])
+    t, a = decoded(ref.frames, "IMU")
+    _, b = decoded(res.frames, "IMU")
+    diff = b["LAT_ACCEL"] - a["LAT_ACCEL"]
+    inside = (t > 2.0 + LATENCY_S + 0.001) & (t < 4.0)
+    assert np.allclose(diff[inside], 0.5 * (t[inside] - LATENCY_S - 2.0), atol=0.003)
+    assert np.all(diff[(t < 2.0) | (t > 4.01)] == 0.0)
+    ts, s0 = decoded(ref.frames, "STEERING")
+    _, s1 = decoded(res.frames, "STEERING")
+    inside = np.flatnonzero((ts > 2.05) & (ts < 3.9))
+    lag = [np.mean(np.abs(s1["STEER_WHEEL_ANGLE"][inside] - s0["STEER_WHEEL_ANGLE"][inside - k])) for k in range(5)]
+    assert int(np.argmin(lag)) == 2  # the frames carry the angle of two cycles earlier (their own noise)
+    outside = np.flatnonzero((ts < 1.99) | (ts > 4.01))
+    assert np.array_equal(s1["STEER_WHEEL_ANGLE"][outside], s0["STEER_WHEEL_ANGLE"][outside])
+    with pytest.raises(FaultSpecError, match="cycles"):
+        parse_fault("delay:IMU:0-1:cycles=1.5")
+
+
+HUB_FAULTS = {  # issue 11's hub fault kinds, per tire, each with a window
+    "silent": "silence:TIRE_FL:2-4",
+    "stuck": "freeze:TIRE_FL:2-4:signal=FY",
+    "stuck_at_zero": "freeze:TIRE_FL:2-4:signal=FY,value=0",
+    "gain": "gain:TIRE_FL:2-4:signal=FY,value=1.15",
+    "offset": "bias:TIRE_FL:2-4:signal=FY,value=400",
+    "partner_disagrees": "gain:TIRE_FR:2-4:signal=FY,value=0.7",
+    "axle_silent": "silence:TIRE_F?:2-4",
+}
+
+
+@pytest.mark.parametrize("kind", HUB_FAULTS)
+def test_hub_faults_per_tire(kind):
+    ref = simulate("lane_change", seed=5)
+    res = simulate("lane_change", seed=5, faults=[HUB_FAULTS[kind]])
+    for tire in ("TIRE_FL", "TIRE_FR", "TIRE_RL", "TIRE_RR"):
+        mine, inside, outside = _window(res.frames, tire, 2.0, 4.0)
+        ref_mine, ref_inside, ref_outside = _window(ref.frames, tire, 2.0, 4.0)
+        assert all(crc_ok(m) for m in mine)  # transport always valid: the fault is in the value
+        counters = [m.data[1] & 0xF for m in mine]
+        assert all((b - a) % 16 in (1, 2) for a, b in zip(counters, counters[1:])) or kind.endswith("silent")
+        assert [bytes(m.data) for m in outside] == [bytes(m.data) for m in ref_outside]
+        hit = {"silent": ("TIRE_FL",), "axle_silent": ("TIRE_FL", "TIRE_FR"),
+               "partner_disagrees": ("TIRE_FR",)}.get(kind, ("TIRE_FL",))
+        if tire not in hit:
+            assert [bytes(m.data) for m in inside] == [bytes(m.data) for m in ref_inside], tire
+            continue
+        if kind.endswith("silent"):
+            assert not inside and outside
+            continue
+        fid = DB.get_message_by_name(tire).frame_id
+        fy = np.array([DB.decode_message(fid, bytes(m.data))["FY"] for m in inside])
+        fy_ref = np.array([DB.decode_message(fid, bytes(m.data))["FY"] for m in ref_inside])
+        fz = np.array([DB.decode_message(fid, bytes(m.data))["FZ"] for m in inside])
+        fz_ref = np.array([DB.decode_message(fid, bytes(m.data))["FZ"] for m in ref_inside])
+        assert np.array_equal(fz, fz_ref)  # only FY is hit
+        counters = {m.data[1] & 0xF for m in inside}
+        assert len(counters) == 16  # the counter stays live
+        if kind == "stuck":
+            assert len(set(fy)) == 1 and np.std(fy_ref) > 100
+        elif kind == "stuck_at_zero":
+            assert np.all(fy == 0.0)
+        elif kind == "offset":
+            assert np.allclose(fy - fy_ref, 400.0, atol=0.6)
+        else:
+            big = np.abs(fy_ref) > 500
+            factor = 1.15 if kind == "gain" else 0.7
+            assert np.median(fy[big] / fy_ref[big]) == pytest.approx(factor, rel=0.005)

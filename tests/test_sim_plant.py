@@ -13,7 +13,7 @@ from firmware_sim import load_vehicle, simulate
 from firmware_sim.errors import ScenarioError, VehicleFileError
 from firmware_sim.scenarios import REGISTRY, SURFACES
 from firmware_sim.tires import lateral_force
-from firmware_sim.vehicle import VP
+from firmware_sim.vehicle import GRAVITY, VP, sprung_cg_height
 
 KMH = 1 / 3.6
 WHEELS = ("fl", "fr", "rl", "rr")
@@ -129,14 +129,24 @@ def test_lane_change_reaches_the_calibrated_peak_with_plausible_sideslip():
 
 
 def test_lateral_load_transfer_and_relaxation_lag():
-    res = simulate("step_steer", speed_kmh=80.0, ay_target=5.0)
+    res = simulate("step_steer", speed_kmh=80.0, ay_target=5.0, roll_dynamics=True)
     tr = res.truth
     veh = res.vehicle
     last = slice(-50, None)
     ay = np.mean(tr["ay_mps2"][last])
     transfer = (np.mean(tr["fz_fr_n"][last] + tr["fz_rr_n"][last] - tr["fz_fl_n"][last] - tr["fz_rl_n"][last])) / 2
-    # turning left loads the right (outer) wheels by m a_y h / track in total
-    assert transfer == pytest.approx(veh[VP.MASS] * ay * veh[VP.CG_HEIGHT] / veh[VP.TRACK], rel=0.03)
+    # turning left loads the right (outer) wheels by m a_y h / track in total, plus (roll dynamics on) the
+    # lateral shift of the sprung CG, m_s g e sin(phi) / track
+    phi = math.radians(np.mean(tr["roll_deg"][last]))
+    m_s = veh[VP.MASS] * veh[VP.SPRUNG_SHARE]
+    arm = sprung_cg_height(veh.params) - veh[VP.ROLL_AXIS_HEIGHT]
+    expected = (veh[VP.MASS] * ay * veh[VP.CG_HEIGHT] + m_s * 9.81 * arm * math.sin(phi)) / veh[VP.TRACK]
+    assert transfer == pytest.approx(expected, rel=0.03)
+    rigid = simulate("step_steer", speed_kmh=80.0, ay_target=5.0, roll_dynamics=False).truth
+    transfer = (np.mean(rigid["fz_fr_n"][last] + rigid["fz_rr_n"][last] - rigid["fz_fl_n"][last]
+                        - rigid["fz_rl_n"][last])) / 2
+    assert transfer == pytest.approx(veh[VP.MASS] * np.mean(rigid["ay_mps2"][last]) * veh[VP.CG_HEIGHT]
+                                     / veh[VP.TRACK], rel=0.03)
     # the lateral force lags the steering (relaxation + yaw build-up): not at steady state 20 ms after ramp end
     i_end = int(round((1.0 + 0.2) / 0.01))
     assert abs(tr["fy_rl_n"][i_end + 2]) < 0.8 * abs(np.mean(tr["fy_rl_n"][last]))
@@ -215,3 +225,130 @@ def test_rk4_at_1khz_is_converged():
 def test_short_run_ends_before_the_manoeuvre():
     res = simulate("lane_change", duration_s=0.5)
     assert res.steer_amplitudes_rad == [0.0] and np.all(res.truth["steer_rad"] == 0.0)
+
+
+# ---------------------------------------------------------------- real effects: roll, bank, grade, speed profiles
+@pytest.mark.parametrize("vehicle", ["default", "heavy"])
+def test_roll_gradient_and_the_tilted_imu(vehicle):
+    res = simulate("step_steer", vehicle=vehicle, speed_kmh=80.0, ay_target=6.0, roll_dynamics=True)
+    tr, veh = res.truth, res.vehicle
+    assert 4.0 <= veh.roll_gradient_deg_per_g <= 6.0
+    last = slice(-50, None)
+    ay, phi = np.mean(tr["ay_mps2"][last]), np.mean(tr["roll_deg"][last])
+    assert phi / (ay / GRAVITY) == pytest.approx(veh.roll_gradient_deg_per_g, rel=0.02)  # rolls outward
+    # the body-fixed accelerometer reads f_y cos(phi) + g sin(phi): ~8 % more than the road-plane a_y
+    phi_rad = math.radians(phi)
+    assert np.mean(tr["ay_imu_mps2"][last]) == pytest.approx(ay * math.cos(phi_rad) + GRAVITY * math.sin(phi_rad),
+                                                              rel=1e-3)
+    assert np.mean(tr["ay_imu_mps2"][last]) / ay > 1.06
+    # the roll is dynamic: it lags and overshoots a little after the 0.2 s steer ramp (damping ratio ~0.5)
+    assert np.max(tr["roll_deg"]) > phi * 1.01
+    # the IMU frames carry the tilted a_y and the body-frame yaw rate
+    ts, lat = _imu(res)
+    inside = ts > tr["t"][-50]
+    assert np.mean(lat["LAT_ACCEL"][inside]) == pytest.approx(np.mean(tr["ay_imu_mps2"][last]), abs=0.03)
+
+
+def _imu(res):
+    import cantools
+    db = cantools.database.load_file(str(Path(__file__).resolve().parent.parent / "dbc" / "vehicle.dbc"))
+    fid = db.get_message_by_name("IMU").frame_id
+    rows = [(m.timestamp, db.decode_message(fid, bytes(m.data))) for m in res.frames if m.arbitration_id == fid]
+    return np.array([t for t, _ in rows]), {k: np.array([r[k] for _, r in rows]) for k in rows[0][1]}
+
+
+def test_roll_switch_off_is_the_rigid_body():
+    on = simulate("lane_change", speed_kmh=90.0, roll_dynamics=True)
+    off = simulate("lane_change", speed_kmh=90.0, roll_dynamics=False)
+    assert np.all(off.truth["roll_deg"] == 0.0)
+    assert np.array_equal(off.truth["ay_imu_mps2"], off.truth["ay_mps2"])
+    assert np.max(np.abs(on.truth["roll_deg"])) > 2.0
+    # the roll hardly changes the road-plane dynamics (the calibrated a_y peak is the same)
+    assert np.max(np.abs(on.truth["ay_mps2"])) == pytest.approx(np.max(np.abs(off.truth["ay_mps2"])), rel=0.02)
+
+
+def test_bank_acts_on_the_kinematics_not_on_the_accelerometer():
+    res = simulate("corner_brake", bank_deg=5.0, decel_mps2=4.0, ay_target=5.0, corner_s=4.0, seed=1)
+    tr = res.truth
+    t = tr["t"]
+    bank = np.radians(tr["bank_deg"])
+    grade = np.radians(tr["grade_deg"])
+    assert np.max(tr["bank_deg"]) == pytest.approx(5.0)
+    # kinematics: dv_y/dt = a_y(specific) - gamma v_x + g cos(grade) sin(bank)
+    dvy = np.gradient(tr["vy_mps"], t)
+    rhs = tr["ay_mps2"] - np.radians(tr["yaw_rate_deg_s"]) * tr["vx_mps"] + GRAVITY * np.cos(grade) * np.sin(bank)
+    assert np.max(np.abs(dvy - rhs)[5:-5]) < 0.05
+    assert np.allclose(tr["ay_kin_mps2"], tr["ay_mps2"] + GRAVITY * np.cos(grade) * np.sin(bank))
+    # in the banked corner the car turns on less tire force than v^2 / R: the IMU (specific force) misses g sin(bank)
+    corner = np.abs(tr["bank_deg"] - 5.0) < 1e-9
+    kin = np.mean(tr["ay_kin_mps2"][corner])
+    spec = np.mean(tr["ay_mps2"][corner])
+    assert kin - spec == pytest.approx(GRAVITY * math.sin(math.radians(5.0)), rel=1e-3)
+    assert np.mean(tr["vx_mps"][corner] * np.radians(tr["yaw_rate_deg_s"][corner])) == pytest.approx(kin, rel=0.03)
+    sum_fy = sum(tr[f"fy_{w}_n"][corner] for w in WHEELS)
+    assert np.mean(sum_fy) / res.vehicle[VP.MASS] == pytest.approx(spec, rel=0.05)
+
+
+def test_grade_slows_the_car_and_the_driver_holds_speed():
+    res = simulate("corner_brake", grade_deg=4.0, straight_s=4.0, seed=2)
+    tr = res.truth
+    early = tr["t"] < 2.0
+    assert np.allclose(tr["ax_kin_mps2"], tr["ax_mps2"] - GRAVITY * np.sin(np.radians(tr["grade_deg"])))
+    # holding speed uphill: the tires push (specific force + g sin(grade)), the speed stays on the plan
+    window = early & (tr["t"] > 1.0)  # the grade ramps in over the first straight
+    assert np.mean(tr["ax_mps2"][window]) == pytest.approx(
+        np.mean(GRAVITY * np.sin(np.radians(tr["grade_deg"][window]))), abs=0.1)
+    assert tr["grade_deg"][window].max() > 1.5
+    assert np.max(np.abs(tr["vx_mps"][early] - 100 * KMH)) < 0.5
+
+
+@pytest.mark.parametrize("vehicle", ["default", "heavy"])
+def test_corner_brake_brakes_into_and_through_the_corner_and_accelerates_out(vehicle):
+    res = simulate("corner_brake", vehicle=vehicle, decel_mps2=7.0, ay_target=7.0, seed=3)
+    tr, veh = res.truth, res.vehicle
+    ax, ay = tr["ax_mps2"], np.abs(tr["ay_mps2"])
+    assert -ax.min() == pytest.approx(7.0, abs=0.6)  # the braking zone
+    assert np.any((ax < -2.5) & (ay > 4.0))  # trail braking: braking while the lateral force builds
+    assert ay.max() == pytest.approx(7.0, rel=0.08)
+    assert np.any((ax > 2.0) & (ay > 2.0))  # accelerating out of the corner
+    # regenerative braking: the motor torques go negative and carry the braking
+    torque = sum(tr[f"torque_{w}_nm"] for w in WHEELS)
+    assert torque.min() < -0.8 * 7.0 * veh[VP.MASS] * veh[VP.WHEEL_RADIUS]
+
+
+@pytest.mark.parametrize("vehicle", ["default", "heavy"])
+def test_track_lap(vehicle):
+    res = simulate("track", vehicle=vehicle, seed=0)
+    tr = res.truth
+    assert 60.0 <= res.duration_s <= 90.0
+    v = tr["vx_mps"]
+    assert v.min() < 18.0 and v.max() > 40.0 and 15.0 <= v.min() and v.max() <= 45.0
+    ay = tr["ay_mps2"]
+    long_corners = 0
+    for sign in (1, -1):  # long corners (> 2.5 s above 8 m/s^2), both directions
+        above = np.concatenate(([0], (sign * ay > 8.0).astype(int), [0]))
+        edges = np.flatnonzero(np.diff(above))
+        long_corners += int(np.sum((edges[1::2] - edges[0::2]) * 0.01 > 2.5))
+    assert long_corners >= 4
+    assert np.abs(ay).max() < 12.0
+    assert -tr["ax_mps2"].min() > 6.5 and tr["ax_mps2"].max() > 2.5  # braking zones, acceleration
+    assert 2.5 <= np.max(np.abs(tr["bank_deg"])) <= 5.0 and np.max(np.abs(tr["grade_deg"])) > 1.0
+    assert np.max(np.abs(tr["roll_deg"])) > 3.5
+    # about one full turn (at the limit the cars run a little wide of the planned path)
+    assert np.degrees(tr["heading_rad"][-1]) == pytest.approx(360.0, rel=0.15)
+    for key, col in tr.items():
+        assert np.all(np.isfinite(col)), key
+    for w in WHEELS:
+        force = np.hypot(tr[f"fx_{w}_n"], tr[f"fy_{w}_n"])
+        assert np.all(force <= tr[f"mu_{w}"] * tr[f"fz_{w}_n"] * (1 + 1e-9) + 1e-9)
+
+
+def test_bad_roll_keys_are_named(tmp_path):
+    text = (Path(firmware_sim.__file__).parent / "vehicles" / "default.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("roll_dynamics = false", "roll_dynamics = 1"))
+    with pytest.raises(VehicleFileError, match="roll_dynamics"):
+        load_vehicle(bad)
+    bad.write_text(text.replace("roll_stiffness_nm_per_rad = 54000.0", "roll_stiffness_nm_per_rad = 1000.0"))
+    with pytest.raises(VehicleFileError, match="roll_stiffness_nm_per_rad"):
+        load_vehicle(bad)
