@@ -6,6 +6,7 @@
      +-- BusError (OSError)         the CAN interface could not be opened or used
      +-- LogError (ValueError)      an unreadable input log
      +-- SignalTableError (ValueError)  a bad signal table or map (replay --signals); names column and row
+     +-- OutputError (OSError)      an output file that cannot be written, or would overwrite an input
 
 Each is also a subclass of the matching built-in, and is raised ``from`` its cause.
 """
@@ -33,3 +34,7 @@ class LogError(EstimatorError, ValueError):
 
 class SignalTableError(EstimatorError, ValueError):
     """A signal table or its map (``estimator replay --signals``) is wrong; the message names column and row."""
+
+
+class OutputError(EstimatorError, OSError):
+    """An output path cannot be written, or names one of the inputs; the message names the path."""

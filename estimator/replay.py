@@ -10,8 +10,10 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import tempfile
 import time
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -20,7 +22,7 @@ import numpy as np
 
 from estimator import logio, metrics
 from estimator.config import Config
-from estimator.errors import LogError
+from estimator.errors import LogError, OutputError
 from estimator.kernels.slots import OUT
 
 log = logging.getLogger(__name__)
@@ -165,30 +167,78 @@ def _stage(bar, description: str, total: float | None = 1.0):
     return task, (lambda fraction: bar.update(task, completed=fraction))
 
 
+def check_paths(inputs: dict[str, str | Path | None], outputs: dict[str, str | Path | None]) -> None:
+    """Before anything runs: no output may be an input (also through a symlink, a hard link or a relative path)
+    or another output, and every output's directory must take a new file. OutputError (one line) if not."""
+    def same(a: Path, b: Path) -> bool:
+        if a.resolve() == b.resolve():
+            return True
+        try:
+            return a.exists() and b.exists() and os.path.samefile(a, b)
+        except OSError:
+            return False
+
+    given_in = {flag: Path(p) for flag, p in inputs.items() if p is not None}
+    given_out = {flag: Path(p) for flag, p in outputs.items() if p is not None}
+    for flag, path in given_out.items():
+        for in_flag, in_path in given_in.items():
+            if same(path, in_path):
+                raise OutputError(f"{flag} {path} is the same file as {in_flag} {in_path}: refusing to overwrite "
+                                  f"an input")
+        for other_flag, other in given_out.items():
+            if other_flag < flag and same(path, other):
+                raise OutputError(f"{flag} {path} is the same file as {other_flag} {other}")
+
+
+@contextmanager
+def atomic_output(path: str | Path):
+    """A temporary path beside ``path`` (same suffix) that replaces ``path`` only when the block succeeds, so an
+    interrupted or failed write never leaves a half-written file. OSError -> OutputError naming the path."""
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        yield temporary
+        os.replace(temporary, path)
+    except OSError as exc:
+        temporary.unlink(missing_ok=True)
+        raise OutputError(f"{path}: cannot write: {exc.strerror or exc}") from exc
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
 def write_outputs(result: ReplayResult, input_name: str, *, output: str | Path | None = None,
                   report: str | Path | None = None, plot: str | Path | None = None,
                   truth_data: dict[str, np.ndarray] | None = None, bar=None) -> None:
-    """The output log, report JSON and plot of a replay whose report is built."""
+    """The output log, report JSON and plot of a replay whose report is built (each via a temp file + rename)."""
     if output is not None:
         task, advance = _stage(bar, f"writing {Path(output).name}")
-        logio.write_candump(output, result.out_timestamps, result.out_ids, result.out_data,
-                            channel=result.frames.channel, is_rx=False, progress=advance)
+        with atomic_output(output) as temporary:
+            try:
+                logio.write_candump(temporary, result.out_timestamps, result.out_ids, result.out_data,
+                                    channel=result.frames.channel, is_rx=False, progress=advance)
+            except LogError as exc:
+                raise OutputError(f"{output}: cannot write log: {exc.__cause__ or exc}") from exc
         if bar is not None:
             bar.update(task, completed=1.0)
     if report is not None:
-        Path(report).write_text(json.dumps(result.report, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        with atomic_output(report) as temporary:
+            temporary.write_text(json.dumps(result.report, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     if plot is not None:
         from estimator import plot as plotting
 
-        plotting.plot_run(plot, truth_data, result.estimates(),
-                          title=f"{input_name}: mode {result.config.estimator.mode}")
+        with atomic_output(plot) as temporary:
+            plotting.plot_run(temporary, truth_data, result.estimates(),
+                              title=f"{input_name}: mode {result.config.estimator.mode}")
 
 
 def replay(input_path: str | Path, config: Config, *, output: str | Path | None = None,
            truth: str | Path | None = None, report: str | Path | None = None, plot: str | Path | None = None,
            progress: bool | None = None) -> ReplayResult:
-    """INPUT log -> estimator -> optional output log, report JSON and plot. LogError if INPUT is unreadable."""
+    """INPUT log -> estimator -> optional output log, report JSON and plot. LogError if INPUT is unreadable,
+    OutputError (before anything runs) if an output is an input or cannot be written."""
     input_path = Path(input_path)
+    check_paths({"INPUT": input_path, "--truth": truth}, {"--output": output, "--report": report, "--plot": plot})
     try:
         size = input_path.stat().st_size
     except OSError as exc:
@@ -219,6 +269,8 @@ def replay_signals(table_path: str | Path, map_path: str | Path, config: Config,
     """A signal table + map (estimator.signals) -> frames -> the same estimator pass as a log -> outputs."""
     from estimator import signals
 
+    check_paths({"--signals": table_path, "--map": map_path},
+                {"--output": output, "--report": report, "--plot": plot})
     started = time.perf_counter()
     result = signals.replay_table(table_path, map_path, config, truth_column=truth_column, truth_unit=truth_unit)
     result.report["output"] = str(output) if output is not None else None

@@ -255,3 +255,65 @@ def test_paper_command_writes_tables_figures_and_the_summary(tmp_path):
     summary = docs.read_text()
     assert "under-estimate" in summary and "over-estimate" in summary and "## Errata" in summary
     assert "estimator paper --seeds 1" in summary
+
+
+# ---------------------------------------------------------------- outputs never destroy inputs (issue 14 item 11)
+
+def _copy_log(tmp_path, name="same.log"):
+    path = tmp_path / name
+    path.write_bytes((DATA / "lane_change_60.log").read_bytes())
+    return path
+
+
+@pytest.mark.parametrize("how", ["same", "relative", "symlink", "hardlink"])
+def test_replay_refuses_an_output_that_is_the_input(tmp_path, monkeypatch, capsys, how):
+    log = _copy_log(tmp_path)
+    before = log.read_bytes()
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    if how == "same":
+        output = str(log)
+    elif how == "relative":
+        output = "sub/../same.log"
+    elif how == "symlink":
+        (tmp_path / "link.log").symlink_to(log)
+        output = "link.log"
+    else:
+        (tmp_path / "hard.log").hardlink_to(log)
+        output = str(tmp_path / "hard.log")
+    assert main(["replay", "same.log", "--output", output]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "same file as INPUT" in err[0], err
+    assert log.read_bytes() == before
+
+
+def test_replay_refuses_a_report_that_is_the_truth(tmp_path, capsys):
+    truth = tmp_path / "t.csv"
+    truth.write_bytes((DATA / "lane_change_60.truth.csv").read_bytes())
+    assert main(["replay", str(DATA / "lane_change_60.log"), "--output", str(tmp_path / "o.log"),
+                 "--truth", str(truth), "--report", str(truth)]) == 2
+    assert "--report" in capsys.readouterr().err and truth.read_bytes() == (DATA / "lane_change_60.truth.csv").read_bytes()
+
+
+def test_an_interrupted_write_leaves_no_half_written_output(tmp_path, monkeypatch):
+    import can
+
+    out = tmp_path / "out.log"
+    out.write_text("the previous output\n")
+    written = []
+    original = can.CanutilsLogWriter.on_message_received
+
+    def interrupt(self, msg):
+        written.append(msg)
+        if len(written) == 100:
+            raise KeyboardInterrupt
+        return original(self, msg)
+
+    monkeypatch.setattr(can.CanutilsLogWriter, "on_message_received", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        replay(DATA / "lane_change_60.log", config.default(), output=out)
+    assert out.read_text() == "the previous output\n"  # untouched: the new one was going to a temp file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.log"]  # and the temp file is gone
+    monkeypatch.undo()
+    replay(DATA / "lane_change_60.log", config.default(), output=out)
+    assert out.read_text().startswith("(") and sorted(p.name for p in tmp_path.iterdir()) == ["out.log"]

@@ -61,19 +61,24 @@ def _check_usage(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from estimator import metrics
-    from estimator.errors import SignalTableError
-    from estimator.replay import replay, replay_signals
+    from estimator.errors import OutputError, SignalTableError
 
     _check_usage(args)
     cfg = load_config(args.config, args.mode)
+    try:
+        return _run(args, cfg)
+    except (SignalTableError, OutputError) as exc:  # bad usage: one line, exit 2
+        print(f"estimator: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace, cfg) -> int:
+    from estimator import metrics
+    from estimator.replay import replay, replay_signals
+
     if args.signals is not None:
-        try:
-            result = replay_signals(args.signals, args.map, cfg, output=args.output, truth_column=args.truth_column,
-                                    truth_unit=args.truth_unit, report=args.report, plot=args.plot)
-        except SignalTableError as exc:
-            print(f"estimator: error: {exc}", file=sys.stderr)
-            return 2
+        result = replay_signals(args.signals, args.map, cfg, output=args.output, truth_column=args.truth_column,
+                                truth_unit=args.truth_unit, report=args.report, plot=args.plot)
         if result.report.get("real_data"):
             metrics.print_real_data_table(result.report["real_data"],
                                           title=f"{args.signals} vs column {args.truth_column} "
