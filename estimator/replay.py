@@ -188,6 +188,13 @@ def check_paths(inputs: dict[str, str | Path | None], outputs: dict[str, str | P
         for other_flag, other in given_out.items():
             if other_flag < flag and same(path, other):
                 raise OutputError(f"{flag} {path} is the same file as {other_flag} {other}")
+        if path.is_dir():
+            raise OutputError(f"{flag} {path}: is a directory")
+        try:
+            with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".probe"):
+                pass
+        except OSError as exc:
+            raise OutputError(f"{flag} {path}: cannot write there: {exc.strerror or exc}") from exc
 
 
 @contextmanager

@@ -317,3 +317,26 @@ def test_an_interrupted_write_leaves_no_half_written_output(tmp_path, monkeypatc
     monkeypatch.undo()
     replay(DATA / "lane_change_60.log", config.default(), output=out)
     assert out.read_text().startswith("(") and sorted(p.name for p in tmp_path.iterdir()) == ["out.log"]
+
+
+# ---------------------------------------------------------------- unwritable outputs (issue 14 item 14)
+
+@pytest.mark.parametrize("flag", ["--report", "--plot", "--output"])
+def test_an_unwritable_output_is_one_line_exit_2_before_anything_is_written(tmp_path, flag):
+    out = tmp_path / "out.log"
+    argv = ["replay", str(DATA / "lane_change_60.log"), "--output", str(out)]
+    bad = {"--report": "/proc/r.json", "--plot": "/proc/p.png", "--output": "/proc/o.log"}[flag]
+    argv = argv[:-2] + ["--output", bad] if flag == "--output" else argv + [flag, bad]
+    proc = subprocess.run([sys.executable, "-m", "estimator", *argv], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0] and bad in lines[0], proc.stderr
+    assert not out.exists()  # --output is not written when another output cannot be
+
+
+def test_signals_replay_checks_its_outputs_too(tmp_path, capsys):
+    real = DATA / "real"
+    out = tmp_path / "out.log"
+    assert main(["replay", "--signals", str(real / "stanford_dev.csv.gz"), "--map", str(real / "stanford_map.toml"),
+                 "--output", str(out), "--report", "/proc/r.json"]) == 2
+    assert "--report /proc/r.json" in capsys.readouterr().err and not out.exists()
