@@ -67,6 +67,8 @@ class CanLink:
         self.faults = 0
         self._new_faults = 0
         self.send_drops = 0
+        self.down_reason: str | None = "not opened yet"  # why the bus is not open (None while it is)
+        self._last_reason: str | None = None
 
     @property
     def is_up(self) -> bool:
@@ -83,10 +85,13 @@ class CanLink:
         try:
             self._bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
+            reason = describe_open_error(self.interface, self.channel, exc)
+            self.down_reason = reason
             if required:
-                raise BusError(f"cannot open CAN interface {self.interface}:{self.channel}: {exc}") from exc
-            self._schedule_retry(f"cannot open {self.interface}:{self.channel}: {exc}")
+                raise BusError(reason) from exc
+            self._schedule_retry(reason)
             return False
+        self.down_reason = None
         self._opened_at = self._clock()
         log.info("CAN %s:%s open, filters for %d input IDs", self.interface, self.channel, len(self.filters))
         return True
@@ -181,10 +186,31 @@ class CanLink:
         self.close()
         if self._clock() - self._opened_at > HEALTHY_S:  # it had worked for a while: retry quickly
             self._backoff = self._backoff_min
-        self._schedule_retry(f"{what} on {self.interface}:{self.channel} failed: {exc}")
+        self.down_reason = f"{what} on {self.interface}:{self.channel} failed: {exc}"
+        self._schedule_retry(self.down_reason)
 
     def _schedule_retry(self, reason: str) -> None:
         self._retry_at = self._clock() + self._backoff
-        log.warning("%s; retrying in %.2f s", reason, self._backoff)
+        # the same reason again (an interface that stays away) is logged once, then only at debug level
+        level = logging.DEBUG if reason == self._last_reason else logging.WARNING
+        log.log(level, "%s; retrying in %.2f s", reason, self._backoff)
+        self._last_reason = reason
         self._backoff = min(self._backoff * 2.0, self._backoff_max)
+
+
+KERNEL_CAN_HELP = ("load it with `sudo modprobe -a can can_raw` (a real interface also needs its driver); "
+                   "to try without hardware: `sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && "
+                   "sudo ip link set up vcan0`, then --channel vcan0")
+
+
+def describe_open_error(interface: str, channel: str, exc: BaseException) -> str:
+    """One line: why interface:channel cannot be opened, with the remedy for the errors a user can fix."""
+    code = error_errno(exc)
+    where = f"cannot open CAN interface {interface}:{channel}"
+    if code == errno.EAFNOSUPPORT:
+        return (f"{where}: this kernel has no CAN support (errno 97, address family AF_CAN not supported): "
+                f"{KERNEL_CAN_HELP}")
+    if code == errno.ENODEV:
+        return f"{where}: no such network interface (errno 19): check `ip link show {channel}`"
+    return f"{where}: {exc}"
 

@@ -4,7 +4,10 @@ Deadlines are absolute, on ``time.monotonic``: cycle k is due at t0 + k * period
 accumulates. A cycle that ends after the next deadline is an overrun: the missed deadlines are counted and
 skipped. A clock jump (the monotonic clock far ahead of the schedule, e.g. after a suspend) re-anchors the
 schedule instead of replaying the missed cycles. Any exception inside a cycle (reopen, drain, step, send, fault
-bookkeeping) is logged with the frame that caused it, if any, and the loop goes on. SIGTERM/SIGINT: STOPPING=1, the learned stiffness is saved, exit 0.
+bookkeeping) is logged with the frame that caused it, if any, and the loop goes on. SIGTERM/SIGINT:
+STOPPING=1, the learned stiffness is saved, exit 0. READY=1 goes out after the first full cycle whose frames
+were sent on an open bus; until then STATUS= says why not (an interface that cannot be opened is retried for
+ever: right on a car, where it may appear later).
 """
 from __future__ import annotations
 
@@ -75,6 +78,7 @@ class Daemon:
         self._saver: threading.Thread | None = None
         self.cycles = 0
         self.full_cycles = 0
+        self.bus_cycles = 0
         self.overruns = 0
         self.clock_jumps = 0
         self.cycle_exceptions = 0
@@ -107,7 +111,7 @@ class Daemon:
                 next_deadline = now
                 next_watchdog = min(next_watchdog, now)
             self.cycle(now)
-            if not self.ready and self.full_cycles > 0:
+            if not self.ready and self.bus_cycles > 0:
                 self.ready = True
                 notifier.ready(estimator.summary())
                 log.info("ready: %s", estimator.summary())
@@ -121,6 +125,8 @@ class Daemon:
                 next_watchdog = end + watchdog_interval
             if end >= next_status:
                 summary = f"{estimator.summary()} send_drops={self.link.send_drops}"
+                if not self.ready:  # READY=1 only once a cycle's frames reached an open bus: say why not yet
+                    summary = f"not ready: {self.not_ready_reason()}; {summary}"
                 notifier.status(summary)
                 log.debug("%s", summary)
                 next_status = end + STATUS_INTERVAL_S
@@ -140,6 +146,12 @@ class Daemon:
                 self._sleep(delay)
         return self._shutdown()
 
+
+    def not_ready_reason(self) -> str:
+        """Why READY=1 has not been sent yet (for STATUS=)."""
+        if not self.link.is_up:
+            return self.link.down_reason or "CAN interface not open"
+        return "no cycle has reached the bus yet"
 
     def _failed(self, what: str, message) -> None:
         """Log an exception with the frame that caused it (the first ones in full, then every 1000th)."""
@@ -170,6 +182,7 @@ class Daemon:
         try:
             if link.send(frames):
                 estimator.status_sent()
+                self.bus_cycles += 1  # a full cycle whose frames reached the open bus
         except Exception:  # noqa: BLE001 - a driver raising something unexpected must not stop the loop
             self._failed(f"send in cycle {self.cycles - 1}", None)
         try:

@@ -374,3 +374,50 @@ def test_send_errors_are_classified_by_errno_not_by_message_text():
     car = VirtualCar(events={20: _with_failing_send({50}, down)})
     car.run(100)
     assert car.link.send_drops == 0 and car.link.faults == 1
+
+
+# ------------------------------------------------------------------ no CAN in the kernel (issue 14 item 15)
+
+def _kernel_has_can() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        return True
+    except OSError:
+        return False
+
+
+NO_CAN_MESSAGE = ("cannot open CAN interface socketcan:can0: this kernel has no CAN support (errno 97, address "
+                  "family AF_CAN not supported): load it with `sudo modprobe -a can can_raw` (a real interface "
+                  "also needs its driver); to try without hardware: `sudo modprobe vcan && sudo ip link add dev "
+                  "vcan0 type vcan && sudo ip link set up vcan0`, then --channel vcan0")
+
+
+@pytest.mark.skipif(_kernel_has_can(), reason="this kernel has CAN: errno 97 cannot happen")
+def test_a_kernel_without_can_is_explained_and_ready_is_never_claimed(tmp_path):
+    from estimator.errors import BusError
+    link = CanLink("socketcan", "can0", CODEC.input_ids)
+    with pytest.raises(BusError) as raised:
+        link.open(required=True)
+    assert str(raised.value) == NO_CAN_MESSAGE
+    sock, address = notify_socket(tmp_path)
+    cfg = config.default()
+    daemon = Daemon(cfg, Estimator(cfg), link, Notifier({"NOTIFY_SOCKET": address}))
+    assert daemon.run(max_cycles=30) == 0  # keeps retrying (right on a car), never crashes
+    notes = _datagrams(sock)
+    assert not any(n.startswith("READY=1") for n in notes), notes
+    assert notes[0].startswith(f"STATUS=not ready: {NO_CAN_MESSAGE}; mode=robust cycles=1 ")
+    assert notes[-1].startswith("STOPPING=1")
+
+
+def test_ready_only_after_a_cycle_reached_an_open_bus(tmp_path):
+    """The bus is gone at start (the first drain fails); READY=1 comes after the reconnect, not before."""
+    sock, address = notify_socket(tmp_path)
+    car = VirtualCar(environ={"NOTIFY_SOCKET": address},
+                     events={0: lambda car: car.link._bus.shutdown()})
+    records = car.run(40)
+    notes = _datagrams(sock)
+    first_sent = next(k for k, r in enumerate(records) if r.frames)
+    assert first_sent > 1  # cycles ran with the bus down (the kernel stepped) before the reconnect
+    ready = [n for n in notes if n.startswith("READY=1")]
+    assert len(ready) == 1 and f" cycles={first_sent + 1} " in ready[0], (first_sent, ready)
+    assert notes[0].startswith("STATUS=not ready: receive on virtual:virtualcar-")
