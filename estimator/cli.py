@@ -21,6 +21,7 @@ COMMANDS = {
     "demo": "demo",
     "paper": "paper",
     "bench": "bench",
+    "fleet": "fleet",
 }
 
 

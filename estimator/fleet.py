@@ -1,0 +1,792 @@
+"""Fleet replay on Dask: many drive logs through the same path as ``estimator replay``, one table out.
+
+Each log goes through :func:`estimator.replay.replay` (read with ``estimator.logio``, one jitted
+``Estimator.run_log`` pass) inside a Dask worker; there is no second implementation of the estimation. The
+worker turns the EST_* frames into a Parquet table (one row per cycle: the decoded signals of the three
+output messages and their raw 8-byte payloads) and one summary row, and writes the table atomically
+(temporary file in the same directory, fsync, rename). The summary row also travels in the Parquet file's
+metadata, so a rerun reads it back from the finished table instead of replaying the log again.
+
+A log is *complete* when its table exists and its metadata fingerprint (input size and mtime, the config,
+the downsampling, the estimator sources and DBCs) matches the run's; everything else is redone. A log that
+cannot be used (unreadable, unknown format, no frame accepted by vehicle.dbc, any exception) is one failed
+row with a one-line error and leaves no table.
+
+Layout of ``--out DIR``::
+
+    DIR/logs/<name>.parquet   one per log (name: the log's path below its input folder, '/' -> '__')
+    DIR/summary.parquet       one row per log (ok and failed), written last, atomically
+    DIR/summary.md            the same for a person
+    DIR/trends/<vehicle>.png  C_f, C_r against the log's start time, +-1 std bands (with matplotlib)
+"""
+from __future__ import annotations
+
+import fnmatch
+import hashlib
+import json
+import logging
+import math
+import os
+import socket
+import time
+import tomllib
+import uuid
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from estimator.errors import ConfigError, EstimatorError
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+META_KEY = b"estimator.fleet"
+LOG_SUFFIXES = (".log", ".candump", ".asc", ".blf", ".mf4", ".trc", ".csv")  # found in folders (+ .gz)
+EPOCH_MIN_S = 946_684_800.0  # 2000-01-01: a first timestamp above this is taken as the log's wall-clock start
+BETA_PERCENTILES = (5, 50, 95)
+
+
+# ---------------------------------------------------------------------------------------------- the jobs
+@dataclass(frozen=True)
+class LogJob:
+    """One log to run: where it is, what it is called in DIR, which vehicle and config, where its truth is."""
+
+    path: str
+    name: str  # unique within the run; the table is DIR/logs/<name>.parquet
+    vehicle: str
+    config: object | None  # estimator.config.Config; None: the row fails with ``error``
+    truth: str | None
+    error: str | None = None  # a failure known before running (no vehicle matched)
+
+
+@dataclass
+class VehicleEntry:
+    name: str
+    patterns: tuple[str, ...]
+    config_path: Path
+    config: object = None
+
+
+def load_vehicle_map(path: str | Path, mode: str | None = None) -> list[VehicleEntry]:
+    """``--vehicles MAP.toml``: one table per vehicle, first match wins::
+
+        [vehicles.car-017]
+        match = ["car-017/*", "*_car017_*"]   # globs on the log's folder names, file name or relative path
+        config = "configs/car-017.toml"       # relative to MAP.toml
+    """
+    from estimator import config as config_module
+
+    path = Path(path)
+    try:
+        with path.open("rb") as handle:
+            doc = tomllib.load(handle)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    tables = doc.get("vehicles")
+    if not isinstance(tables, dict) or not tables or set(doc) != {"vehicles"}:
+        raise ConfigError(f"{path}: expected only [vehicles.NAME] tables with match = [...] and config = \"...\"")
+    entries = []
+    for name, table in tables.items():
+        if not isinstance(table, dict) or set(table) != {"match", "config"}:
+            raise ConfigError(f"{path}: [vehicles.{name}] needs exactly the keys match and config")
+        patterns = table["match"]
+        if isinstance(patterns, str):
+            patterns = [patterns]
+        if not isinstance(patterns, list) or not patterns or not all(isinstance(p, str) and p for p in patterns):
+            raise ConfigError(f"{path}: vehicles.{name}.match: expected a glob or a list of globs")
+        if not isinstance(table["config"], str):
+            raise ConfigError(f"{path}: vehicles.{name}.config: expected a file name")
+        config_path = (path.parent / table["config"]).resolve()
+        try:
+            cfg = config_module.load(config_path)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: vehicles.{name}.config: {exc}") from exc
+        entries.append(VehicleEntry(name, tuple(patterns), config_path, cfg.with_mode(mode) if mode else cfg))
+    return entries
+
+
+def match_vehicle(entries: list[VehicleEntry], relative: str) -> VehicleEntry | None:
+    """The first entry with a glob matching the relative path, the file name or one of the folder names."""
+    parts = relative.split("/")
+    candidates = {relative, *parts, *("/".join(parts[i:]) for i in range(1, len(parts)))}
+    for entry in entries:
+        if any(fnmatch.fnmatchcase(c, pattern) for pattern in entry.patterns for c in candidates):
+            return entry
+    return None
+
+
+def _strip_log_suffix(name: str) -> str:
+    lower = name.lower()
+    if lower.endswith(".gz"):
+        name, lower = name[:-3], lower[:-3]
+    stem, dot, _ = name.rpartition(".")
+    return stem if dot else name
+
+
+def truth_for(path: Path, suffix: str | None) -> str | None:
+    """The truth file beside a log: x.log (or x.log.gz) -> x<suffix>, if it exists."""
+    if not suffix:
+        return None
+    candidate = path.with_name(_strip_log_suffix(path.name) + suffix)
+    return str(candidate) if candidate.is_file() else None
+
+
+def _is_log_name(name: str, truth_suffix: str | None) -> bool:
+    lower = name.lower()
+    if truth_suffix and lower.endswith(truth_suffix.lower()):
+        return False
+    if lower.startswith("."):
+        return False
+    if lower.endswith(".gz"):
+        lower = lower[:-3]
+    return lower.endswith(LOG_SUFFIXES)
+
+
+def discover(inputs: list[str | Path], truth_suffix: str | None = ".truth.csv") -> list[tuple[Path, str]]:
+    """(path, relative name) of every log: files as given (any suffix), folders searched for log suffixes.
+
+    The relative name of a file in a folder argument is ``<folder name>/<path below it>``; of a file
+    argument, its file name. Duplicates get ``~2``, ``~3`` ... in argument order.
+    """
+    found: list[tuple[Path, str]] = []
+    for item in inputs:
+        item = Path(item)
+        if item.is_dir():
+            base = item.resolve().name or "logs"
+            for root, dirs, files in os.walk(item):
+                dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+                for name in sorted(files):
+                    if _is_log_name(name, truth_suffix):
+                        full = Path(root) / name
+                        found.append((full, f"{base}/{full.relative_to(item).as_posix()}"))
+        elif item.exists():
+            found.append((item, item.name))
+        else:
+            raise EstimatorError(f"{item}: no such file or folder")
+    seen: dict[str, int] = {}
+    unique = []
+    for path, name in found:
+        count = seen.get(name, 0) + 1
+        seen[name] = count
+        unique.append((path, name if count == 1 else f"{name}~{count}"))
+    return unique
+
+
+def plan_jobs(inputs, *, config=None, vehicles: list[VehicleEntry] | None = None,
+              truth_suffix: str | None = ".truth.csv") -> list[LogJob]:
+    """Every log of ``inputs`` as a job, with its vehicle and config (``vehicles`` first, else ``config``)."""
+    from estimator import config as config_module
+
+    default = config if config is not None else config_module.default()
+    jobs = []
+    for path, name in discover(inputs, truth_suffix):
+        truth = truth_for(path, truth_suffix)
+        if vehicles:
+            entry = match_vehicle(vehicles, name)
+            if entry is None:
+                jobs.append(LogJob(str(path), name, "?", None, truth,
+                                   error="no [vehicles] entry of the vehicle map matches this log"))
+                continue
+            jobs.append(LogJob(str(path), name, entry.name, entry.config, truth))
+        else:
+            parent = name.split("/")[-2] if "/" in name else (path.resolve().parent.name or "-")
+            jobs.append(LogJob(str(path), name, parent, default, truth))
+    return jobs
+
+
+# ---------------------------------------------------------------------------------------------- fingerprints
+@lru_cache(maxsize=1)
+def code_digest() -> str:
+    """Digest of everything an output depends on besides the log and the config: sources and DBCs."""
+    from estimator import kernelcache
+
+    package = Path(__file__).resolve().parent
+    digest = hashlib.sha256(kernelcache.sources_digest().encode())
+    for path in [package / "replay.py", package / "logio.py", package / "fleet.py",
+                 *sorted((package / "dbc").glob("*.dbc"))]:
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def config_digest(cfg) -> str:
+    from estimator.config import _as_dict
+
+    return hashlib.sha256(json.dumps(_as_dict(cfg), sort_keys=True, default=str).encode()).hexdigest()
+
+
+def fingerprint(job: LogJob, every: int) -> dict:
+    """What a finished table must have been made from to count as complete for this run."""
+    stat = os.stat(job.path)
+    return {"version": FORMAT_VERSION, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns,
+            "config": config_digest(job.config), "every": every, "code": code_digest(),
+            "truth": _truth_stamp(job.truth), "vehicle": job.vehicle}
+
+
+def _truth_stamp(truth: str | None) -> list | None:
+    if truth is None:
+        return None
+    stat = os.stat(truth)
+    return [stat.st_size, stat.st_mtime_ns]
+
+
+def table_path(out_dir: str | Path, name: str) -> Path:
+    return Path(out_dir) / "logs" / (name.replace("/", "__") + ".parquet")
+
+
+def read_meta(path: Path) -> dict | None:
+    """The fleet metadata of a finished table, None if it is missing or not one of ours."""
+    import pyarrow.parquet as pq
+
+    try:
+        meta = pq.read_schema(path).metadata or {}
+        return json.loads(meta[META_KEY])
+    except Exception:  # noqa: BLE001 - missing, truncated or foreign: not complete
+        return None
+
+
+# ---------------------------------------------------------------------------------------------- decoding
+@lru_cache(maxsize=1)
+def output_layout() -> list[tuple[int, str, list[tuple[str, int, int, bool, float, float]]]]:
+    """(frame_id, short name, [(signal, start, length, signed, scale, offset)]) of every EST_* message."""
+    import cantools
+
+    from estimator.dbc import ESTIMATOR_DBC
+
+    layout = []
+    for message in cantools.database.load_file(str(ESTIMATOR_DBC)).messages:
+        signals = []
+        for s in message.signals:
+            if s.byte_order != "little_endian":
+                raise EstimatorError(f"{message.name}.{s.name}: only little-endian output signals are decoded")
+            signals.append((s.name, s.start, s.length, s.is_signed, float(s.scale), float(s.offset)))
+        layout.append((message.frame_id, message.name.removeprefix("EST_").lower(), signals))
+    return layout
+
+
+def decode_outputs(cycle_times: np.ndarray, out_ids: np.ndarray, out_data: np.ndarray) -> dict[str, np.ndarray]:
+    """EST_* frames (three per cycle, in the order of out_ids) -> one column per signal and per payload."""
+    cycles = cycle_times.shape[0]
+    per_cycle = out_ids.shape[0] // max(cycles, 1)
+    ids = out_ids.reshape(cycles, per_cycle)
+    frames = out_data.reshape(cycles, per_cycle, 8)
+    columns: dict[str, np.ndarray] = {"t": np.asarray(cycle_times, dtype=np.float64)}
+    for frame_id, short, signals in output_layout():
+        slot = np.flatnonzero(ids[0] == frame_id) if cycles else np.array([], dtype=np.int64)
+        if slot.size != 1 or (cycles and not np.all(ids[:, slot[0]] == frame_id)):
+            raise EstimatorError(f"EST_{short.upper()} (0x{frame_id:03X}) is not in every cycle's output")
+        payload = np.ascontiguousarray(frames[:, slot[0], :])
+        word = payload.view("<u8").reshape(cycles).astype(np.uint64)
+        for name, start, length, signed, scale, offset in signals:
+            raw = ((word >> np.uint64(start)) & np.uint64((1 << length) - 1)).astype(np.int64)
+            if signed:
+                raw = np.where(raw >= 1 << (length - 1), raw - (1 << length), raw)
+            key = f"{short}_{name.lower()}"
+            if scale == int(scale) and offset == int(offset):
+                columns[key] = raw * int(scale) + int(offset)
+            else:
+                columns[key] = raw * scale + offset
+        columns[f"{short}_payload"] = payload
+    return columns
+
+
+def _arrow_table(columns: dict[str, np.ndarray]):
+    import pyarrow as pa
+
+    arrays, names = [], []
+    for key, values in columns.items():
+        if key.endswith("_payload"):
+            arrays.append(pa.FixedSizeBinaryArray.from_buffers(
+                pa.binary(8), len(values), [None, pa.py_buffer(np.ascontiguousarray(values).tobytes())]))
+        else:
+            arrays.append(pa.array(values))
+        names.append(key)
+    return pa.Table.from_arrays(arrays, names=names)
+
+
+def write_atomically(path: Path, write) -> None:
+    """write(temp_path) then fsync and rename onto path: a reader sees the old file, the new one, or none."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
+    try:
+        write(temp)
+        with open(temp, "rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        try:
+            temp.unlink()
+        except OSError:
+            pass
+        raise
+    try:
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except OSError:
+        pass
+
+
+# ---------------------------------------------------------------------------------------------- one log
+def _one_line(exc: BaseException, path: str | None = None) -> str:
+    """One line for a failed row (the log's own path, which the row names already, taken off the front)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if path is not None and text.startswith(f"{path}: "):
+        text = text[len(path) + 2:]
+    return text if isinstance(exc, EstimatorError) else f"{type(exc).__name__}: {text}"
+
+
+class _quiet:
+    """Per-frame warnings of a bad log stay out of the worker's log: they are counted in the row."""
+
+    NAMES = ("estimator.logio", "estimator.replay")
+
+    def __enter__(self):
+        self.levels = [logging.getLogger(n).level for n in self.NAMES]
+        for name in self.NAMES:
+            logging.getLogger(name).setLevel(logging.ERROR)
+
+    def __exit__(self, *exc):
+        for name, level in zip(self.NAMES, self.levels):
+            logging.getLogger(name).setLevel(level)
+        return False
+
+
+def _frac(mask: np.ndarray) -> float | None:
+    return round(float(np.mean(mask)), 4) if mask.size else None
+
+
+def _rising_edges(masks: np.ndarray) -> int:
+    """Bits that went from 0 to 1 from one cycle to the next (inputs not yet heard at the start do not count)."""
+    masks = masks.astype(np.int64)
+    if masks.size == 0:
+        return 0
+    previous = np.concatenate((masks[:1], masks[:-1]))
+    risen = masks & ~previous
+    return int(sum(bin(int(v)).count("1") for v in risen[risen != 0]))
+
+
+def summarize(job: LogJob, result, columns: dict[str, np.ndarray], metrics_report: dict | None,
+              truth_error: str | None) -> dict:
+    """The summary row of one replayed log (final values, fractions, percentiles, counts, truth metrics)."""
+    from estimator.kernels.slots import OUT
+
+    frames = result.frames
+    outputs = result.outputs
+    last = outputs[-1]
+    counts = frames.summary()
+    status = result.status
+    beta_valid = outputs[:, OUT.BETA_VALID] > 0.5
+    beta_deg = np.degrees(outputs[beta_valid, OUT.BETA])
+    first_t = float(frames.timestamps.min()) if len(frames) else math.nan
+    if first_t >= EPOCH_MIN_S:
+        start, source = first_t, "log"
+    else:
+        start, source = os.stat(job.path).st_mtime, "file mtime"
+    row = {
+        "log": job.name, "path": job.path, "vehicle": job.vehicle, "status": "ok", "error": None,
+        "start_time": datetime.fromtimestamp(start, tz=timezone.utc).isoformat(timespec="seconds"),
+        "start_time_s": start, "start_time_source": source,
+        "mode": result.config.estimator.mode, "frames": int(counts["frames"]), "cycles": result.cycles,
+        "duration_s": round(result.cycles * result.config.period_s, 3),
+        "cf_n_per_rad": float(last[OUT.CF]), "cf_std_n_per_rad": float(last[OUT.CF_STD]),
+        "cr_n_per_rad": float(last[OUT.CR]), "cr_std_n_per_rad": float(last[OUT.CR_STD]),
+        "cf_valid_final": bool(last[OUT.CF_VALID]), "cr_valid_final": bool(last[OUT.CR_VALID]),
+        "converged_fraction": _frac(outputs[:, OUT.CONVERGED] > 0.5),
+        "cf_valid_fraction": _frac(outputs[:, OUT.CF_VALID] > 0.5),
+        "cr_valid_fraction": _frac(outputs[:, OUT.CR_VALID] > 0.5),
+        "beta_valid_fraction": _frac(beta_valid),
+    }
+    for p in BETA_PERCENTILES:
+        row[f"beta_p{p}_deg"] = round(float(np.percentile(beta_deg, p)), 4) if beta_deg.size else None
+    row["abs_beta_p99_deg"] = round(float(np.percentile(np.abs(beta_deg), 99)), 4) if beta_deg.size else None
+    row.update({
+        "e2e_errors": int(status.get("e2e_errors", 0)), "crc_errors": int(status.get("crc_errors", 0)),
+        "counter_errors": int(status.get("counter_errors", 0)),
+        "unknown_frames": int(status.get("unknown_frames", 0)),
+        "timeouts": _rising_edges(columns["status_timeout_mask"]),
+        "timeout_cycles": int(np.count_nonzero(columns["status_timeout_mask"])),
+        "overruns": int(status.get("overruns", 0)),
+        "log_problems": int(sum(counts.get(k, 0) for k in ("corrupt", "truncated", "wrong_dlc"))),
+        "frames_out_of_order": int(result.reordered),
+    })
+    m = metrics_report or {}
+    row.update({
+        "truth": job.truth, "truth_error": truth_error,
+        "beta_rms_deg": (m.get("beta") or {}).get("rms_deg"),
+        "beta_max_deg": (m.get("beta") or {}).get("max_deg"),
+        "cf_bias_pct": (m.get("cf") or {}).get("bias_pct"),
+        "cf_mean_abs_pct": (m.get("cf") or {}).get("mean_abs_pct"),
+        "cr_bias_pct": (m.get("cr") or {}).get("bias_pct"),
+        "cr_mean_abs_pct": (m.get("cr") or {}).get("mean_abs_pct"),
+    })
+    return row
+
+
+def failed_row(job: LogJob, error: str) -> dict:
+    return {"log": job.name, "path": job.path, "vehicle": job.vehicle, "status": "failed", "error": error}
+
+
+def process_log(job: LogJob, out_dir: str, every: int = 1) -> dict:
+    """Run one log (in a worker): replay it, write its table atomically, return its summary row.
+
+    Never raises for a bad log: the row then has status 'failed' and the one-line error. Timing fields:
+    wall_s (this call), estimate_s (the jitted pass), worker (host:pid).
+    """
+    started = time.perf_counter()
+    with _quiet():
+        row = _process(job, Path(out_dir), every)
+    row["wall_s"] = round(time.perf_counter() - started, 4)
+    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    return row
+
+
+def _process(job: LogJob, out_dir: Path, every: int) -> dict:
+    from estimator import metrics
+    from estimator.replay import replay
+
+    if job.error is not None or job.config is None:
+        return failed_row(job, job.error or "no config")
+    try:
+        stamp = fingerprint(job, every)
+        result = replay(job.path, job.config, output=None, truth=None, progress=False)
+        status = result.status
+        if status.get("accepted_frames", 0) == 0:
+            counts = result.frames.summary()
+            raise EstimatorError(f"no input frame accepted: {counts['frames']} frames, "
+                                 f"{status.get('unknown_frames', 0)} with IDs unknown to vehicle.dbc, "
+                                 f"{status.get('e2e_errors', 0)} rejected (wrong DBC or not this car's bus?)")
+        columns = decode_outputs(result.cycle_times, result.out_ids, result.out_data)
+        metrics_report, truth_error = None, None
+        if job.truth is not None:
+            try:
+                metrics_report = metrics.evaluate(metrics.load_truth(job.truth), result.estimates())
+            except (EstimatorError, OSError, ValueError, KeyError) as exc:
+                truth_error = _one_line(exc, job.truth)
+        row = summarize(job, result, columns, metrics_report, truth_error)
+        row["estimate_s"] = round(result.estimate_s, 4)
+        row["cycles_per_s"] = round(result.cycles / result.estimate_s, 1) if result.estimate_s > 0 else None
+        if every > 1:
+            columns = {k: v[::every] for k, v in columns.items()}
+        table = _arrow_table(columns)
+        meta = {"fingerprint": stamp, "row": row}
+        table = table.replace_schema_metadata({META_KEY: json.dumps(meta, default=_json_default).encode()})
+        import pyarrow.parquet as pq
+
+        write_atomically(table_path(out_dir, job.name), lambda temp: pq.write_table(table, temp))
+        return row
+    except Exception as exc:  # noqa: BLE001 - every bad log is one failed row, the run goes on
+        log.debug("%s failed", job.path, exc_info=True)
+        return failed_row(job, _one_line(exc, job.path))
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+# ---------------------------------------------------------------------------------------------- the run
+@dataclass
+class FleetResult:
+    rows: list[dict]
+    skipped: int  # complete from an earlier run
+    ran: int
+    wall_s: float
+    summary_s: float  # [s] writing the summary tables and the trend plots
+    paths: dict[str, Path] = field(default_factory=dict)
+    dashboard: str | None = None
+
+    @property
+    def failed(self) -> list[dict]:
+        return [r for r in self.rows if r["status"] != "ok"]
+
+
+def complete_rows(jobs: list[LogJob], out_dir: Path, every: int, force: bool) -> tuple[dict[str, dict], dict]:
+    """{name: row} of the jobs whose table is complete for this run, and {name: fingerprint} of all others."""
+    done: dict[str, dict] = {}
+    todo: dict[str, dict | None] = {}
+    for job in jobs:
+        try:
+            stamp = fingerprint(job, every) if job.config is not None else None
+        except OSError:
+            stamp = None
+        if not force and stamp is not None:
+            meta = read_meta(table_path(out_dir, job.name))
+            if meta is not None and meta.get("fingerprint") == stamp:
+                done[job.name] = dict(meta["row"], skipped=True)
+                continue
+        todo[job.name] = stamp
+    return done, todo
+
+
+def remove_stale_temporaries(out_dir: Path) -> int:
+    """Temporary tables left by a killed worker of an earlier run (never taken for complete ones)."""
+    removed = 0
+    for temp in (out_dir / "logs").glob(".*.parquet.tmp-*"):
+        try:
+            temp.unlink()
+            removed += 1
+        except OSError:
+            pass
+    return removed
+
+
+def warm_kernels(config=None) -> float:
+    """Load (or, after a source change, compile once and cache) the replay kernels in this process [s].
+
+    Done in the client before an embedded LocalCluster starts, so that its workers find numba's cache
+    fresh and load the kernels instead of each compiling them at the same time.
+    """
+    from estimator import config as config_module
+    from estimator.core import Estimator
+
+    started = time.perf_counter()
+    Estimator(config if config is not None else config_module.default()).run_log(
+        np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros((1, 8), dtype=np.uint8),
+        np.zeros(1, dtype=np.int64))
+    return time.perf_counter() - started
+
+
+class _Cluster:
+    """A Dask client: on an existing scheduler, on a given Client, or on an embedded LocalCluster."""
+
+    def __init__(self, workers: int | None, scheduler: str | None, client=None, threads_per_worker: int = 1):
+        self.client, self.cluster, self.own = client, None, client is None
+        self.workers, self.scheduler, self.threads = workers, scheduler, threads_per_worker
+
+    def __enter__(self):
+        if self.client is not None:
+            return self.client
+        from distributed import Client, LocalCluster
+
+        if self.scheduler:
+            try:
+                self.client = Client(self.scheduler, timeout="20s")
+            except (OSError, TimeoutError) as exc:
+                raise EstimatorError(f"cannot reach the Dask scheduler {self.scheduler}: {_one_line(exc)}") from exc
+        else:
+            workers = self.workers or max(1, os.cpu_count() or 1)
+            warm_kernels()
+            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=self.threads, processes=True,
+                                        dashboard_address=":0", silence_logs=logging.ERROR)
+            self.client = Client(self.cluster)
+        return self.client
+
+    def __exit__(self, *exc):
+        if self.own and self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        return False
+
+
+def dashboard_link(client) -> str | None:
+    try:
+        info = client.scheduler_info()
+        if "dashboard" not in (info.get("services") or {}):
+            return None
+        return client.dashboard_link
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | None = None,
+              workers: int | None = None, scheduler: str | None = None, client=None, force: bool = False,
+              every: int = 1, truth_suffix: str | None = ".truth.csv", progress: bool = False,
+              plots: bool = True, report=print) -> FleetResult:
+    """Run every log of ``inputs`` on Dask; write the tables, the summary and the trend plots into out_dir."""
+    if every < 1:
+        raise ConfigError("--every must be >= 1")
+    started = time.perf_counter()
+    out_dir = Path(out_dir)
+    (out_dir / "logs").mkdir(parents=True, exist_ok=True)
+    jobs = plan_jobs(inputs, config=config, vehicles=vehicles, truth_suffix=truth_suffix)
+    if not jobs:
+        raise EstimatorError("no log found in " + ", ".join(str(i) for i in inputs))
+    remove_stale_temporaries(out_dir)
+    done, todo = complete_rows(jobs, out_dir, every, force)
+    rows: dict[str, dict] = dict(done)
+    dashboard = None
+    pending = [job for job in jobs if job.name in todo]
+    if pending:
+        with _Cluster(workers, scheduler, client) as dask_client:
+            dashboard = dashboard_link(dask_client)
+            if dashboard and report:
+                report(f"Dask dashboard: {dashboard}")
+            rows.update(_run_jobs(dask_client, pending, out_dir, every, progress, len(done)))
+    ordered = [rows[job.name] for job in jobs]
+    summary_started = time.perf_counter()
+    paths = write_summary(ordered, out_dir)
+    if plots:
+        paths.update(plot_trends(ordered, out_dir))
+    summary_s = time.perf_counter() - summary_started
+    return FleetResult(rows=ordered, skipped=len(done), ran=len(pending), wall_s=time.perf_counter() - started,
+                       summary_s=summary_s, paths=paths, dashboard=dashboard)
+
+
+def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: bool,
+              skipped: int) -> dict[str, dict]:
+    from distributed import as_completed
+
+    token = uuid.uuid4().hex[:8]
+    futures = {}
+    for job in jobs:
+        key = f"estimator-fleet-{job.name}-{token}"
+        futures[client.submit(process_log, job, str(out_dir), every, key=key, pure=False, retries=0)] = job
+    rows: dict[str, dict] = {}
+    bar = _Progress(len(jobs), skipped) if progress else None
+    cycles, first = 0, time.perf_counter()
+    try:
+        for future in as_completed(futures):
+            job = futures[future]
+            try:
+                row = future.result()
+            except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker after Dask's own retries
+                row = failed_row(job, f"worker lost: {_one_line(exc)}")
+            rows[job.name] = row
+            cycles += int(row.get("cycles") or 0)
+            if bar is not None:
+                bar.update(row, cycles / max(time.perf_counter() - first, 1e-9))
+    finally:
+        if bar is not None:
+            bar.close()
+    return rows
+
+
+class _Progress:
+    """rich progress: logs done / failed / remaining and the fleet's cycles/s."""
+
+    def __init__(self, total: int, skipped: int):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.total, self.done, self.failed = total, 0, 0
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TimeElapsedColumn(), transient=False)
+        self.bar.start()
+        self.task = self.bar.add_task(self._text(0.0) + (f" ({skipped} complete from before)" if skipped else ""),
+                                      total=total)
+        self.skipped = skipped
+
+    def _text(self, rate: float) -> str:
+        return (f"logs: {self.done} done, {self.failed} failed, {self.total - self.done - self.failed} remaining,"
+                f" {rate:,.0f} cycles/s")
+
+    def update(self, row: dict, rate: float) -> None:
+        if row["status"] == "ok":
+            self.done += 1
+        else:
+            self.failed += 1
+        self.bar.update(self.task, advance=1, description=self._text(rate))
+
+    def close(self) -> None:
+        self.bar.stop()
+
+
+# ---------------------------------------------------------------------------------------------- summary
+SUMMARY_COLUMNS = (
+    "log", "vehicle", "status", "start_time", "duration_s", "cycles", "cf_n_per_rad", "cf_std_n_per_rad",
+    "cr_n_per_rad", "cr_std_n_per_rad", "converged_fraction", "cf_valid_fraction", "cr_valid_fraction",
+    "beta_valid_fraction", *(f"beta_p{p}_deg" for p in BETA_PERCENTILES), "abs_beta_p99_deg", "e2e_errors",
+    "timeouts", "overruns", "beta_rms_deg", "cf_bias_pct", "cr_bias_pct", "error")
+
+
+def summary_frame_columns(rows: list[dict]) -> list[str]:
+    keys: list[str] = []
+    for row in rows:
+        for key in row:
+            if key not in keys:
+                keys.append(key)
+    return keys
+
+
+def write_summary(rows: list[dict], out_dir: Path) -> dict[str, Path]:
+    """summary.parquet (every field of every row) and summary.md (the main columns), both atomically."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    keys = summary_frame_columns(rows)
+    data = {key: [row.get(key) for row in rows] for key in keys}
+    table = pa.table({key: pa.array(values) if any(v is not None for v in values) else pa.nulls(len(values),
+                      pa.string()) for key, values in data.items()})
+    parquet = out_dir / "summary.parquet"
+    write_atomically(parquet, lambda temp: pq.write_table(table, temp))
+    markdown = out_dir / "summary.md"
+    text = summary_markdown(rows)
+    write_atomically(markdown, lambda temp: temp.write_text(text, encoding="utf-8"))
+    return {"summary_parquet": parquet, "summary_md": markdown}
+
+
+def _cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return ""
+        return f"{value:.0f}" if abs(value) >= 1000 else f"{value:.3g}"
+    return str(value).replace("|", "\\|")
+
+
+def summary_markdown(rows: list[dict]) -> str:
+    ok = [r for r in rows if r["status"] == "ok"]
+    failed = [r for r in rows if r["status"] != "ok"]
+    lines = ["# Fleet summary", "",
+             f"{len(rows)} logs: {len(ok)} ok, {len(failed)} failed; "
+             f"{sum(int(r.get('cycles') or 0) for r in ok):,} cycles. C in N/rad per tire, β in degrees, "
+             "fractions of all cycles; truth metrics where a truth file sits beside the log.", ""]
+    header = [c for c in SUMMARY_COLUMNS if c != "error"]
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "---|" * len(header))
+    for row in ok:
+        lines.append("| " + " | ".join(_cell(row.get(c)) for c in header) + " |")
+    if failed:
+        lines += ["", "## Failed", "", "| log | vehicle | error |", "|---|---|---|"]
+        for row in failed:
+            lines.append(f"| {_cell(row['log'])} | {_cell(row.get('vehicle'))} | {_cell(row.get('error'))} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_trends(rows: list[dict], out_dir: Path) -> dict[str, Path]:
+    """One PNG per vehicle: final C_f and C_r of each log against its start time, with +-1 std bands."""
+    from estimator.plot import _pyplot
+
+    by_vehicle: dict[str, list[dict]] = {}
+    for row in rows:
+        if row["status"] == "ok":
+            by_vehicle.setdefault(row["vehicle"], []).append(row)
+    if not by_vehicle:
+        return {}
+    plt = _pyplot()
+    folder = out_dir / "trends"
+    folder.mkdir(exist_ok=True)
+    paths = {}
+    for vehicle, items in sorted(by_vehicle.items()):
+        items = sorted(items, key=lambda r: r["start_time_s"])
+        when = [datetime.fromtimestamp(r["start_time_s"], tz=timezone.utc) for r in items]
+        fig, ax = plt.subplots(figsize=(10, 4), constrained_layout=True)
+        for key, label, color in (("cf", "C_f", "tab:blue"), ("cr", "C_r", "tab:orange")):
+            value = np.array([r[f"{key}_n_per_rad"] for r in items])
+            std = np.array([r[f"{key}_std_n_per_rad"] for r in items])
+            valid = np.array([bool(r[f"{key}_valid_final"]) for r in items])
+            ax.fill_between(when, value - std, value + std, color=color, alpha=0.2, lw=0)
+            ax.plot(when, value, "-", color=color, lw=1, label=f"{label} (±1 std)")
+            ax.plot([w for w, v in zip(when, valid) if v], value[valid], "o", color=color, ms=4)
+            ax.plot([w for w, v in zip(when, valid) if not v], value[~valid], "x", color=color, ms=5)
+        ax.set_ylabel("cornering stiffness per tire [N/rad]")
+        ax.set_xlabel("log start (UTC)" + ("" if items[0]["start_time_source"] == "log" else ", from file mtime"))
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8, title="o valid at the end, x not", title_fontsize=8)
+        fig.suptitle(f"{vehicle}: final C_f, C_r per log ({len(items)} logs)")
+        safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in vehicle) or "vehicle"
+        path = folder / f"{safe}.png"
+        write_atomically(path, lambda temp: fig.savefig(temp, dpi=90, format="png"))
+        plt.close(fig)
+        paths[f"trend_{vehicle}"] = path
+    return paths

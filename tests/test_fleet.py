@@ -1,0 +1,264 @@
+"""`estimator fleet`: every log through the replay path on Dask, byte-identical EST_* payloads, failed rows for bad
+logs, reruns that skip complete tables, `--scheduler`, and a worker killed in the middle of writing a table.
+
+The corpus is four shipped firmware_sim recordings (tests/data, 4.3-8.7 s each) in two vehicle folders, and five
+logs that cannot be used. One LocalCluster with 2 worker processes serves the module.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed")
+pq = pytest.importorskip("pyarrow.parquet")
+
+from distributed.diagnostics.plugin import WorkerPlugin  # noqa: E402
+
+from estimator import cli, config, fleet, logio  # noqa: E402
+from estimator.replay import replay  # noqa: E402
+
+DATA = Path(__file__).resolve().parent / "data"
+GOOD = {"carA/lane_change_60.log": "lane_change_60", "carA/lane_change_90.log": "lane_change_90",
+        "carB/lane_change_150.log": "lane_change_150", "carB/road_change_90.log": "road_change_90"}  # below corpus/
+BAD = {
+    "carA/empty.log": "no CAN frame",
+    "carB/corrupt.log": "no CAN frame",
+    "carB/notes.blf": ".blf",
+    "carB/wrong_dbc.log": "no input frame accepted",
+}
+UNKNOWN_FORMAT = "extra/trace.xyz"  # named on the command line: a folder search would not pick it up
+OUTPUT_IDS = (0x300, 0x301, 0x302)
+PAYLOADS = {0x300: "stiffness_payload", 0x301: "sideslip_payload", 0x302: "status_payload"}
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("fleet") / "corpus"
+    for relative, stem in GOOD.items():
+        target = root / relative
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(DATA / f"{stem}.log", target)
+        if stem in ("lane_change_60", "lane_change_150"):  # truth beside two of them
+            shutil.copyfile(DATA / f"{stem}.truth.csv", target.with_name(f"{stem}.truth.csv"))
+    (root / "carA/empty.log").write_bytes(b"")
+    (root / "carB/corrupt.log").write_bytes(np.random.default_rng(7).integers(0, 256, 4000, dtype=np.uint8)
+                                            .tobytes())
+    (root / "carB/notes.blf").write_text("this is not a BLF file\n")
+    lines = (DATA / "lane_change_90.log").read_text().splitlines()[:600]  # IDs no vehicle.dbc knows
+    (root / "carB/wrong_dbc.log").write_text("".join(line.replace(" 1", " 6", 1) + "\n" for line in lines))
+    (root / UNKNOWN_FORMAT).parent.mkdir()
+    (root / UNKNOWN_FORMAT).write_text("(0.0) vcan0 123#00\n")
+    for k, relative in enumerate(sorted(GOOD)):  # start times one week apart (the trend plot's x axis)
+        stamp = 1_700_000_000 + k * 7 * 86400
+        os.utime(root / relative, (stamp, stamp))
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(corpus, tmp_path_factory) -> dict[str, dict[int, np.ndarray]]:
+    """Every good log through `estimator replay`'s function, its output log read back: id -> payloads."""
+    out = tmp_path_factory.mktemp("replay")
+    payloads = {}
+    for relative in GOOD:
+        target = out / relative.replace("/", "_")
+        replay(corpus / relative, config.default(), output=target, progress=False)
+        frames = logio.read_log(target)
+        payloads[relative] = {i: frames.data[frames.ids == i] for i in OUTPUT_IDS}
+    return payloads
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from distributed import LocalCluster
+
+    fleet.warm_kernels()
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as local:
+        yield local
+
+
+def fleet_cli(*args) -> int:
+    return cli.main(["fleet", *map(str, args), "--no-progress"])
+
+
+def rows_of(out: Path) -> dict[str, dict]:
+    """Summary rows by log name, 'corpus/' taken off the front."""
+    return {row["log"].removeprefix("corpus/"): row for row in pq.read_table(out / "summary.parquet").to_pylist()}
+
+
+def assert_tables_equal_replay(out: Path, reference) -> None:
+    for relative, expected in reference.items():
+        table = pq.read_table(fleet.table_path(out, f"corpus/{relative}")).to_pydict()
+        for frame_id, column in PAYLOADS.items():
+            got = np.frombuffer(b"".join(table[column]), dtype=np.uint8).reshape(-1, 8)
+            assert got.shape == expected[frame_id].shape, (relative, column)
+            assert np.array_equal(got, expected[frame_id]), (relative, column)
+
+
+def test_local_cluster_with_two_workers_equals_replay_byte_for_byte(corpus, reference, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert fleet_cli(corpus, corpus / UNKNOWN_FORMAT, "--out", out, "--workers", 2) == 1  # bad logs -> exit 1
+    assert_tables_equal_replay(out, reference)
+    rows = rows_of(out)
+    assert {k for k, r in rows.items() if r["status"] == "ok"} == set(GOOD)
+    for relative, needle in BAD.items():
+        assert rows[relative]["status"] == "failed" and needle in rows[relative]["error"], rows[relative]
+        assert "\n" not in rows[relative]["error"]
+        assert not fleet.table_path(out, f"corpus/{relative}").exists()
+    assert rows["trace.xyz"]["status"] == "failed" and "unknown log format" in rows["trace.xyz"]["error"]
+    assert len(rows) == len(GOOD) + len(BAD) + 1
+    assert len({row["worker"] for row in rows.values()}) == 2  # both workers took logs
+    ok = rows["carA/lane_change_60.log"]
+    assert ok["vehicle"] == "carA" and ok["cycles"] > 400 and ok["beta_rms_deg"] is not None
+    assert ok["start_time_source"] == "file mtime" and rows["carA/lane_change_90.log"]["truth"] is None
+    assert 0.0 <= ok["converged_fraction"] <= 1.0 and ok["cf_std_n_per_rad"] > 0
+    markdown = (out / "summary.md").read_text()
+    assert "## Failed" in markdown and "corpus/carB/corrupt.log" in markdown and "trace.xyz" in markdown
+    assert sorted(p.name for p in (out / "trends").glob("*.png")) == ["carA.png", "carB.png"]
+    printed = capsys.readouterr()
+    assert "4 ok, 5 failed" in printed.out and "failed: corpus/carB/wrong_dbc.log: no input frame" in printed.err
+
+
+def test_the_table_holds_the_decoded_signals_of_each_cycle(corpus, cluster, tmp_path):
+    out = tmp_path / "out"
+    assert fleet_cli(corpus / "carA", "--out", out, "--scheduler", cluster.scheduler_address, "--no-plots",
+                     "--every", 2) == 1  # carA/empty.log fails
+    table = pq.read_table(fleet.table_path(out, "carA/lane_change_60.log")).to_pydict()
+    import cantools
+
+    from estimator.dbc import ESTIMATOR_DBC
+
+    sideslip = cantools.database.load_file(str(ESTIMATOR_DBC)).get_message_by_name("EST_SIDESLIP")
+    for k in (0, 100, len(table["t"]) - 1):
+        decoded = sideslip.decode(table["sideslip_payload"][k], decode_choices=False)
+        assert table["sideslip_beta"][k] == pytest.approx(decoded["BETA"])
+        assert table["sideslip_beta_valid"][k] == decoded["BETA_VALID"]
+    assert np.allclose(np.diff(table["t"]), 0.02)  # --every 2 at 100 Hz
+    row = fleet.read_meta(fleet.table_path(out, "carA/lane_change_60.log"))["row"]
+    assert len(table["t"]) == (row["cycles"] + 1) // 2
+
+
+def test_scheduler_address_gives_the_same_results_and_a_rerun_skips_complete_logs(corpus, reference, cluster,
+                                                                                    tmp_path):
+    out = tmp_path / "out"
+    assert fleet_cli(corpus, "--out", out, "--scheduler", cluster.scheduler_address) == 1
+    assert_tables_equal_replay(out, reference)
+    first = rows_of(out)
+    stamps = {r: fleet.table_path(out, f"corpus/{r}").stat().st_mtime_ns for r in GOOD}
+    result = fleet.run_fleet([corpus], out, scheduler=cluster.scheduler_address, plots=False)
+    assert result.skipped == len(GOOD) and result.ran == len(BAD)  # only the failed logs are tried again
+    assert {r: fleet.table_path(out, f"corpus/{r}").stat().st_mtime_ns for r in GOOD} == stamps
+    again = rows_of(out)
+    for relative in GOOD:
+        assert again[relative]["skipped"] and again[relative]["cf_n_per_rad"] == first[relative]["cf_n_per_rad"]
+    forced = fleet.run_fleet([corpus], out, scheduler=cluster.scheduler_address, plots=False, force=True)
+    assert forced.skipped == 0 and forced.ran == len(GOOD) + len(BAD)
+    assert all(fleet.table_path(out, f"corpus/{r}").stat().st_mtime_ns != stamps[r] for r in GOOD)
+    assert_tables_equal_replay(out, reference)
+    os.utime(corpus / "carA/lane_change_90.log")  # a changed input is not complete any more
+    try:
+        changed = fleet.run_fleet([corpus], out, scheduler=cluster.scheduler_address, plots=False)
+        assert changed.skipped == len(GOOD) - 1 and changed.ran == len(BAD) + 1
+    finally:
+        os.utime(corpus / "carA/lane_change_90.log", (1_700_000_000 + 7 * 86400,) * 2)
+
+
+def test_vehicle_map_gives_each_folder_its_config(corpus, cluster, tmp_path):
+    def write_config(path: Path, mode: str) -> None:
+        vehicle = dataclasses.asdict(config.default().vehicle)
+        path.write_text("[vehicle]\n" + "".join(f"{k} = {float(v)!r}\n" for k, v in vehicle.items())
+                        + f'\n[estimator]\nmode = "{mode}"\n')
+
+    write_config(tmp_path / "a.toml", "robust")
+    write_config(tmp_path / "b.toml", "paper")
+    (tmp_path / "map.toml").write_text('[vehicles.alpha]\nmatch = ["carA"]\nconfig = "a.toml"\n\n'
+                                       '[vehicles.bravo]\nmatch = ["carB/lane_*"]\nconfig = "b.toml"\n')
+    out = tmp_path / "out"
+    assert fleet_cli(corpus, "--out", out, "--vehicles", tmp_path / "map.toml", "--scheduler",
+                     cluster.scheduler_address, "--no-plots") == 1
+    rows = rows_of(out)
+    assert rows["carA/lane_change_60.log"]["vehicle"] == "alpha" and rows["carA/lane_change_60.log"]["mode"] == "robust"
+    assert rows["carB/lane_change_150.log"]["vehicle"] == "bravo" and rows["carB/lane_change_150.log"]["mode"] == "paper"
+    modes = pq.read_table(fleet.table_path(out, "corpus/carB/lane_change_150.log")).column("status_mode")
+    assert set(modes.to_pylist()) == {0}  # EST_STATUS MODE 0 = paper
+    assert rows["carB/road_change_90.log"]["status"] == "failed"
+    assert "no [vehicles] entry" in rows["carB/road_change_90.log"]["error"]
+
+
+def test_bad_vehicle_map_is_a_config_error(tmp_path, corpus, capsys):
+    (tmp_path / "map.toml").write_text('[vehicles.alpha]\nmatch = ["carA"]\n')
+    assert fleet_cli(corpus, "--out", tmp_path / "out", "--vehicles", tmp_path / "map.toml") == 2
+    assert "[vehicles.alpha] needs exactly the keys match and config" in capsys.readouterr().err
+
+
+def test_an_interrupted_write_leaves_no_table_and_a_stale_temporary_is_not_complete(tmp_path):
+    target = tmp_path / "logs" / "x.parquet"
+
+    def half_then_crash(temp: Path) -> None:
+        temp.write_bytes(b"PAR1 half a table")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        fleet.write_atomically(target, half_then_crash)
+    assert not target.exists() and list(target.parent.iterdir()) == []
+    stale = target.parent / ".x.parquet.tmp-0123"  # what a SIGKILL in the middle of a write leaves
+    stale.write_bytes(b"PAR1 half")
+    assert fleet.read_meta(target) is None and fleet.read_meta(stale) is None
+    assert fleet.remove_stale_temporaries(tmp_path) == 1 and not stale.exists()
+
+
+class KillDuringWrite(WorkerPlugin):
+    """Worker plugin: the first time the worker writes the table of TARGET, it writes half of it and SIGKILLs
+    itself (a worker lost in the middle of a log). A marker file makes it happen once across restarts."""
+
+    name = "kill-during-write"
+
+    def __init__(self, target: str, marker: str):
+        self.target, self.marker = target, marker
+
+    def setup(self, worker):
+        import pyarrow.parquet as parquet
+
+        original = parquet.write_table
+        target, marker = self.target, self.marker
+
+        def write_table(table, where, *args, **kwargs):
+            if target in str(where) and not os.path.exists(marker):
+                Path(marker).write_text(str(os.getpid()))
+                Path(where).write_bytes(b"PAR1 half a table")
+                os.kill(os.getpid(), signal.SIGKILL)
+            return original(table, where, *args, **kwargs)
+
+        parquet.write_table = write_table
+
+
+def test_a_worker_killed_during_a_log_is_retried_and_the_table_is_complete(corpus, reference, cluster, tmp_path):
+    import cloudpickle
+    from distributed import Client
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    marker = tmp_path / "killed"
+    out = tmp_path / "out"
+    with Client(cluster) as client:
+        client.register_plugin(KillDuringWrite("road_change_90", str(marker)))
+        try:
+            result = fleet.run_fleet([corpus / "carB"], out, client=client, plots=False)
+        finally:
+            client.unregister_worker_plugin(KillDuringWrite.name)
+    assert marker.exists()  # a worker died writing road_change_90's table
+    killed_pid = marker.read_text()
+    rows = {r["log"]: r for r in result.rows}
+    row = rows["carB/road_change_90.log"]
+    assert row["status"] == "ok" and not row["worker"].endswith(f":{killed_pid}")
+    table = pq.read_table(fleet.table_path(out, "carB/road_change_90.log")).to_pydict()
+    got = np.frombuffer(b"".join(table["sideslip_payload"]), dtype=np.uint8).reshape(-1, 8)
+    assert np.array_equal(got, reference["carB/road_change_90.log"][0x301])
+    leftovers = [p.name for p in (out / "logs").iterdir() if "tmp-" in p.name]
+    assert len(leftovers) <= 1  # the killed attempt's half file, never taken for a table; the next run removes it
+    assert fleet.read_meta(fleet.table_path(out, "carB/road_change_90.log"))["row"]["cycles"] == row["cycles"]
