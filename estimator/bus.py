@@ -4,7 +4,9 @@ Only the input IDs of ``vehicle.dbc`` pass: on SocketCAN through kernel filters 
 traffic never wakes the process; error frames arrive separately (python-can enables CAN_RAW_ERR_FILTER). On
 other interfaces (the virtual test bus) the link applies the same rule itself: input IDs and error frames. When
 the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports the
-fault once, closes the bus and reopens it with exponential backoff until the interface is back.
+fault once, closes the bus and reopens it with exponential backoff until the interface is back. On SocketCAN the
+link reads the raw socket itself (MSG_DONTWAIT): each frame with its kernel receive timestamp and the socket's
+drop count (SO_RXQ_OVFL), shown as ``rx_drops``.
 """
 from __future__ import annotations
 
@@ -12,11 +14,12 @@ import errno
 import logging
 import math
 import socket
+import struct
 import time
 from collections.abc import Callable, Sequence
 
 import can
-from can.interfaces.socketcan.socketcan import build_can_frame
+from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_frame
 
 from estimator.errors import BusError
 
@@ -26,6 +29,55 @@ STANDARD_ID_MASK = 0x7FF
 HEALTHY_S = 1.0  # [s] a link that failed sooner after opening keeps backing off (an interface that is down)
 # send errors that mean "try again next cycle", not "the interface is gone": the transmit queue is full
 TRANSIENT_SEND_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK})
+
+
+SO_TIMESTAMPNS = 35  # asm-generic/socket.h (python-can enables it on every SocketCAN socket)
+SO_RXQ_OVFL = 40  # asm-generic/socket.h: ancillary uint32, frames the kernel dropped on this socket so far
+CANFD_MTU = 72  # sizeof(struct canfd_frame)
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+_ANCILLARY_SIZE = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)  # struct timespec + uint32
+_TIMESPEC = struct.Struct("@ll")
+_DROPS = struct.Struct("@I")
+
+
+def enable_drop_count(sock: socket.socket) -> bool:
+    """SO_RXQ_OVFL: every received frame then carries the socket's cumulative drop count; False if refused."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+        return True
+    except OSError as exc:
+        log.warning("SO_RXQ_OVFL not available (%s): kernel receive-queue drops are not counted", exc)
+        return False
+
+
+def receive_frame(sock: socket.socket) -> tuple[can.Message | None, int | None]:
+    """One frame from a raw CAN socket without blocking: (message or None, the kernel's drop count or None).
+
+    The message's timestamp is the kernel's receive time (SO_TIMESTAMPNS, CLOCK_REALTIME like time.time());
+    the drop count (SO_RXQ_OVFL) is cumulative since the socket was opened. This replaces python-can's recv on
+    SocketCAN, whose parser accepts exactly one control message (the timestamp) and so cannot take both.
+    """
+    try:
+        frame, ancillary, _flags, _address = sock.recvmsg(CANFD_MTU, _ANCILLARY_SIZE, socket.MSG_DONTWAIT)
+    except (BlockingIOError, InterruptedError):
+        return None, None
+    except OSError as error:
+        raise can.CanOperationError(f"Error receiving: {error.strerror}", error.errno) from error
+    timestamp, drops = None, None
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            seconds, nanoseconds = _TIMESPEC.unpack_from(data)
+            timestamp = seconds + nanoseconds * 1e-9
+        elif level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= _DROPS.size:
+            drops = _DROPS.unpack_from(data)[0]
+    can_id, length, fd_flags, payload = dissect_can_frame(frame)
+    extended = bool(can_id & CAN_EFF_FLAG)
+    message = can.Message(timestamp=time.time() if timestamp is None else timestamp,
+                          arbitration_id=can_id & (0x1FFFFFFF if extended else STANDARD_ID_MASK),
+                          is_extended_id=extended, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                          is_error_frame=bool(can_id & CAN_ERR_FLAG), is_fd=len(frame) == CANFD_MTU,
+                          dlc=length, data=payload, check=False)
+    return message, drops
 
 
 def error_errno(exc: BaseException) -> int | None:
@@ -67,6 +119,9 @@ class CanLink:
         self.faults = 0
         self._new_faults = 0
         self.send_drops = 0
+        self.rx_drops = 0  # frames the kernel dropped from a full receive queue (SocketCAN, SO_RXQ_OVFL)
+        self._rx_drops_base = 0
+        self._raw: socket.socket | None = None
         self.down_reason: str | None = "not opened yet"  # why the bus is not open (None while it is)
         self._last_reason: str | None = None
 
@@ -93,6 +148,9 @@ class CanLink:
             return False
         self.down_reason = None
         self._opened_at = self._clock()
+        raw = getattr(self._bus, "socket", None) if self._kernel_filters else None
+        self._raw = raw if isinstance(raw, socket.socket) and enable_drop_count(raw) else None
+        self._rx_drops_base = self.rx_drops  # a new socket counts its drops from 0
         log.info("CAN %s:%s open, filters for %d input IDs", self.interface, self.channel, len(self.filters))
         return True
 
@@ -113,9 +171,15 @@ class CanLink:
             return 0
         count = 0
         input_ids = None if self._kernel_filters else self._input_ids
+        raw = self._raw
         try:
             while count < limit:
-                message = bus.recv(0.0)
+                if raw is not None:
+                    message, drops = receive_frame(raw)
+                    if drops is not None:
+                        self._note_rx_drops(drops)
+                else:
+                    message = bus.recv(0.0)
                 if message is None:
                     break
                 count += 1
@@ -167,12 +231,22 @@ class CanLink:
             return False
         return True
 
+    def _note_rx_drops(self, drops: int) -> None:
+        total = self._rx_drops_base + drops
+        if total > self.rx_drops:
+            first = self.rx_drops == 0
+            self.rx_drops = total
+            if first or total // 1000 != (total - 1) // 1000:
+                log.warning("%s: the kernel dropped %d received frames so far (receive queue full)", self.channel,
+                            total)
+
     def take_new_faults(self) -> int:
         """Faults since the last call (the caller flags them in the status)."""
         new, self._new_faults = self._new_faults, 0
         return new
 
     def close(self) -> None:
+        self._raw = None
         if self._bus is not None:
             try:
                 self._bus.shutdown()

@@ -42,6 +42,11 @@ class CanConfig:
     interface: str = "socketcan"
     channel: str = "can0"
     bitrate: int = 500000
+    # AUTOSAR E2E Profile 2 of the input frames
+    e2e_max_delta_counter: int = 2  # MaxDeltaCounter: counter steps up to this are accepted (1 = no frame lost)
+    # DataIDList per input message ([can.e2e_data_id_lists] MESSAGE = [16 Data IDs, one per counter value]);
+    # a message not listed uses frame_id & 0xFF for every counter value
+    e2e_data_id_lists: tuple[tuple[str, tuple[int, ...]], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -216,6 +221,9 @@ def _check_section(name: str, cls: type, values: Any) -> Any:
     for key, value in values.items():
         default = known[key].default
         where = f"[{name}] {key}"
+        if name == "can" and key == "e2e_data_id_lists":
+            checked[key] = _check_data_id_lists(where, value)
+            continue
         if isinstance(default, bool) or isinstance(value, bool):
             raise ConfigError(f"{where}: expected a {type(default).__name__}, got {value!r}")
         if isinstance(default, str):
@@ -234,8 +242,30 @@ def _check_section(name: str, cls: type, values: Any) -> Any:
     return cls(**checked)
 
 
+def _check_data_id_lists(where: str, value: Any) -> tuple[tuple[str, tuple[int, ...]], ...]:
+    """{message: [16 Data IDs 0..255]} (a TOML table, or the tuple form a Config holds) -> sorted tuple form."""
+    from estimator.kernels.slots import INPUT_MESSAGES
+    if isinstance(value, tuple):
+        value = dict(value)
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected a table of message = [16 Data IDs], got {value!r}")
+    lists = []
+    for message, ids in value.items():
+        if message not in INPUT_MESSAGES:
+            raise ConfigError(f"{where}.{message}: unknown input message (expected one of: "
+                              f"{', '.join(INPUT_MESSAGES)})")
+        if not isinstance(ids, (list, tuple)) or len(ids) != 16 or not all(
+                isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= 255 for i in ids):
+            raise ConfigError(f"{where}.{message}: expected 16 Data IDs 0 .. 255 (one per counter value), "
+                              f"got {ids!r}")
+        lists.append((message, tuple(ids)))
+    return tuple(sorted(lists))
+
+
 def _check_ranges(cfg: Config) -> None:
     est, tun, veh = cfg.estimator, cfg.tuning, cfg.vehicle
+    if not 1 <= cfg.can.e2e_max_delta_counter <= 15:
+        raise ConfigError(f"[can] e2e_max_delta_counter: expected 1 .. 15, got {cfg.can.e2e_max_delta_counter!r}")
     if est.mode not in _MODES:
         raise ConfigError(f"[estimator] mode: expected one of {', '.join(_MODES)}, got {est.mode!r}")
     if not 1.0 <= est.rate_hz <= 1000.0:

@@ -65,6 +65,7 @@ class CNT(IntEnum):
     CYCLES = 13
     ACCEPTED_FRAMES = 14
     CLOCK_JUMPS = 15  # cycles whose time went backwards
+    LOST_FRAMES = 16  # frames never received, inferred from counter steps within MaxDeltaCounter (accepted)
 
 
 N_COUNTERS = len(CNT)
@@ -106,8 +107,15 @@ def _reject_unread(m, reason, track, counters, bad_limit):
 
 @njit(cache=True)
 def _ingest(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_data, id_to_input, dec_msg, dec_sig,
-            dec_scale, crc_table, timeouts, bad_limit, inputs, track, counters, values, in_range):
-    """Check and decode queued frames into inputs (values of rejected frames are never written)."""
+            dec_scale, crc_table, data_ids, max_delta_counter, timeouts, bad_limit, inputs, track, counters, values,
+            in_range):
+    """Check and decode queued frames into inputs (values of rejected frames are never written).
+
+    E2E Profile 2: the CRC's Data ID is data_ids[m, counter] (the DataIDList, one per counter value). The
+    counter may advance by 1 .. max_delta_counter beyond the unreadable frames seen since the last one
+    (AUTOSAR MaxDeltaCounter: the steps above 1 are frames lost, counted in LOST_FRAMES); a repeat or a bigger
+    jump is rejected, and the next frame resyncs from it.
+    """
     for i in range(n_frames):
         flags = frame_flags[i]
         ident = frame_id[i]
@@ -129,23 +137,27 @@ def _ingest(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_data, 
         if frame_dlc[i] != dec_msg[m, MSG.DLC]:
             _reject_unread(m, CNT.DLC_ERRORS, track, counters, bad_limit)
             continue
-        if e2e_crc(data, dec_msg[m, MSG.DATA_ID], crc_table) != data[0]:
+        counter = data[1] & 0xF
+        if e2e_crc(data, data_ids[m, counter], crc_table) != data[0]:
             _reject_unread(m, CNT.CRC_ERRORS, track, counters, bad_limit)
             continue
-        # counter: +1 per frame, counting the unreadable frames since the last one; a repeat (stuck) or any
-        # other step (jump) is rejected. Resync on the first frame after a silence longer than the timeout.
-        counter = data[1] & 0xF
+        # counter: +1 per frame, counting the unreadable frames since the last one, plus up to
+        # max_delta_counter - 1 frames lost; a repeat (stuck) or a bigger step (jump) is rejected. Resync on the
+        # first frame after a silence longer than the timeout.
         expected_ok = True
+        lost = 0
         if track[m, TRK.LAST_COUNTER] >= 0.0 and tf - track[m, TRK.LAST_RX_T] <= timeouts[m]:
-            step_expected = (1 + int(track[m, TRK.SKIPPED])) % COUNTER_MODULO
-            expected_ok = (counter - int(track[m, TRK.LAST_COUNTER])) % COUNTER_MODULO == step_expected \
-                and step_expected != 0
+            delta = (counter - int(track[m, TRK.LAST_COUNTER])) % COUNTER_MODULO
+            unexplained = (delta - int(track[m, TRK.SKIPPED])) % COUNTER_MODULO  # 1: the very next frame
+            expected_ok = delta != 0 and 1 <= unexplained <= max_delta_counter
+            lost = unexplained - 1
         track[m, TRK.LAST_COUNTER] = counter
         track[m, TRK.LAST_RX_T] = tf
         track[m, TRK.SKIPPED] = 0.0
         if not expected_ok:
             _reject(m, CNT.COUNTER_ERRORS, track, counters, bad_limit)
             continue
+        counters[CNT.LOST_FRAMES] += lost
         out_of_range = decode_values(data, m, dec_msg, dec_sig, dec_scale, values, in_range)
         rejected = False
         for s in range(dec_msg[m, MSG.N_SIGNALS]):
@@ -170,8 +182,8 @@ def _ingest(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_data, 
 
 @njit(cache=True)
 def cycle_kernel(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_data,
-                 id_to_input, dec_msg, dec_sig, dec_scale, enc_msg, enc_sig, enc_scale, crc_table,
-                 timeouts, bad_limit, params, inputs, state, outputs,
+                 id_to_input, dec_msg, dec_sig, dec_scale, enc_msg, enc_sig, enc_scale, crc_table, data_ids,
+                 max_delta_counter, timeouts, bad_limit, params, inputs, state, outputs,
                  track, counters, clock, out_counters, held_raw, sources, values, in_range, out_data):
     """One whole cycle at time t [s]: ingest frames, timeouts/validity, cycle_step, encode out_data[3, 8]."""
     n_messages = track.shape[0]
@@ -193,7 +205,8 @@ def cycle_kernel(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_d
     clock[CLK.STARTED] = 1.0
 
     _ingest(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_data, id_to_input, dec_msg, dec_sig,
-            dec_scale, crc_table, timeouts, bad_limit, inputs, track, counters, values, in_range)
+            dec_scale, crc_table, data_ids, max_delta_counter, timeouts, bad_limit, inputs, track, counters, values,
+            in_range)
 
     timeout_mask = 0
     invalid_mask = 0
@@ -227,8 +240,8 @@ def cycle_kernel(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_d
 
 @njit(cache=True)
 def log_kernel(period, timestamps, ids, dlcs, flags, data,
-               id_to_input, dec_msg, dec_sig, dec_scale, enc_msg, enc_sig, enc_scale, crc_table,
-               timeouts, bad_limit, params, inputs, state, outputs,
+               id_to_input, dec_msg, dec_sig, dec_scale, enc_msg, enc_sig, enc_scale, crc_table, data_ids,
+               max_delta_counter, timeouts, bad_limit, params, inputs, state, outputs,
                track, counters, clock, out_counters, held_raw, sources, values, in_range,
                out_t, out_ids, out_data, outputs_matrix):
     """Cycles at t0 + k * period over a time-sorted log; frames with timestamp <= t_k feed cycle k."""
@@ -245,7 +258,7 @@ def log_kernel(period, timestamps, ids, dlcs, flags, data,
         timeout_mask, invalid_mask = cycle_kernel(
             t, stop - start, timestamps[start:stop], ids[start:stop], dlcs[start:stop], flags[start:stop],
             data[start:stop], id_to_input, dec_msg, dec_sig, dec_scale, enc_msg, enc_sig, enc_scale, crc_table,
-            timeouts, bad_limit, params, inputs, state, outputs,
+            data_ids, max_delta_counter, timeouts, bad_limit, params, inputs, state, outputs,
             track, counters, clock, out_counters, held_raw, sources, values, in_range, out_data[k])
         for j in range(n_out):
             out_t[k * n_out + j] = t
@@ -253,6 +266,19 @@ def log_kernel(period, timestamps, ids, dlcs, flags, data,
         outputs_matrix[k] = outputs
         start = stop
     return timeout_mask, invalid_mask
+
+
+def e2e_data_ids(config: Config, codec: Codec) -> np.ndarray:
+    """int64[n_inputs, 16]: the E2E Profile 2 DataIDList of each input message, indexed by counter value.
+
+    [can] e2e_data_id_lists gives it per message name; a message not listed uses frame_id & 0xFF for every
+    counter value (what the shipped ECUs, firmware_sim and the logs use).
+    """
+    table = np.zeros((len(INPUT_MESSAGES), COUNTER_MODULO), dtype=np.int64)
+    lists = dict(config.can.e2e_data_id_lists)
+    for m, (name, frame_id) in enumerate(zip(INPUT_MESSAGES, codec.input_ids)):
+        table[m] = lists.get(name, (frame_id & 0xFF,) * COUNTER_MODULO)
+    return table
 
 
 kernelcache.refresh_estimator_caches()  # numba tracks only each function's own file
@@ -274,6 +300,8 @@ class Estimator:
         n_in, n_out = len(INPUT_MESSAGES), len(self.codec.output_ids)
         self._timeouts = self.codec.timeouts_s(config.estimator.timeout_factor)
         self._bad_limit = float(config.estimator.bad_frames_to_invalid)
+        self._data_ids = e2e_data_ids(config, self.codec)
+        self._max_delta_counter = int(config.can.e2e_max_delta_counter)
         self._track = np.zeros((n_in, len(TRK)))
         self._track[:, TRK.LAST_GOOD_T] = -np.inf
         self._track[:, TRK.LAST_RX_T] = -np.inf
@@ -328,6 +356,7 @@ class Estimator:
             ("codec enc_scale", c.enc_scale, np.float64, (n_out, MAX_SIGNALS, cols_scale)),
             ("codec crc_table", c.crc_table, np.uint8, (256,)),
             ("timeouts", self._timeouts, np.float64, (n_in,)),
+            ("e2e data_ids", self._data_ids, np.int64, (n_in, COUNTER_MODULO)),
             ("params", self.params, np.float64, (N_PARAMS,)),
             ("inputs", self.inputs, np.float64, (N_INPUTS,)),
             ("state", self.state, np.float64, (N_STATE,)),
@@ -352,6 +381,10 @@ class Estimator:
         if FIRST_OK_SLOT + n_in > N_INPUTS:
             raise KernelArrayError(f"inputs: {n_in} availability slots from {FIRST_OK_SLOT} exceed {N_INPUTS}")
         # the index values the kernels use to address other arrays
+        if self._data_ids.min() < 0 or self._data_ids.max() > 255:
+            raise KernelArrayError("e2e data_ids: Data IDs must be 0 .. 255")
+        if not 1 <= self._max_delta_counter < COUNTER_MODULO:
+            raise KernelArrayError(f"e2e max_delta_counter: expected 1 .. 15, got {self._max_delta_counter}")
         if c.id_to_input.min() < -1 or c.id_to_input.max() >= n_in:
             raise KernelArrayError(f"codec id_to_input: values must be -1 or 0 .. {n_in - 1}")
         for name, msg, sig, slots in (("dec", c.dec_msg, c.dec_sig, N_INPUTS), ("enc", c.enc_msg, c.enc_sig,
@@ -422,7 +455,8 @@ class Estimator:
         self._timeout_mask, self._invalid_mask = cycle_kernel(
             t, n, self._q_t, self._q_id, self._q_dlc, self._q_flags, self._q_data,
             c.id_to_input, c.dec_msg, c.dec_sig, c.dec_scale, c.enc_msg, c.enc_sig, c.enc_scale, c.crc_table,
-            self._timeouts, self._bad_limit, self.params, self.inputs, self.state, self.outputs,
+            self._data_ids, self._max_delta_counter, self._timeouts, self._bad_limit, self.params, self.inputs,
+            self.state, self.outputs,
             self._track, self._counters, self._clock, self._out_counters, self._held_raw, self._sources,
             self._values, self._in_range, self._out_data)
         self._remember_valid()
@@ -461,7 +495,8 @@ class Estimator:
         outputs_matrix = np.zeros((cycles, N_OUTPUTS))
         self._timeout_mask, self._invalid_mask = log_kernel(period, timestamps, ids, dlcs, flags, data,
                    c.id_to_input, c.dec_msg, c.dec_sig, c.dec_scale, c.enc_msg, c.enc_sig, c.enc_scale, c.crc_table,
-                   self._timeouts, self._bad_limit, self.params, self.inputs, self.state, self.outputs,
+                   self._data_ids, self._max_delta_counter, self._timeouts, self._bad_limit, self.params,
+                   self.inputs, self.state, self.outputs,
                    self._track, self._counters, self._clock, self._out_counters, self._held_raw, self._sources,
                    self._values, self._in_range, out_t, out_ids, out_data, outputs_matrix)
         self._remember_valid()

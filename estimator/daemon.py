@@ -124,7 +124,7 @@ class Daemon:
                 overruns_at_ping, cycles_at_ping = self.overruns, self.cycles
                 next_watchdog = end + watchdog_interval
             if end >= next_status:
-                summary = f"{estimator.summary()} send_drops={self.link.send_drops}"
+                summary = f"{estimator.summary()} send_drops={self.link.send_drops} rx_drops={self.link.rx_drops}"
                 if not self.ready:  # READY=1 only once a cycle's frames reached an open bus: say why not yet
                     summary = f"not ready: {self.not_ready_reason()}; {summary}"
                 notifier.status(summary)

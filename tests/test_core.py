@@ -213,3 +213,77 @@ def test_kernel_boundary_rejects_bad_arrays_at_start_up(name, make, message):
 
 def test_kernel_boundary_accepts_the_real_arrays():
     Estimator(config.default())._check_kernel_boundary()  # what every start runs; must not raise
+
+
+# ------------------------------------------------------------------ E2E Profile 2 (issue 14 item 4)
+
+def _steer_frames(estimator, counters, *, data_id_list=None, t0=0.0):
+    """One STEERING frame per cycle with the given counters (plus every other input, clean); returns the status
+    after each cycle. data_id_list: the CRC uses data_id_list[counter] instead of frame_id & 0xFF."""
+    from cantools.autosar.end_to_end import compute_profile2_crc
+    kit = InputFrames()
+    statuses = []
+    for k, counter in enumerate(counters):
+        t = t0 + 0.01 * k
+        values = cornering_values(25.0, 40.0, t)
+        for name in INPUT_NAMES:
+            if name == "STEERING":
+                if counter is None:
+                    continue
+                payload = bytearray(kit.raw_payload(name, values["STEERING"], counter))
+                if data_id_list is not None:
+                    payload[0] = compute_profile2_crc(bytes(payload), data_id_list[counter])
+                estimator.handle_frame(t, ID[name], bytes(payload))
+            else:
+                fid, data = kit.frame(name, values[name])
+                estimator.handle_frame(t, fid, data)
+        estimator.run_cycle(t)
+        statuses.append(estimator.status)
+    return statuses
+
+
+def test_one_lost_frame_costs_no_good_frame():
+    """Counter 0 1 2 _ 4 5: the 3 was lost on the bus; 4 is within MaxDeltaCounter (2) and accepted."""
+    statuses = _steer_frames(Estimator(PAPER), [0, 1, 2, None, 4, 5])
+    assert statuses[-1]["counter_errors"] == 0 and statuses[-1]["e2e_errors"] == 0
+    assert statuses[-1]["accepted_frames"] == 6 * 10 - 1  # every frame that arrived
+    assert statuses[-1]["lost_frames"] == 1
+
+
+def test_a_jump_beyond_max_delta_counter_is_rejected_then_resyncs():
+    statuses = _steer_frames(Estimator(PAPER), [0, 1, 2, 5, 6])  # 3 and 4 lost: step 3 > 2
+    assert [s["counter_errors"] for s in statuses] == [0, 0, 0, 1, 1]
+    assert statuses[-1]["lost_frames"] == 0
+    strict = PAPER.with_values("can", e2e_max_delta_counter=1)  # the old behaviour, if configured
+    statuses = _steer_frames(Estimator(strict), [0, 1, 2, None, 4, 5])
+    assert statuses[-1]["counter_errors"] == 1
+
+
+def test_a_repeated_counter_is_rejected_whatever_max_delta_counter():
+    cfg = PAPER.with_values("can", e2e_max_delta_counter=15)
+    statuses = _steer_frames(Estimator(cfg), [0, 1, 1, 2])
+    assert [s["counter_errors"] for s in statuses] == [0, 0, 1, 1]
+
+
+def test_data_id_list_per_message_one_data_id_per_counter_value():
+    ids = [(0x40 + 7 * k) & 0xFF for k in range(16)]
+    cfg = PAPER.with_values("can", e2e_data_id_lists={"STEERING": ids})
+    counters = [k % 16 for k in range(20)]
+    statuses = _steer_frames(Estimator(cfg), counters, data_id_list=ids)
+    assert statuses[-1]["crc_errors"] == 0 and statuses[-1]["accepted_frames"] == 20 * 10
+    # the same frames with the single default Data ID (frame_id & 0xFF) fail the CRC under that list
+    statuses = _steer_frames(Estimator(cfg), counters)
+    assert statuses[-1]["crc_errors"] == 20
+    # and the default configuration keeps accepting the default Data ID (existing ECUs and logs)
+    statuses = _steer_frames(Estimator(PAPER), counters)
+    assert statuses[-1]["crc_errors"] == 0 and statuses[-1]["accepted_frames"] == 20 * 10
+
+
+def test_data_id_list_config_errors_name_the_key():
+    from estimator.errors import ConfigError
+    with pytest.raises(ConfigError, match=r"^\[can\] e2e_data_id_lists.STEERING: expected 16 Data IDs 0 .. 255"):
+        config.from_dict({"can": {"e2e_data_id_lists": {"STEERING": [1, 2, 3]}}})
+    with pytest.raises(ConfigError, match=r"^\[can\] e2e_data_id_lists.NOPE: unknown input message"):
+        config.from_dict({"can": {"e2e_data_id_lists": {"NOPE": [0] * 16}}})
+    with pytest.raises(ConfigError, match=r"^\[can\] e2e_max_delta_counter: expected 1 .. 15, got 0"):
+        config.from_dict({"can": {"e2e_max_delta_counter": 0}})

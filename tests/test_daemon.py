@@ -421,3 +421,44 @@ def test_ready_only_after_a_cycle_reached_an_open_bus(tmp_path):
     ready = [n for n in notes if n.startswith("READY=1")]
     assert len(ready) == 1 and f" cycles={first_sent + 1} " in ready[0], (first_sent, ready)
     assert notes[0].startswith("STATUS=not ready: receive on virtual:virtualcar-")
+
+
+# ------------------------------------------------------------------ the native SocketCAN receive path (items 3, 4)
+
+def test_native_receive_reads_kernel_timestamps_and_counts_kernel_drops():
+    """receive_frame on a real kernel socket (UDP on loopback: this kernel has no CAN; the ancillary data,
+    SO_TIMESTAMPNS and SO_RXQ_OVFL, are the same socket-layer code): a receive queue too small for the burst
+    drops frames, and the drop count the kernel reports equals the frames that never arrived."""
+    from can.interfaces.socketcan.socketcan import build_can_frame
+    from estimator.bus import SO_TIMESTAMPNS, enable_drop_count, receive_frame
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    receiver.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    assert enable_drop_count(receiver)
+    receiver.bind(("127.0.0.1", 0))
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = 300
+    before = time.time()
+    for k in range(sent):
+        frame = can.Message(arbitration_id=0x100 + k % 16, data=bytes([k % 256] * 8), is_extended_id=False)
+        sender.sendto(build_can_frame(frame), receiver.getsockname())
+    after = time.time()
+    got, drops = [], 0
+    while True:
+        message, count = receive_frame(receiver)
+        if message is None:
+            break
+        got.append(message)
+        drops = count if count is not None else drops
+    assert drops == 0  # the frames that got in were queued before the drops: their count was 0
+    sender.sendto(build_can_frame(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False)),
+                  receiver.getsockname())
+    last, count = receive_frame(receiver)  # a frame queued after the drops carries the cumulative count
+    sender.close()
+    receiver.close()
+    assert 0 < len(got) < sent  # the queue overflowed
+    assert count == sent - len(got)
+    assert last.arbitration_id == 0x7FF and last.dlc == 0
+    assert all(before <= m.timestamp <= after for m in got)  # the kernel's receive time
+    assert [m.arbitration_id for m in got[:1]] == [0x100] and not got[0].is_extended_id
+    assert bytes(got[0].data) == bytes(8) and got[0].dlc == 8
