@@ -120,6 +120,56 @@ def replay_frames(frames: logio.FrameLog, config: Config) -> ReplayResult:
                         estimate_s=elapsed, reordered=reordered)
 
 
+@lru_cache(maxsize=1)
+def input_names() -> dict[int, str]:
+    """Frame ID -> name of every input message of dbc/vehicle.dbc."""
+    import cantools
+
+    from estimator.dbc import VEHICLE_DBC
+
+    return {m.frame_id: m.name for m in cantools.database.load_file(str(VEHICLE_DBC)).messages}
+
+
+def input_usage(result: ReplayResult) -> dict:
+    """What the estimator could use: frames on input IDs, how many it accepted, the inputs never heard."""
+    frames = result.frames
+    plain = (frames.flags & (logio.FLAG_EXTENDED | logio.FLAG_ERROR | logio.FLAG_REMOTE)) == 0
+    counts = {name: int(np.count_nonzero(plain & (frames.ids == frame_id)))
+              for frame_id, name in input_names().items()}
+    on_inputs = sum(counts.values())
+    accepted = max(0, on_inputs - int(result.status.get("e2e_errors", 0)))
+    return {"frames_on_input_ids": on_inputs, "accepted": accepted,
+            "silent": [name for name, count in counts.items() if count == 0]}
+
+
+def check_inputs(result: ReplayResult) -> dict:
+    """LogError (one line) if no input frame was accepted; a warning naming the inputs silent all through."""
+    usage = input_usage(result)
+    path = result.frames.path
+    if usage["accepted"] == 0:
+        what = (f"none of its {len(result.frames)} frames is on an input ID of vehicle.dbc"
+                if usage["frames_on_input_ids"] == 0 else
+                f"all {usage['frames_on_input_ids']} frames on input IDs were rejected "
+                f"(e2e errors {result.status.get('e2e_errors', 0)})")
+        raise LogError(f"{path}: no accepted input frame, nothing to estimate: {what}")
+    if usage["silent"]:
+        log.warning("%s: inputs silent all through (no frame): %s", path, ", ".join(usage["silent"]))
+    return usage
+
+
+def _truth_coverage(truth: dict[str, np.ndarray], result: ReplayResult, path: str) -> float:
+    """Share of the output cycles inside the truth's time span; a warning if the truth does not cover the log."""
+    t_truth = np.asarray(truth["t"], dtype=np.float64)
+    t = result.cycle_times
+    inside = (t >= t_truth[0] - 1e-9) & (t <= t_truth[-1] + 1e-9)
+    share = float(np.mean(inside)) if t.size else 0.0
+    margin = 2.0 * result.config.period_s
+    if t.size and (t_truth[0] > t[0] + margin or t_truth[-1] < t[-1] - margin):
+        log.warning("%s: the truth covers %.2f .. %.2f s, the log %.2f .. %.2f s: the metrics cover only the "
+                    "overlap (%.0f %% of the cycles)", path, t_truth[0], t_truth[-1], t[0], t[-1], 100.0 * share)
+    return share
+
+
 def build_report(result: ReplayResult, truth: dict[str, np.ndarray] | None, output: str | None) -> dict:
     """The report JSON: input, problems, run figures, final outputs and (with truth) the metrics."""
     frames = result.frames
@@ -145,8 +195,11 @@ def build_report(result: ReplayResult, truth: dict[str, np.ndarray] | None, outp
                   "cr_valid": bool(last[OUT.CR_VALID]), "beta_valid": bool(last[OUT.BETA_VALID]),
                   "converged": bool(last[OUT.CONVERGED])},
         "output": output,
+        "inputs": input_usage(result),
         "metrics": metrics.evaluate(truth, result.estimates()) if truth is not None else None,
     }
+    if truth is not None:
+        report["metrics"]["truth_coverage"] = round(_truth_coverage(truth, result, frames.path), 4)
     return report
 
 
@@ -259,6 +312,7 @@ def replay(input_path: str | Path, config: Config, *, output: str | Path | None 
             bar.update(task, completed=1.0)
             task, _ = _stage(bar, f"estimating ({len(frames):,} frames, one jitted pass)", total=None)
         result = replay_frames(frames, config)
+        check_inputs(result)
         if bar is not None:
             bar.update(task, total=1.0, completed=1.0)
         truth_data = metrics.load_truth(truth) if truth is not None else None

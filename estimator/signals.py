@@ -640,6 +640,7 @@ def replay_table(table_path: str | Path, map_path: str | Path, config, *, truth_
 
     generated = generate(table_path, map_path, config)
     result = replay.replay_frames(generated.frames, config)
+    replay.check_inputs(result)
     result.report = signals_report(result, generated, truth_column, truth_unit)
     return result
 

@@ -340,3 +340,39 @@ def test_signals_replay_checks_its_outputs_too(tmp_path, capsys):
     assert main(["replay", "--signals", str(real / "stanford_dev.csv.gz"), "--map", str(real / "stanford_map.toml"),
                  "--output", str(out), "--report", "/proc/r.json"]) == 2
     assert "--report /proc/r.json" in capsys.readouterr().err and not out.exists()
+
+
+# ---------------------------------------------------------------- a log the estimator cannot use (issue 14 item 13)
+
+def test_a_log_with_only_unknown_ids_is_one_line_and_exit_1(tmp_path):
+    lines = (DATA / "lane_change_60.log").read_text().splitlines()
+    unknown = tmp_path / "unknown.log"
+    unknown.write_text("".join(f"{a} {b} 7AA#{c.split('#')[1]}\n" for a, b, c, *_ in (l.split() for l in lines)))
+    out = tmp_path / "out.log"
+    proc = subprocess.run([sys.executable, "-m", "estimator", "replay", str(unknown), "--output", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1, (proc.returncode, proc.stdout)
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and "no accepted input frame" in err[0] and "unknown.log" in err[0], proc.stderr
+    assert not out.exists()
+
+
+def test_an_input_silent_all_through_is_named(tmp_path, caplog):
+    lines = (DATA / "lane_change_60.log").read_text().splitlines(keepends=True)
+    silent = tmp_path / "no_tire_fl.log"
+    silent.write_text("".join(l for l in lines if " 120#" not in l))
+    result = replay(silent, config.default())
+    assert "inputs silent all through (no frame): TIRE_FL" in caplog.text
+    assert result.report["inputs"]["silent"] == ["TIRE_FL"] and result.report["inputs"]["accepted"] > 0
+
+
+def test_a_truth_that_does_not_cover_the_log_is_a_warning(tmp_path, caplog):
+    rows = (DATA / "lane_change_60.truth.csv").read_text().splitlines(keepends=True)
+    short = tmp_path / "short.truth.csv"
+    short.write_text("".join(rows[: len(rows) // 2]))
+    result = replay(DATA / "lane_change_60.log", config.default(), truth=short)
+    assert "the truth covers" in caplog.text and "the metrics cover only the overlap" in caplog.text
+    assert 0.4 < result.report["metrics"]["truth_coverage"] < 0.6
+    caplog.clear()
+    full = replay(DATA / "lane_change_60.log", config.default(), truth=DATA / "lane_change_60.truth.csv")
+    assert "the truth covers" not in caplog.text and full.report["metrics"]["truth_coverage"] > 0.99
