@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from estimator.errors import ConfigError
-from estimator.kernels.slots import N_PARAMS, Mode, P
+from estimator.kernels.slots import N_PARAMS, HubSensors, Mode, P
 
 EXAMPLE_CONFIG = Path(__file__).resolve().parent / "data" / "estimator.toml"
 
@@ -60,6 +60,7 @@ class EstimatorConfig:
     state_file: str = ""  # "" -> $STATE_DIRECTORY/estimator-state.json, or no persistence if unset
     save_interval_s: float = 60.0
     prior_variance_inflation: float = 4.0  # the filters start from the restored variance x this (never saved so)
+    hub_force_sensors: str = "auto"  # auto | required | none: the lateral-force source (kernels/robust.py)
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,8 @@ class TuningConfig:
     robust_r_lat_accel_mps2: float = 0.05
     robust_tire_curvature_init: float = 0.2
     robust_tire_shape_std: float = 0.3
+    robust_q_lat_accel_bias_mps2_per_sqrt_s: float = 0.05
+    robust_p0_lat_accel_bias_mps2: float = 1.0
 
 
 # TuningConfig field -> params slot (values are SI already).
@@ -146,6 +149,8 @@ _TUNING_SLOTS: dict[str, P] = {
     "robust_r_lat_accel_mps2": P.ROBUST_R_LAT_ACCEL,
     "robust_tire_curvature_init": P.ROBUST_TIRE_CURVATURE_INIT,
     "robust_tire_shape_std": P.ROBUST_TIRE_SHAPE_STD,
+    "robust_q_lat_accel_bias_mps2_per_sqrt_s": P.ROBUST_Q_LAT_ACCEL_BIAS,
+    "robust_p0_lat_accel_bias_mps2": P.ROBUST_P0_LAT_ACCEL_BIAS,
 }
 
 _VEHICLE_SLOTS: dict[str, P] = {
@@ -161,6 +166,7 @@ _VEHICLE_SLOTS: dict[str, P] = {
 }
 
 _MODES = {m.name.lower(): m for m in Mode}
+_HUB_SENSORS = {h.name.lower(): h for h in HubSensors}
 
 
 @dataclass(frozen=True)
@@ -195,6 +201,7 @@ class Config:
         params = np.zeros(N_PARAMS, dtype=np.float64)
         params[P.MODE] = float(self.mode)
         params[P.DT] = self.period_s
+        params[P.HUB_FORCE_SENSORS] = float(_HUB_SENSORS[self.estimator.hub_force_sensors])
         for key, slot in _VEHICLE_SLOTS.items():
             params[slot] = getattr(self.vehicle, key)
         for key, slot in _TUNING_SLOTS.items():
@@ -266,6 +273,9 @@ def _check_ranges(cfg: Config) -> None:
     est, tun, veh = cfg.estimator, cfg.tuning, cfg.vehicle
     if not 1 <= cfg.can.e2e_max_delta_counter <= 15:
         raise ConfigError(f"[can] e2e_max_delta_counter: expected 1 .. 15, got {cfg.can.e2e_max_delta_counter!r}")
+    if est.hub_force_sensors not in _HUB_SENSORS:
+        raise ConfigError(f"[estimator] hub_force_sensors: expected one of {', '.join(_HUB_SENSORS)}, "
+                          f"got {est.hub_force_sensors!r}")
     if est.mode not in _MODES:
         raise ConfigError(f"[estimator] mode: expected one of {', '.join(_MODES)}, got {est.mode!r}")
     if not 1.0 <= est.rate_hz <= 1000.0:

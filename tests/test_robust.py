@@ -10,7 +10,7 @@ import pytest
 
 from estimator import config
 from estimator.kernels.robust import robust_reset, robust_restore, robust_update
-from estimator.kernels.slots import IN, N_INPUTS, N_OUTPUTS, N_STATE, OUT, P
+from estimator.kernels.slots import IN, N_INPUTS, N_OUTPUTS, N_STATE, OUT, ForceSource, P
 
 DEG = math.pi / 180.0
 
@@ -206,20 +206,37 @@ def test_tracks_a_stiffness_drop(params):
     assert np.max(np.abs(result[after, OUT.CR] / 64000.0 - 1.0)) < 0.10
 
 
-def test_invalid_front_sensors_hold_front_stiffness(params):
+def _front_hub_lost_halfway(params):
+    """A linear-car run whose front-left hub goes silent at 6 s; returns (outputs after the loss, truth after)."""
     inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
                                                 rear_stiffness=80000.0, force_noise_rel=0.015,
                                                 force_noise_abs=20.0, seed=6)
     state = np.zeros(N_STATE)
     robust_reset(params, state)
     half = np.searchsorted(truth["t"], 6.0)
-    run_filter(params, inputs[:half], outputs[:half], state)
+    before = run_filter(params, inputs[:half], outputs[:half], state)
     broken = inputs[half:].copy()
     broken[:, IN.TIRE_FL_OK] = 0.0
     broken[:, IN.FY_FL] = 0.0  # held garbage
-    result = run_filter(params, broken, outputs[half:], state)
+    return before, run_filter(params, broken, outputs[half:], state)
+
+
+def test_required_hubs_invalid_front_sensors_hold_front_stiffness():
+    params = robust_config().with_values("estimator", hub_force_sensors="required").to_params()
+    _, result = _front_hub_lost_halfway(params)
     assert np.ptp(result[:, OUT.CF]) == 0.0
     assert not result[:, OUT.CF_VALID].any()
+    assert (result[:, OUT.FRONT_SOURCE] == float(ForceSource.HELD)).all()
+
+
+def test_auto_hubs_switch_the_front_axle_to_the_hub_free_model_without_a_jump(params):
+    before, result = _front_hub_lost_halfway(params)
+    assert (before[-1, OUT.FRONT_SOURCE], before[-1, OUT.REAR_SOURCE]) == (float(ForceSource.HUBS),) * 2
+    assert (result[:, OUT.FRONT_SOURCE] == float(ForceSource.MODEL)).all()
+    assert (result[:, OUT.REAR_SOURCE] == float(ForceSource.HUBS)).all()
+    assert abs(result[0, OUT.CF] / before[-1, OUT.CF] - 1.0) < 0.05  # the switch moves no C by more than 5 %
+    assert abs(result[0, OUT.CR] / before[-1, OUT.CR] - 1.0) < 0.05
+    assert np.max(np.abs(result[:, OUT.CF] / 50000.0 - 1.0)) < 0.15  # and the model keeps it near the truth
 
 
 def test_below_min_speed_holds_and_is_invalid(params):

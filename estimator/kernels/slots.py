@@ -22,6 +22,24 @@ class Mode(IntEnum):
 
 
 @unique
+class HubSensors(IntEnum):
+    """[estimator] hub_force_sensors (params[P.HUB_FORCE_SENSORS])."""
+
+    NONE = 0  # the car has no load-sensing hubs: the hub-free model (a_y and gamma) for both axles
+    AUTO = 1  # hub forces while an axle's TIRE_* frames are valid and pass the balance check, else hub-free
+    REQUIRED = 2  # hub forces only: an axle without valid hubs holds its stiffness, invalid
+
+
+@unique
+class ForceSource(IntEnum):
+    """Lateral-force source of an axle (OUT.FRONT_SOURCE / OUT.REAR_SOURCE, EST_DIAG)."""
+
+    HELD = 0  # no usable source: the axle's stiffness holds, invalid
+    HUBS = 1  # the measured hub forces
+    MODEL = 2  # the hub-free model: the tire model checked against a_y and the yaw rate
+
+
+@unique
 class P(IntEnum):
     """Parameter slots (SI)."""
 
@@ -75,6 +93,9 @@ class P(IntEnum):
     ROBUST_R_LAT_ACCEL = 46  # [m/s^2] IMU lateral-acceleration noise std
     ROBUST_TIRE_CURVATURE_INIT = 47  # [-] initial tire-curve curvature s
     ROBUST_TIRE_SHAPE_STD = 48  # [-] initial std, and [1/sqrt(s)] random walk, of the tire-shape states s, q
+    HUB_FORCE_SENSORS = 49  # [-] HubSensors: which lateral-force source the robust filter may use
+    ROBUST_Q_LAT_ACCEL_BIAS = 50  # [m/s^2/sqrt(s)] random walk of the lateral kinematic disturbance (bank, roll, offset)
+    ROBUST_P0_LAT_ACCEL_BIAS = 51  # [m/s^2] initial std of that disturbance
 
 
 N_PARAMS = len(P)
@@ -160,12 +181,15 @@ class OUT(IntEnum):
     FX_RR = 16  # [N]
     YAW_MOMENT = 17  # [N m] M_z of (3)
     RESETS = 18  # [-] times the filter state was found non-finite and reset (count)
+    FRONT_SOURCE = 19  # [-] ForceSource of the front axle
+    REAR_SOURCE = 20  # [-] ForceSource of the rear axle
+    HUB_FAULTS = 21  # [-] bit w set: hub of wheel w (FL, FR, RL, RR) flagged by the force-balance check
 
 
 N_OUTPUTS = len(OUT)
 
 # Size of the state array. Its internal layout belongs to the kernels (kernels/state_layout.py);
 # the last ROBUST_STATE_SIZE entries are reserved for kernels/robust.py.
-N_STATE = 512
+N_STATE = 768
 ROBUST_STATE_OFFSET = 256
-ROBUST_STATE_SIZE = 256
+ROBUST_STATE_SIZE = 512

@@ -408,8 +408,10 @@ def _step(params, inputs, state, outputs):
     # every mode: published stiffness within the configured physical bounds [C_min, C_max]
     for slot in (OUT.CF, OUT.CR):
         outputs[slot] = min(max(outputs[slot], params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
-    # (51) on the raw sideslip; an invalid beta holds
-    if outputs[OUT.BETA_VALID] > 0.5 and math.isfinite(outputs[OUT.BETA_RAW]):
+    # (51) on the raw sideslip; an invalid beta holds, except in robust mode, whose BETA_RAW is the filter's own
+    # best estimate (held by the filter itself while it cannot run) with its std: a stale hold would be worse
+    tracks = outputs[OUT.BETA_VALID] > 0.5 or (mode == _ROBUST and speed_measured)
+    if tracks and math.isfinite(outputs[OUT.BETA_RAW]):
         outputs[OUT.BETA] = lowpass51(held[OUT.BETA], outputs[OUT.BETA_RAW], params[P.BETA_LPF_TIME_CONSTANT], dt)
     else:
         outputs[OUT.BETA] = held[OUT.BETA]
