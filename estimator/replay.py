@@ -63,7 +63,8 @@ class ReplayResult:
     out_ids: np.ndarray  # [3m]
     out_data: np.ndarray  # [3m, 8]
     status: dict
-    estimate_s: float  # [s] wall time of the estimation pass
+    estimate_s: float  # [s] wall time of the estimation pass (the kernel already compiled or loaded)
+    compile_s: float = 0.0  # [s] loading (numba cache) or JIT-compiling the kernel, before the pass
     reordered: int = 0  # frames that were out of time order in the file (stable-sorted before replay)
     total_s: float | None = None  # [s] wall time file to file (set by replay())
     report: dict | None = field(default=None)
@@ -81,20 +82,27 @@ class ReplayResult:
         bad = ", ".join(f"{counts[k]} {k.replace('_', ' ')}" for k in logio.PROBLEM_KINDS if counts[k])
         last = self.outputs[-1]
         rate = self.cycles / self.estimate_s if self.estimate_s > 0 else math.inf
+        invalid = [name for name, flag in (("C_f", OUT.CF_VALID), ("C_r", OUT.CR_VALID), ("beta", OUT.BETA_VALID))
+                   if not last[flag]]
         line = (f"{Path(self.frames.path).name}: {counts['frames']} frames{f' ({bad})' if bad else ''}"
                 f" -> {self.cycles} cycles ({self.cycles * self.config.period_s:.1f} s, mode "
                 f"{self.config.estimator.mode}): estimated in {self.estimate_s:.2f} s ({rate:,.0f} cycles/s)"
+                f" after {self.compile_s:.2f} s loading/compiling the kernel"
                 + (f", {self.total_s:.2f} s file to file" if self.total_s is not None else "") + "; final C_f "
-                f"{last[OUT.CF]:.0f}{'' if last[OUT.CF_VALID] else '?'} C_r {last[OUT.CR]:.0f}"
-                f"{'' if last[OUT.CR_VALID] else '?'} N/rad, beta {math.degrees(last[OUT.BETA]):.2f}"
-                f"{'' if last[OUT.BETA_VALID] else '?'} deg; e2e errors {self.status.get('e2e_errors', 0)}")
+                f"{last[OUT.CF]:.0f} C_r {last[OUT.CR]:.0f} N/rad, beta {math.degrees(last[OUT.BETA]):.2f} deg"
+                + (f" (not valid: {', '.join(invalid)})" if invalid else " (all valid)")
+                + f"; e2e errors {self.status.get('e2e_errors', 0)}")
+
+        def fmt(value, unit, digits=3):
+            return "n/a" if value is None else f"{value:.{digits}f} {unit}"
+
         if self.report and self.report.get("metrics"):
             m = self.report["metrics"]
-            line += (f"; vs truth: beta RMS {m['beta']['rms_deg']} deg, C_f bias {m['cf']['bias_pct']} %, "
-                     f"C_r bias {m['cr']['bias_pct']} %")
+            line += (f"; vs truth: beta RMS {fmt(m['beta']['rms_deg'], 'deg')}, C_f bias "
+                     f"{fmt(m['cf']['bias_pct'], '%', 2)}, C_r bias {fmt(m['cr']['bias_pct'], '%', 2)}")
         if self.report and self.report.get("real_data"):
             b = self.report["real_data"]["beta"]
-            line += f"; vs truth: beta RMSE {b['rmse_deg']:.3f} deg, max {b['max_abs_deg']:.2f} deg"
+            line += f"; vs truth: beta RMSE {fmt(b['rmse_deg'], 'deg')}, max {fmt(b['max_abs_deg'], 'deg', 2)}"
         return line
 
 
@@ -109,6 +117,10 @@ def replay_frames(frames: logio.FrameLog, config: Config) -> ReplayResult:
         reordered = int(np.count_nonzero(np.diff(timestamps) < 0.0))  # frames older than the one before
         log.warning("%s: %d frames out of time order; replaying them sorted by timestamp", frames.path, reordered)
         timestamps, ids, dlcs, data, flags = timestamps[order], ids[order], dlcs[order], data[order], flags[order]
+    started = time.perf_counter()  # load or compile the kernel on one frame first, so the pass is timed alone
+    Estimator(config).run_log(timestamps[:1], ids[:1].astype(np.int64), dlcs[:1].astype(np.int64), data[:1],
+                              core_flags(flags[:1]))
+    compile_s = time.perf_counter() - started
     estimator = Estimator(config)
     started = time.perf_counter()
     out_t, out_ids, out_data, outputs = estimator.run_log(timestamps, ids.astype(np.int64), dlcs.astype(np.int64),
@@ -117,7 +129,7 @@ def replay_frames(frames: logio.FrameLog, config: Config) -> ReplayResult:
     per_cycle = out_t.shape[0] // max(outputs.shape[0], 1)
     return ReplayResult(frames=frames, config=config, cycle_times=out_t[::per_cycle].copy(), outputs=outputs,
                         out_timestamps=out_t, out_ids=out_ids, out_data=out_data, status=estimator.status,
-                        estimate_s=elapsed, reordered=reordered)
+                        estimate_s=elapsed, compile_s=compile_s, reordered=reordered)
 
 
 @lru_cache(maxsize=1)
@@ -187,6 +199,7 @@ def build_report(result: ReplayResult, truth: dict[str, np.ndarray] | None, outp
         "cycles": result.cycles,
         "log_duration_s": round(frames.duration_s, 3),
         "estimate_s": round(result.estimate_s, 4),
+        "compile_s": round(result.compile_s, 4),
         "total_s": round(result.total_s, 4) if result.total_s is not None else None,
         "cycles_per_s": round(result.cycles / result.estimate_s, 1) if result.estimate_s > 0 else None,
         "status": result.status,

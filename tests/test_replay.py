@@ -376,3 +376,51 @@ def test_a_truth_that_does_not_cover_the_log_is_a_warning(tmp_path, caplog):
     caplog.clear()
     full = replay(DATA / "lane_change_60.log", config.default(), truth=DATA / "lane_change_60.truth.csv")
     assert "the truth covers" not in caplog.text and full.report["metrics"]["truth_coverage"] > 0.99
+
+
+# ---------------------------------------------------------------- honest figures and text (issue 14 item 16)
+
+def test_kernel_compile_is_reported_apart_from_the_throughput(monkeypatch):
+    import time as time_module
+
+    from estimator.core import Estimator
+
+    calls = []
+    original = Estimator.run_log
+
+    def first_call_compiles(self, *args, **kwargs):
+        calls.append(len(args[0]))
+        if len(calls) == 1:
+            time_module.sleep(1.0)  # what a cold JIT compile looks like from outside
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Estimator, "run_log", first_call_compiles)
+    result = replay(DATA / "lane_change_60.log", config.default())
+    assert result.compile_s >= 1.0 and result.estimate_s < 0.9, (result.compile_s, result.estimate_s)
+    assert result.report["compile_s"] >= 1.0 and result.report["estimate_s"] < 0.9
+    assert "loading/compiling the kernel" in result.summary()
+
+
+def test_the_summary_has_no_none_and_no_unexplained_question_marks(tmp_path):
+    # a truth with no excitation (no beta window: RMS is undefined) and a log without tire forces (nothing valid)
+    rows = (DATA / "lane_change_60.truth.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    flat = [header[:]]
+    for row in rows[1:]:
+        cells = row.split(",")
+        for name in ("ay_mps2", "steer_rad"):
+            cells[header.index(name)] = "0"
+        flat.append(cells)
+    truth = tmp_path / "flat.truth.csv"
+    truth.write_text("\n".join(",".join(r) for r in flat) + "\n")
+    lines = (DATA / "lane_change_60.log").read_text().splitlines(keepends=True)
+    no_tires = tmp_path / "no_tires.log"
+    no_tires.write_text("".join(l for l in lines if not any(f" {i}#" in l for i in ("120", "121", "122", "123"))))
+    result = replay(no_tires, config.default(), truth=truth)
+    line = result.summary()
+    assert result.report["metrics"]["beta"]["rms_deg"] is None  # the case that printed "beta RMS None deg"
+    assert "None" not in line and "?" not in line, line
+    last = result.outputs[-1]
+    invalid = [n for n, f in (("C_f", OUT.CF_VALID), ("C_r", OUT.CR_VALID), ("beta", OUT.BETA_VALID)) if not last[f]]
+    assert "beta RMS n/a" in line, line
+    assert (f"(not valid: {', '.join(invalid)})" if invalid else "(all valid)") in line, line
