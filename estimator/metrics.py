@@ -419,7 +419,7 @@ def _stiffness_figures(c: np.ndarray, bounds: tuple[float, float] | None) -> dic
     return out
 
 
-def real_data_metrics(est: Estimates, truth_t, truth_beta_rad, lat_accel_mps2=None, *,
+def real_data_metrics(est, truth_t, truth_beta_rad, lat_accel_mps2=None, *,
                       stiffness_bounds: tuple[float, float] | None = None,
                       settle_s: float = STIFFNESS_SETTLE_S) -> dict:
     """Accuracy on a measured run whose only truth is beta (a JSON-ready dict; units in the key names).
@@ -430,7 +430,15 @@ def real_data_metrics(est: Estimates, truth_t, truth_beta_rad, lat_accel_mps2=No
     the measured |a_y| (< 4, 4-8, > 8 m/s^2); the share of samples with BETA_VALID = 1; the share of the valid
     ones with |e| <= 3 BETA_STD. C_f, C_r: percentiles and the clamp contacts of every estimate from ``settle_s``
     after the first one (``stiffness_bounds`` = the config's clamps).
+
+    ``est`` is an :class:`Estimates`, or a replay result (anything with ``estimates()``; its config's clamps are
+    then the default ``stiffness_bounds``).
     """
+    if not isinstance(est, Estimates):
+        if stiffness_bounds is None and getattr(est, "config", None) is not None:
+            tuning = est.config.tuning
+            stiffness_bounds = (tuning.stiffness_min_n_per_rad, tuning.stiffness_max_n_per_rad)
+        est = est.estimates()
     truth_t = np.asarray(truth_t, dtype=np.float64)
     inside = (est.t >= truth_t[0] - 1e-9) & (est.t <= truth_t[-1] + 1e-9)
     if not inside.any():
@@ -445,6 +453,7 @@ def real_data_metrics(est: Estimates, truth_t, truth_beta_rad, lat_accel_mps2=No
         "stiffness": f"every published C_f, C_r from {settle_s:g} s after the first estimate; touches_clamp: within "
                      f"{CLAMP_TOLERANCE_REL:g} (relative) of [tuning] stiffness_min/max_n_per_rad"},
         "compared_s": [_round(float(t[0]), 3), _round(float(t[-1]), 3)],
+        "stiffness_settle_s": settle_s,
         "estimates_outside_truth": int((~inside).sum()),
         "beta": _beta_figures(error, valid, std)}
     bands = {}
@@ -470,17 +479,18 @@ def real_data_rows(report: dict) -> list[tuple[str, str]]:
                        f"{fmt(100 * b['valid_fraction'] if b['valid_fraction'] is not None else None, 1)} %, "
                        f"|e|<=3std {fmt(100 * b['within_3std_of_valid'] if b['within_3std_of_valid'] is not None else None, 1)} %")
 
+    settle = report.get("stiffness_settle_s", STIFFNESS_SETTLE_S)
     rows = [beta_row("beta RMSE / max |e|, all", report["beta"])]
     rows += [beta_row(f"  |a_y| {label} m/s^2", b) for label, b in report["beta_bands_lat_accel_mps2"].items()]
     for axle, label in (("cf", "C_f"), ("cr", "C_r")):
         c = report[axle]
         if not c["samples"]:
-            rows.append((f"{label} after {STIFFNESS_SETTLE_S:g} s", "no samples"))
+            rows.append((f"{label} after {settle:g} s", "no samples"))
             continue
         clamp = ("" if "touches_clamp" not in c else
                  f", {'TOUCHES' if c['touches_clamp'] else 'off'} the clamps (min {100 * c['at_min_fraction']:.1f} %,"
                  f" max {100 * c['at_max_fraction']:.1f} %)")
-        rows.append((f"{label} p5 / p50 / p95 after {STIFFNESS_SETTLE_S:g} s",
+        rows.append((f"{label} p5 / p50 / p95 after {settle:g} s",
                      f"{c['p5_n_per_rad']:.0f} / {c['p50_n_per_rad']:.0f} / {c['p95_n_per_rad']:.0f} N/rad, "
                      f"{100 * c['within_15pct_of_median']:.1f} % within 15 % of the median{clamp}"))
     return rows

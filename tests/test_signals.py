@@ -308,3 +308,14 @@ def test_first_20_s_of_the_real_run_go_through_with_zero_e2e_errors(tmp_path):
         assert ("TIRE_FL" in sent) == tires and sent["IMU"] == 2000
         assert result.report["real_data"]["beta"]["samples"] == result.cycles == 2000
         assert math.isfinite(result.report["real_data"]["beta"]["rmse_deg"])
+
+
+def test_real_data_metrics_takes_a_replay_result_directly(files):
+    from estimator.metrics import real_data_metrics
+
+    table, csv_path, map_path = files
+    result = signals.replay_table(csv_path, map_path, CFG)
+    assert result.report["real_data"] is None  # no truth column asked for
+    m = real_data_metrics(result, table["t_s"], table["beta_rad"], table["ay_mps2"], settle_s=1.0)
+    assert m["cf"]["clamp_min_n_per_rad"] == CFG.tuning.stiffness_min_n_per_rad and m["stiffness_settle_s"] == 1.0
+    assert m["beta"]["samples"] == result.cycles
