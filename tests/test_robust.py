@@ -266,12 +266,18 @@ def test_restore_sets_the_prior(params):
     np.testing.assert_allclose(result[-1, OUT.CR_STD], 4000.0, rtol=0.05)
 
 
-def test_kernel_equals_numpy_reference(params):
-    """The jitted filter equals the plain numpy twin (estimator/reference/robust.py) to 1e-9, every step."""
+@pytest.mark.parametrize("hub_force_sensors", ["auto", "required", "none"])
+def test_kernel_equals_numpy_reference(hub_force_sensors):
+    """The jitted filter equals the plain numpy twin (estimator/reference/robust.py) to 1e-9, every step.
+
+    With a front hub silent in the manoeuvre and a rear one later: auto runs the hub-free model (MODEL) on
+    that axle, required holds it (HELD), none runs both axles hub-free throughout.
+    """
     from estimator.kernels import robust as kernel
     from estimator.kernels.slots import ROBUST_STATE_OFFSET
     from estimator.reference.robust import RobustReference
 
+    params = robust_config().with_values("estimator", hub_force_sensors=hub_force_sensors).to_params()
     inputs, outputs, truth = linear_vehicle_run(
         params, speed_mps=25.0, front_stiffness=60000.0, rear_stiffness=50000.0, duration_s=14.0,
         gyro_bias=0.002, force_noise_rel=0.015, force_noise_abs=20.0, gyro_noise=0.005, steer_noise=0.001, seed=9)
@@ -281,6 +287,8 @@ def test_kernel_equals_numpy_reference(params):
         nominal = inputs[:, left].copy()
         inputs[:, left] = nominal * (1.0 - shift)
         inputs[:, right] = nominal * (1.0 + shift)
+    inputs[450:560, IN.TIRE_FL_OK] = 0.0  # a front hub goes silent while steering (its force held garbage)
+    inputs[450:560, IN.FY_FL] = 0.0
     inputs[700:760, IN.TIRE_RR_OK] = 0.0  # a rear hub drops out
     outputs[900:930, OUT.VX] = 0.5 * params[P.MIN_SPEED]  # and the car is briefly too slow
     state = np.zeros(N_STATE)
@@ -289,6 +297,7 @@ def test_kernel_equals_numpy_reference(params):
     x0 = ROBUST_STATE_OFFSET + kernel._ST_X
     s0 = ROBUST_STATE_OFFSET + kernel._ST_S
     n = kernel.N_X
+    sources = np.zeros((inputs.shape[0], 2))
     for k in range(inputs.shape[0]):
         got = outputs[k].copy()
         kernel.robust_update(params, inputs[k], state, got)
@@ -300,8 +309,15 @@ def test_kernel_equals_numpy_reference(params):
         scale = np.sqrt(np.outer(np.diag(cov_ref), np.diag(cov_ref)))  # compare correlations off the diagonal
         np.testing.assert_allclose(cov / scale, cov_ref / scale, rtol=0.0, atol=1e-9, err_msg=f"P, step {k}")
         for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.CF_VALID, OUT.CR_VALID, OUT.BETA_RAW,
-                     OUT.BETA_STD, OUT.BETA_VALID):
+                     OUT.BETA_STD, OUT.BETA_VALID, OUT.FRONT_SOURCE, OUT.REAR_SOURCE):
             np.testing.assert_allclose(got[slot], want[slot], rtol=1e-9, atol=1e-12, err_msg=f"{OUT(slot).name} {k}")
+        sources[k] = got[OUT.FRONT_SOURCE], got[OUT.REAR_SOURCE]
+    # the scenario reached the paths it is meant to compare
+    expected_front = {"auto": ForceSource.MODEL, "required": ForceSource.HELD, "none": ForceSource.MODEL}
+    assert (sources[500, 0], sources[730, 1]) == (float(expected_front[hub_force_sensors]),) * 2
+    assert (sources[915] == float(ForceSource.HELD)).all()
+    if hub_force_sensors != "none":
+        assert (sources[400] == float(ForceSource.HUBS)).all()
 
 
 def test_random_bounded_inputs_stay_finite(params, rng):

@@ -1,8 +1,14 @@
 """Plain numpy twin of kernels/robust.py (the joint DD1 filter of Mode.ROBUST), for the cross-check test.
 
 Written from the equations with matrices and numpy's QR, not from the kernel's loops: the divided
-differences (44)/(48), the a priori step (42)/(43), the gain (35)/(47)/(50), the update (34) and the
-square-root Joseph form of (40), on the state of the kernel's docstring.
+differences (44)/(48), the a priori step (42)/(43) with the diagonal process noise (45), and per scalar
+measurement the gain (35)/(47)/(50), the update (34) and the square-root Joseph form of (40), on the state
+of the kernel's docstring: x = [beta, gamma, alpha_f, alpha_r, ln C_f0, ln C_r0, gyro bias, s, q, b_y].
+
+Per axle the lateral force comes from its hubs (ForceSource.HUBS), from the tire model checked against the
+IMU a_y (MODEL, hub-free) or from nowhere (HELD, stiffness held); the IMU a_y noise and the summed hub
+force noise are measured online from first differences; a windowed NIS against its 99 % chi-square bound
+scales beta's process noise and its published std.
 """
 from __future__ import annotations
 
@@ -10,16 +16,21 @@ import math
 
 import numpy as np
 
-from estimator.kernels.slots import IN, OUT, P
+from estimator.kernels.slots import IN, OUT, P, ForceSource, HubSensors
 
 H = math.sqrt(3.0)  # interval length h of (44)/(48)
-BETA, GAMMA, ALPHA_F, ALPHA_R, LN_CF, LN_CR, BIAS, CURVATURE, LOAD_SENS = range(9)
-N = 9
+BETA, GAMMA, ALPHA_F, ALPHA_R, LN_CF, LN_CR, BIAS, CURVATURE, LOAD_SENS, LAT_BIAS = range(10)
+N = 10
+FRONT, REAR = 0, 1
 AXLE_LOAD_FLOOR = 500.0
 TIRE_LOAD_FLOOR = 100.0
-INVALID_FORCE_STD = 1.0e6
 CURVATURE_MAX = 2.0
 LOAD_SENSITIVITY_MAX = 0.9
+NOISE_WINDOW = 2.0  # [s] first-difference noise estimates
+NIS_WINDOW = 1.0  # [s] windowed NIS
+NIS_QUANTILE = 2.326  # 99 % one-sided normal quantile
+NIS_SCALE_MAX = 100.0
+HUBS, MODEL, HELD = ForceSource.HUBS, ForceSource.MODEL, ForceSource.HELD
 
 
 def tria(a: np.ndarray) -> np.ndarray:
@@ -30,8 +41,16 @@ def tria(a: np.ndarray) -> np.ndarray:
     return s * signs[np.newaxis, :]
 
 
+def tire_curve(stiffness: float, slip: float, curvature: float, axle_load: float) -> float:
+    """F = 2 C alpha (1 - s w^2), w = 2 C alpha / F_z, held at the cubic's peak w^2 = 1 / (3 s) beyond it."""
+    w = 2.0 * stiffness * slip / axle_load
+    if curvature > 0.0:
+        w = float(np.clip(w, -math.sqrt(1.0 / (3.0 * curvature)), math.sqrt(1.0 / (3.0 * curvature))))
+    return axle_load * w * (1.0 - curvature * w * w)
+
+
 class RobustReference:
-    """State x [9], square root S [9, 9] and the few remembered inputs of the robust filter."""
+    """State x [10], square root S [10, 10] and the few remembered quantities of the robust filter."""
 
     def __init__(self, params: np.ndarray):
         self.p = np.asarray(params, dtype=np.float64)
@@ -43,39 +62,92 @@ class RobustReference:
         stiff0 = p[P.ROBUST_P0_STIFFNESS_REL]
         shape0 = p[P.ROBUST_TIRE_SHAPE_STD]
         self.s = np.diag([beta0, 10.0 * p[P.DD1_R_YAW_RATE], beta0, beta0, stiff0, stiff0,
-                          p[P.ROBUST_P0_GYRO_BIAS], shape0, shape0])
-        self.prev: tuple | None = None
+                          p[P.ROBUST_P0_GYRO_BIAS], shape0, shape0, p[P.ROBUST_P0_LAT_ACCEL_BIAS]])
+        self.prev: dict | None = None
         self.since_excitation = 1.0e9
         self.axle_load = np.array([AXLE_LOAD_FLOOR, AXLE_LOAD_FLOOR])
         self.transfer2 = np.zeros(2)
+        self.delta = 0.0  # this cycle's road-wheel angle and front F_x, for the a_y observation
+        self.fx_front = 0.0
+        self.lat_noise_var = p[P.ROBUST_R_LAT_ACCEL] ** 2  # online a_y noise variance
+        self.force_noise_var = np.zeros(2)  # online summed hub force noise variance per axle
+        self.nis = 1.0
 
     # ---- model
+    def axle_forces(self, x) -> np.ndarray:
+        """Front and rear axle lateral force [N] (wheel frame) of the load-sensitive, bent tire curve."""
+        forces = np.zeros(2)
+        for axle, log_c, alpha in ((FRONT, LN_CF, ALPHA_F), (REAR, LN_CR, ALPHA_R)):
+            c = math.exp(x[log_c]) * (1.0 - x[LOAD_SENS] * self.transfer2[axle])  # C = C_0 (1 - q r^2)
+            forces[axle] = tire_curve(c, x[alpha], x[CURVATURE], self.axle_load[axle])
+        return forces
+
     def f(self, x, u, dt):
-        """(33) with midpoint inputs u = (v_x, delta, yaw accel, a_y, a_x)."""
+        """(33) with midpoint inputs u; an axle without hubs takes its force from the tire model of x."""
         p = self.p
-        vx, delta, yaw_accel, ay, ax = u
-        beta_rate = ay / vx - x[GAMMA] - x[BETA] * ax / vx
+        vx, delta, ay, ax = u["vx"], u["delta"], u["ay"], u["ax"]
+        front_body, rear = u["front_body"], u["rear"]
+        if u["front_model"] or u["rear_model"]:
+            model = self.axle_forces(x)
+            if u["front_model"]:
+                front_body = model[FRONT] * math.cos(delta) + u["fx_front"] * math.sin(delta)
+            if u["rear_model"]:
+                rear = model[REAR]
+        yaw_accel = (p[P.LF] * front_body - p[P.LR] * rear + u["yaw_moment"]) / p[P.YAW_INERTIA]  # (2)
+        lateral = ay - x[LAT_BIAS]  # the kinematics' a_y: the IMU less b_y
+        beta_rate = lateral / vx - x[GAMMA] - x[BETA] * ax / vx  # (1)/(4)
         beta_mid = x[BETA] + 0.5 * dt * beta_rate
         gamma_mid = x[GAMMA] + 0.5 * dt * yaw_accel
         alpha_f = delta - math.atan(beta_mid + p[P.LF] * gamma_mid / vx)  # (6)
         alpha_r = -math.atan(beta_mid - p[P.LR] * gamma_mid / vx)  # (7)
         lag = 1.0 - math.exp(-dt * vx / p[P.RELAXATION_LENGTH])  # (23), tau = sigma / v_x
-        out = x.copy()
-        out[BETA] = x[BETA] + dt * (ay / vx - gamma_mid - x[BETA] * ax / vx)
+        out = x.copy()  # random walks (30) keep their value
+        out[BETA] = x[BETA] + dt * (lateral / vx - gamma_mid - x[BETA] * ax / vx)
         out[GAMMA] = x[GAMMA] + dt * yaw_accel
         out[ALPHA_F] = x[ALPHA_F] + lag * (alpha_f - x[ALPHA_F])
         out[ALPHA_R] = x[ALPHA_R] + lag * (alpha_r - x[ALPHA_R])
         return out
 
-    def g(self, x):
-        """(32): gyro, front and rear axle force through the bent, load-sensitive tire curve."""
-        forces = []
-        for log_c, alpha, axle in ((LN_CF, ALPHA_F, 0), (LN_CR, ALPHA_R, 1)):
-            c = math.exp(x[log_c]) * (1.0 - x[LOAD_SENS] * self.transfer2[axle])
-            linear = 2.0 * c * x[alpha]
-            w = linear / self.axle_load[axle]
-            forces.append(linear * (1.0 - x[CURVATURE] * w * w))
-        return np.array([x[GAMMA] + x[BIAS], forces[0], forces[1]])
+    def g(self, x) -> np.ndarray:
+        """(32): gyro [rad/s], front and rear axle force [N], IMU a_y from both axles' forces [m/s^2]."""
+        forces = self.axle_forces(x)
+        ay = (forces[FRONT] * math.cos(self.delta) + self.fx_front * math.sin(self.delta) + forces[REAR]) / self.p[P.MASS]
+        return np.array([x[GAMMA] + x[BIAS], forces[FRONT], forces[REAR], ay])
+
+    def nis_scale(self) -> float:
+        p = self.p
+        samples = max(NIS_WINDOW / p[P.DT], 1.0)
+        bound = 1.0 + NIS_QUANTILE * math.sqrt(2.0 / samples)  # chi2_N / N at 99 %
+        return min(max(self.nis / bound, 1.0), NIS_SCALE_MAX)
+
+    def lat_noise(self) -> float:
+        return math.sqrt(max(self.lat_noise_var, self.p[P.ROBUST_R_LAT_ACCEL] ** 2))
+
+    def force_source(self, hubs_ok: bool) -> ForceSource:
+        sensors = HubSensors(int(self.p[P.HUB_FORCE_SENSORS]))
+        if sensors == HubSensors.NONE:
+            return MODEL
+        if hubs_ok:
+            return HUBS
+        return HELD if sensors == HubSensors.REQUIRED else MODEL
+
+    def _axle_loads(self, inputs, sources, excited):
+        """F_z per axle and r^2 = ((F_z,l - F_z,r) / F_z)^2: the hubs, or hub-free from a_x, a_y and h."""
+        p = self.p
+        mass, wheelbase, height = p[P.MASS], p[P.LF] + p[P.LR], p[P.CG_HEIGHT]
+        static = mass * p[P.GRAVITY] * np.array([p[P.LR], p[P.LF]]) / wheelbase
+        pitch = mass * inputs[IN.LONG_ACCEL] * height / wheelbase * np.array([-1.0, 1.0])  # load to the rear
+        roll = (mass * abs(inputs[IN.LAT_ACCEL]) * height / p[P.TRACK] * np.array([p[P.LR], p[P.LF]]) / wheelbase
+                if excited else np.zeros(2))
+        for axle, (left, right) in ((FRONT, (IN.FZ_FL, IN.FZ_FR)), (REAR, (IN.FZ_RL, IN.FZ_RR))):
+            if sources[axle] == HUBS:
+                zl, zr = max(inputs[left], 0.0), max(inputs[right], 0.0)
+                self.axle_load[axle] = max(inputs[left] + inputs[right], AXLE_LOAD_FLOOR)
+                ratio = min((zl - zr) / max(zl + zr, AXLE_LOAD_FLOOR), 1.0)
+                self.transfer2[axle] = ratio ** 2 if excited else 0.0
+            elif sources[axle] == MODEL:
+                self.axle_load[axle] = max(static[axle] + pitch[axle], AXLE_LOAD_FLOOR)
+                self.transfer2[axle] = min(roll[axle] / self.axle_load[axle], 1.0) ** 2
 
     # ---- one cycle
     def update(self, inputs: np.ndarray, outputs: np.ndarray) -> np.ndarray:
@@ -83,87 +155,97 @@ class RobustReference:
         p = self.p
         out = outputs.copy()
         dt = min(max(inputs[IN.DT], 0.1 * p[P.DT]), 10.0 * p[P.DT])
-        vx, delta, gyro = out[OUT.VX], out[OUT.STEER_ANGLE], inputs[IN.YAW_RATE]
-        front_ok = inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0
-        rear_ok = inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0
-        moving = (vx >= p[P.MIN_SPEED] and inputs[IN.IMU_OK] == 1.0 and inputs[IN.STEERING_OK] == 1.0)
+        vx, delta, gyro, ay = out[OUT.VX], out[OUT.STEER_ANGLE], inputs[IN.YAW_RATE], inputs[IN.LAT_ACCEL]
+        sources = (self.force_source(inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0),
+                   self.force_source(inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0))
+        moving = (vx >= p[P.MIN_SPEED] and inputs[IN.IMU_OK] == 1.0 and inputs[IN.STEERING_OK] == 1.0
+                  and math.isfinite(vx))
         if not moving:
             self.prev = None
             self.since_excitation += dt
-            return self._outputs(out, front_ok, rear_ok, False)
-        fy = np.array([inputs[IN.FY_FL] + inputs[IN.FY_FR], inputs[IN.FY_RL] + inputs[IN.FY_RR]])
+            return self._outputs(out, sources, False)
         excited = ((abs(delta) > p[P.GATE_STEER] or abs(self.x[GAMMA]) > p[P.GATE_YAW_RATE])
-                   and abs(inputs[IN.LAT_ACCEL]) > p[P.GATE_LAT_ACCEL])
-        for axle, ok, (left, right) in ((0, front_ok, (IN.FZ_FL, IN.FZ_FR)), (1, rear_ok, (IN.FZ_RL, IN.FZ_RR))):
-            if ok:
-                zl, zr = max(inputs[left], 0.0), max(inputs[right], 0.0)
-                self.axle_load[axle] = max(inputs[left] + inputs[right], AXLE_LOAD_FLOOR)
-                ratio = min((zl - zr) / max(zl + zr, AXLE_LOAD_FLOOR), 1.0)
-                self.transfer2[axle] = ratio * ratio if excited else 0.0
-        front_body = fy[0] * math.cos(delta) + (out[OUT.FX_FL] + out[OUT.FX_FR]) * math.sin(delta)
-        yaw_accel = ((p[P.LF] * front_body - p[P.LR] * fy[1] + out[OUT.YAW_MOMENT]) / p[P.YAW_INERTIA]
-                     if front_ok and rear_ok else 0.0)
-        now = (vx, delta, yaw_accel, inputs[IN.LAT_ACCEL], inputs[IN.LONG_ACCEL])
+                   and abs(ay) > p[P.GATE_LAT_ACCEL])
+        self._axle_loads(inputs, sources, excited)
+        self.delta = delta
+        self.fx_front = out[OUT.FX_FL] + out[OUT.FX_FR]
+        fy = np.array([inputs[IN.FY_FL] + inputs[IN.FY_FR], inputs[IN.FY_RL] + inputs[IN.FY_RR]])  # wheel frame
+        front_body = fy[FRONT] * math.cos(delta) + self.fx_front * math.sin(delta)
+        now = dict(vx=vx, delta=delta, ay=ay, ax=inputs[IN.LONG_ACCEL], front_body=front_body, rear=fy[REAR],
+                   yaw_moment=out[OUT.YAW_MOMENT])
         if self.prev is not None:
-            mid = tuple(0.5 * (a + b) for a, b in zip(self.prev, now))
-            self._predict(mid, dt, front_ok and rear_ok)
+            # white noise: var(first difference) = 2 sigma^2, tracked with a 2 s time constant
+            k_noise = min(dt / NOISE_WINDOW, 1.0)
+            self.lat_noise_var += k_noise * (0.5 * (ay - self.prev["ay"]) ** 2 - self.lat_noise_var)
+            for axle, key in ((FRONT, "front_body"), (REAR, "rear")):
+                if sources[axle] == HUBS:
+                    step = now[key] - self.prev[key]
+                    self.force_noise_var[axle] += k_noise * (0.5 * step ** 2 - self.force_noise_var[axle])
+            mid = {key: 0.5 * (self.prev[key] + now[key]) for key in now}
+            mid.update(front_model=sources[FRONT] != HUBS, rear_model=sources[REAR] != HUBS, fx_front=self.fx_front)
+            self._predict(mid, dt)
             self.since_excitation = 0.0 if excited else self.since_excitation + dt
-            # C learns only while the kinematics move beta: |a_y / v_x - gamma| > 1 x gyro noise
-            learn = excited and abs(mid[3] / vx - self.x[GAMMA]) > 1.0 * p[P.DD1_R_YAW_RATE]
-            self._correct(inputs, out, gyro, fy, front_ok, rear_ok, learn and front_ok, learn and rear_ok)
+            # C learns only while the kinematics move beta: |(a_y - b_y) / v_x - gamma| > 1 x gyro noise
+            learn = excited and abs((mid["ay"] - self.x[LAT_BIAS]) / vx - self.x[GAMMA]) > 1.0 * p[P.DD1_R_YAW_RATE]
+            self._correct(inputs, out, gyro, fy, sources, learn and sources[FRONT] != HELD,
+                          learn and sources[REAR] != HELD, dt)
         else:
             self.x[GAMMA] = gyro - self.x[BIAS]
         self.prev = now
-        return self._outputs(out, front_ok, rear_ok, True)
+        return self._outputs(out, sources, True)
 
-    def _predict(self, u, dt, forces_ok):
+    def _predict(self, u, dt):
         p = self.p
         sxx = np.column_stack([(self.f(self.x + H * self.s[:, j], u, dt) - self.f(self.x - H * self.s[:, j], u, dt))
                                / (2.0 * H) for j in range(N)])  # (44)
         self.x = self.f(self.x, u, dt)  # (42)
         prior_var = np.sum(sxx ** 2, axis=1)
-        vx, ay = u[0], u[3]
-        mass = p[P.MASS]
-        axle_noise = math.sqrt(2.0) * p[P.ROBUST_R_FORCE_ABS] + p[P.ROBUST_R_FORCE_REL] * abs(ay) * mass * 0.5
+        vx, ay = u["vx"], u["ay"]
+        axle_noise = math.sqrt(2.0) * p[P.ROBUST_R_FORCE_ABS] + p[P.ROBUST_R_FORCE_REL] * abs(ay) * p[P.MASS] * 0.5
         q = np.zeros(N)
-        q[BETA] = math.sqrt(p[P.ROBUST_Q_BETA] ** 2 * dt + (dt * p[P.ROBUST_R_LAT_ACCEL] / vx) ** 2)
-        q[GAMMA] = (dt * math.hypot(p[P.LF], p[P.LR]) * axle_noise / p[P.YAW_INERTIA] if forces_ok
-                    else p[P.DD1_Q_YAW_RATE] * math.sqrt(dt))
+        q[BETA] = math.sqrt(p[P.ROBUST_Q_BETA] ** 2 * dt * self.nis_scale() + (dt * self.lat_noise() / vx) ** 2)
+        q[GAMMA] = (p[P.DD1_Q_YAW_RATE] * math.sqrt(dt) if (u["front_model"] or u["rear_model"])
+                    else dt * math.hypot(p[P.LF], p[P.LR]) * axle_noise / p[P.YAW_INERTIA])
         q[ALPHA_F] = (1.0 - math.exp(-dt * vx / p[P.RELAXATION_LENGTH])) * p[P.ROBUST_R_STEER]
         walk = {LN_CF: (p[P.ROBUST_Q_STIFFNESS_REL], p[P.ROBUST_P0_STIFFNESS_REL]),
                 LN_CR: (p[P.ROBUST_Q_STIFFNESS_REL], p[P.ROBUST_P0_STIFFNESS_REL]),
                 CURVATURE: (p[P.ROBUST_TIRE_SHAPE_STD], p[P.ROBUST_TIRE_SHAPE_STD]),
-                LOAD_SENS: (p[P.ROBUST_TIRE_SHAPE_STD], p[P.ROBUST_TIRE_SHAPE_STD])}
+                LOAD_SENS: (p[P.ROBUST_TIRE_SHAPE_STD], p[P.ROBUST_TIRE_SHAPE_STD]),
+                LAT_BIAS: (p[P.ROBUST_Q_LAT_ACCEL_BIAS], p[P.ROBUST_P0_LAT_ACCEL_BIAS])}
         for i, (density, cap) in walk.items():  # random walks that stop at their initial std
             q[i] = math.sqrt(min(density ** 2 * dt, max(cap ** 2 - prior_var[i], 0.0)))
         q[BIAS] = p[P.ROBUST_Q_GYRO_BIAS] * math.sqrt(dt)
         self.s = tria(np.hstack([sxx, np.diag(q)]))  # (43), (45)
 
-    def _force_std(self, inputs, outputs, predicted, names):
-        p = self.p
-        fl, fr, zl, zr, xl, xr = names
-        tire = p[P.ROBUST_R_FORCE_REL] * 0.5 * abs(predicted) + p[P.ROBUST_R_FORCE_ABS]
-        use = max(math.hypot(inputs[fl], outputs[xl]) / (p[P.FRICTION_COEFFICIENT] * max(inputs[zl], TIRE_LOAD_FLOOR)),
-                  math.hypot(inputs[fr], outputs[xr]) / (p[P.FRICTION_COEFFICIENT] * max(inputs[zr], TIRE_LOAD_FLOOR)))
-        return math.sqrt(2.0) * tire * (1.0 + (use / p[P.ROBUST_FRICTION_UTILISATION]) ** 4)
+    def _utilisation_inflation(self, use):
+        return 1.0 + (use / self.p[P.ROBUST_FRICTION_UTILISATION]) ** 4  # (25)
 
-    def _correct(self, inputs, outputs, gyro, fy, front_ok, rear_ok, gate_front, gate_rear):
+    def _force_std(self, inputs, outputs, axle, predicted):
+        """Summed hub force std [N]: max(two tires' model noise, the online estimate), inflated near mu."""
         p = self.p
-        y_bar = self.g(self.x)  # (46)
-        std = np.array([
-            p[P.DD1_R_YAW_RATE],
-            self._force_std(inputs, outputs, y_bar[1], (IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR))
-            if front_ok
-            else INVALID_FORCE_STD,
-            self._force_std(inputs, outputs, y_bar[2], (IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR))
-            if rear_ok
-            else INVALID_FORCE_STD])
-        nu = np.array([gyro - y_bar[0], fy[0] - y_bar[1] if front_ok else 0.0, fy[1] - y_bar[2] if rear_ok else 0.0])
-        syx = np.column_stack([(self.g(self.x + H * self.s[:, j]) - self.g(self.x - H * self.s[:, j])) / (2.0 * H)
-                               for j in range(N)])  # (48)
-        py = syx @ syx.T + np.diag(std ** 2)  # (47)
-        pxy = self.s @ syx.T  # (50)
-        k = pxy @ np.linalg.inv(py)  # (35)
+        fl, fr, zl, zr, xl, xr = ((IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR) if axle == FRONT
+                                  else (IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR))
+        tire = p[P.ROBUST_R_FORCE_REL] * 0.5 * abs(predicted) + p[P.ROBUST_R_FORCE_ABS]
+        mu = p[P.FRICTION_COEFFICIENT]
+        use = max(math.hypot(inputs[fl], outputs[xl]) / (mu * max(inputs[zl], TIRE_LOAD_FLOOR)),
+                  math.hypot(inputs[fr], outputs[xr]) / (mu * max(inputs[zr], TIRE_LOAD_FLOOR)))
+        return math.sqrt(max(2.0 * tire ** 2, self.force_noise_var[axle])) * self._utilisation_inflation(use)
+
+    def _lat_accel_std(self, outputs, predicted):
+        """IMU a_y std [m/s^2] against the tire model: sensor noise (+) relative model error, inflated near mu."""
+        p = self.p
+        forces = self.axle_forces(self.x)
+        fx = np.array([outputs[OUT.FX_FL] + outputs[OUT.FX_FR], outputs[OUT.FX_RL] + outputs[OUT.FX_RR]])
+        use = np.max(np.hypot(forces, fx) / (p[P.FRICTION_COEFFICIENT] * self.axle_load))
+        return math.hypot(self.lat_noise(), p[P.ROBUST_R_FORCE_REL] * abs(predicted)) * self._utilisation_inflation(use)
+
+    def _scalar_update(self, row, measured, std, gate_front, gate_rear):
+        """(46)-(50), (34), (35), (40) for one row of g, gated gain; returns nu^2 / P_y."""
+        nu = measured - self.g(self.x)[row]  # (46)
+        syx = np.array([(self.g(self.x + H * self.s[:, j])[row] - self.g(self.x - H * self.s[:, j])[row]) / (2.0 * H)
+                        for j in range(N)])  # (48), a row vector
+        py = syx @ syx + std ** 2  # (47)
+        k = self.s @ syx / py  # (50), (35)
         if not gate_front:
             k[LN_CF] = 0.0
         if not gate_rear:
@@ -171,21 +253,36 @@ class RobustReference:
         if not (gate_front and gate_rear):
             k[CURVATURE] = 0.0
             k[LOAD_SENS] = 0.0
-        self.x = self.x + k @ nu  # (34)
+        self.x = self.x + k * nu  # (34)
+        self.s = tria(np.hstack([self.s - np.outer(k, syx), std * k[:, np.newaxis]]))  # (40), Joseph form
+        return nu ** 2 / py
+
+    def _correct(self, inputs, outputs, gyro, fy, sources, gate_front, gate_rear, dt):
+        p = self.p
+        self._scalar_update(0, gyro, p[P.DD1_R_YAW_RATE], gate_front, gate_rear)
+        nis = []
+        for axle in (FRONT, REAR):
+            if sources[axle] == HUBS:
+                std = self._force_std(inputs, outputs, axle, self.g(self.x)[1 + axle])
+                nis.append(self._scalar_update(1 + axle, fy[axle], std, gate_front, gate_rear))
+        if MODEL in sources:
+            std = self._lat_accel_std(outputs, self.g(self.x)[3])
+            nis.append(self._scalar_update(3, inputs[IN.LAT_ACCEL], std, gate_front, gate_rear))
+        if nis:
+            self.nis += min(dt / NIS_WINDOW, 1.0) * (np.mean(nis) - self.nis)
         self.x[LN_CF] = min(max(self.x[LN_CF], math.log(p[P.STIFFNESS_MIN])), math.log(p[P.STIFFNESS_MAX]))
         self.x[LN_CR] = min(max(self.x[LN_CR], math.log(p[P.STIFFNESS_MIN])), math.log(p[P.STIFFNESS_MAX]))
         self.x[CURVATURE] = min(max(self.x[CURVATURE], 0.0), CURVATURE_MAX)
         self.x[LOAD_SENS] = min(max(self.x[LOAD_SENS], 0.0), LOAD_SENSITIVITY_MAX)
-        self.s = tria(np.hstack([self.s - k @ syx, k * std[np.newaxis, :]]))  # (40), Joseph form
 
     def covariance(self) -> np.ndarray:
         return self.s @ self.s.T
 
-    def _outputs(self, out, front_ok, rear_ok, moving):
+    def _outputs(self, out, sources, moving):
         p = self.p
         cov = self.covariance()
-        for axle, log_c, c_slot, std_slot, valid_slot, ok in ((0, LN_CF, OUT.CF, OUT.CF_STD, OUT.CF_VALID, front_ok),
-                                                              (1, LN_CR, OUT.CR, OUT.CR_STD, OUT.CR_VALID, rear_ok)):
+        for axle, log_c, c_slot, std_slot, valid_slot in ((FRONT, LN_CF, OUT.CF, OUT.CF_STD, OUT.CF_VALID),
+                                                          (REAR, LN_CR, OUT.CR, OUT.CR_STD, OUT.CR_VALID)):
             r2 = self.transfer2[axle]
             value = math.exp(self.x[log_c]) * (1.0 - self.x[LOAD_SENS] * r2)
             grad = np.zeros(N)
@@ -194,9 +291,12 @@ class RobustReference:
             rel_std = math.sqrt(max(grad @ cov @ grad, 0.0))
             out[c_slot] = value
             out[std_slot] = value * rel_std
-            out[valid_slot] = float(moving and ok and self.since_excitation <= p[P.VALID_EXCITATION_HOLD]
+            out[valid_slot] = float(moving and sources[axle] != HELD
+                                    and self.since_excitation <= p[P.VALID_EXCITATION_HOLD]
                                     and rel_std < p[P.VALID_STIFFNESS_REL_STD])
         out[OUT.BETA_RAW] = self.x[BETA]
-        out[OUT.BETA_STD] = math.sqrt(cov[BETA, BETA])
+        out[OUT.BETA_STD] = math.sqrt(cov[BETA, BETA] * self.nis_scale())
         out[OUT.BETA_VALID] = float(moving and out[OUT.BETA_STD] < p[P.VALID_BETA_STD])
+        out[OUT.FRONT_SOURCE] = float(sources[FRONT] if moving else HELD)
+        out[OUT.REAR_SOURCE] = float(sources[REAR] if moving else HELD)
         return out
