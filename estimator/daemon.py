@@ -12,7 +12,6 @@ ever: right on a car, where it may appear later).
 from __future__ import annotations
 
 import ctypes
-import functools
 import gc
 import logging
 import math
@@ -160,6 +159,10 @@ class Daemon:
             log.exception("%s failed (%s); continuing [%d so far]", what, _describe(message),
                           self.cycle_exceptions)
 
+    def _queue_frame(self, message) -> None:
+        """Queue one received frame, stamped with its receive time (as replay stamps it with the log's)."""
+        self.estimator.handle_message(message.timestamp, message)
+
     def _frame_failed(self, message) -> None:
         self._failed(f"frame in cycle {self.cycles}", message)
 
@@ -171,7 +174,7 @@ class Daemon:
         except Exception:  # noqa: BLE001 - a driver raising something unexpected on open must not stop the loop
             self._failed(f"reopening the interface in cycle {self.cycles}", None)
         try:
-            link.drain(functools.partial(estimator.handle_message, now), QUEUE_CAPACITY, self._frame_failed)
+            link.drain(self._queue_frame, QUEUE_CAPACITY, self._frame_failed)
             frames = estimator.run_cycle(now)
         except Exception:  # noqa: BLE001 - nothing may stop the loop
             self._failed(f"cycle {self.cycles}", None)

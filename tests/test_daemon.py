@@ -462,3 +462,64 @@ def test_native_receive_reads_kernel_timestamps_and_counts_kernel_drops():
     assert all(before <= m.timestamp <= after for m in got)  # the kernel's receive time
     assert [m.arbitration_id for m in got[:1]] == [0x100] and not got[0].is_extended_id
     assert bytes(got[0].data) == bytes(8) and got[0].dlc == 8
+
+
+# ------------------------------------------------------------------ live = replay (issue 14 item 3)
+
+def _phased_log(t0: float, seconds: float):
+    """Input frames at their DBC cycle times, each message on its own phase with +-0.5 ms jitter, and three
+    STEERING frames lost in a row: (timestamp, id, data) sorted by time."""
+    rng = np.random.default_rng(3)
+    kit = InputFrames()
+    frames = []
+    names = list(InputFrames().counters)
+    for m, name in enumerate(names):
+        period = float(CODEC.input_cycle_s[m])
+        phase = period * (0.3 + 0.6 * m / len(names))
+        for j in range(int(seconds / period)):
+            t = t0 + phase + j * period + rng.uniform(-0.0005, 0.0005)
+            fid, data = kit.frame(name, cornering_values(25.0, 40.0, t - t0)[name])
+            if name == "STEERING" and 100 <= j < 103:
+                continue  # lost on the bus (their counter values were used up by the sender)
+            frames.append((t, fid, data))
+    frames.sort(key=lambda f: f[0])
+    return frames
+
+
+def test_live_and_replay_stamp_frames_alike_and_send_the_same_payloads():
+    """The same frames once live on the virtual bus (their receive timestamps on the bus, python-can's
+    msg.timestamp) and once through run_log: identical EST_* payloads, cycle by cycle. Before, live frames
+    were stamped with the cycle's time, so ages, timeouts and counter resync differed from the replay."""
+    cfg = config.default()
+    t0 = 1000.0
+    log = _phased_log(t0, 3.0)
+    car = VirtualCar(cfg)
+    channel = car.link.channel
+    car.car.shutdown()
+    car.car = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)  # stamps kept as sent
+    car.link.close()
+    car.link = car.daemon.link = CanLink("virtual", channel, CODEC.input_ids, clock=car.clock,
+                                         wall_clock=car.clock)  # the bus stamps on the simulated clock
+    car.link.open(required=True)
+    car.t = log[0][0]  # the replay's cycles run at the first frame's time + k * period: so do the live ones
+    position = [0]
+
+    def traffic(cycle, t):
+        out = []
+        while position[0] < len(log) and log[position[0]][0] <= t + 1e-9:
+            stamp, fid, data = log[position[0]]
+            out.append(can.Message(timestamp=stamp, arbitration_id=fid, data=data, is_extended_id=False))
+            position[0] += 1
+        return out
+    car.traffic = traffic
+    cycles = 290
+    records = car.run(cycles)
+    live = [b"".join(data for _, data in r.frames) for r in records]
+    _, _, out_data, _ = Estimator(cfg).run_log(np.array([f[0] for f in log]), np.array([f[1] for f in log]),
+                                              np.array([len(f[2]) for f in log]),
+                                              np.array([np.frombuffer(f[2], dtype=np.uint8) for f in log]))
+    replayed = [out_data[3 * k:3 * k + 3].tobytes() for k in range(cycles)]
+    timeouts = [status_of(r)["TIMEOUT_MASK"] for r in records]
+    assert timeouts[1] == 0 and any(timeouts[100:110]), "the lost STEERING frames time out"  # 0: not all in yet
+    differing = [k for k in range(cycles) if live[k] != replayed[k]]
+    assert not differing, differing[:10]
