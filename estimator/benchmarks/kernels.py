@@ -234,9 +234,24 @@ def run(quick: bool = False) -> dict[str, float]:
     figures["dd1_step_us"] = dd1_numba_us(params, 1_000, 11 if quick else 51)
     figures["cycle_step_us"] = cycle_step_us(params, 1_000, 5 if quick else 21)
     figures["dd1_numpy_step_us"] = dd1_numpy_us(params, 100 if quick else 1_000)
-    figures["ukf_filterpy_step_us"] = ukf_filterpy_us(params, 100 if quick else 1_000)
+    skipped = filterpy_figure(figures, params, 100 if quick else 1_000)
     figures["batch_1h_s"] = batch_s(params, 360_000, 1 if quick else 3)
+    if skipped:
+        figures["skipped"] = skipped
     return figures
+
+
+FILTERPY_REASON = "needs filterpy (the bench extra: pip install -e '.[bench]')"
+
+
+def filterpy_figure(figures: dict, params, n: int) -> dict[str, str]:
+    """ukf_filterpy_step_us into figures, or {figure: reason} when filterpy is not installed."""
+    from estimator.benchmarks import missing
+
+    if missing("filterpy"):
+        return {"ukf_filterpy_step_us": FILTERPY_REASON}
+    figures["ukf_filterpy_step_us"] = ukf_filterpy_us(params, n)
+    return {}
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """``estimator bench``: every speed figure of the project, measured in one run, with the ratios.
 
 Each benchmark module in ``estimator.benchmarks`` returns a dict of figures; this command runs them in
-order, prints one table (with the goal of each figure) and, with ``--json``, one JSON object.
+order, prints one table (with the goal of each figure) and, with ``--json``, one JSON object. A figure whose
+optional dependency is not installed (filterpy: the bench extra) is skipped
+and named, with what to install, under the table (``"skipped"`` in the JSON).
 """
 from __future__ import annotations
 
@@ -47,25 +49,51 @@ def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
     parser.set_defaults(func=run)
 
 
+# ratio -> (slow, fast): derived from two figures of the same run
+RATIO_INPUTS = {"dd1_numpy_over_numba": ("dd1_numpy_step_us", "dd1_step_us"),
+                "ukf_filterpy_over_dd1": ("ukf_filterpy_step_us", "dd1_step_us"),
+                "naive_over_hot_cycle": ("naive_cycle_us", "cycle_us")}
+
+
 def add_ratios(figures: dict[str, float]) -> None:
     """Derived ratios, computed from figures measured in this same run."""
-    pairs = {
-        "dd1_numpy_over_numba": ("dd1_numpy_step_us", "dd1_step_us"),
-        "ukf_filterpy_over_dd1": ("ukf_filterpy_step_us", "dd1_step_us"),
-        "naive_over_hot_cycle": ("naive_cycle_us", "cycle_us"),
-    }
-    for ratio, (slow, fast) in pairs.items():
+    for ratio, (slow, fast) in RATIO_INPUTS.items():
         if slow in figures and fast in figures and figures[fast] > 0:
             figures[ratio] = figures[slow] / figures[fast]
 
 
-def measure(suites: list[str], quick: bool) -> dict[str, float]:
+def measure(suites: list[str], quick: bool, skipped: dict[str, str] | None = None) -> dict[str, float]:
+    """Run the suites; figures that could not be measured go into ``skipped`` (figure -> why, what to install)."""
+    from estimator.benchmarks import missing
+
+    skipped = {} if skipped is None else skipped
     figures: dict[str, float] = {}
     for suite in suites:
         module = importlib.import_module(f"estimator.benchmarks.{suite}")
-        figures.update(module.run(quick=quick))
+        needs = getattr(module, "NEEDS", {})
+        absent = missing(*needs)
+        if absent:
+            extras = sorted({needs[name] for name in absent})
+            reason = (f"needs {', '.join(absent)} (pip install -e '.[{','.join(extras)}]')")
+            skipped.update({figure: reason for figure in getattr(module, "FIGURES", (f"{suite} suite",))})
+            continue
+        result = module.run(quick=quick)
+        skipped.update(result.pop("skipped", {}))
+        figures.update(result)
     add_ratios(figures)
+    for ratio, inputs in RATIO_INPUTS.items():
+        for name in inputs:
+            if ratio not in figures and name in skipped:
+                skipped[ratio] = skipped[name]
     return figures
+
+
+def format_skipped(skipped: dict[str, str]) -> str:
+    """One line per reason: the figures it skipped."""
+    by_reason: dict[str, list[str]] = {}
+    for figure, reason in skipped.items():
+        by_reason.setdefault(reason, []).append(figure)
+    return "\n".join(f"skipped: {', '.join(sorted(names))}: {reason}" for reason, names in by_reason.items())
 
 
 def format_table(figures: dict[str, float]) -> str:
@@ -80,10 +108,13 @@ def format_table(figures: dict[str, float]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     suites = args.only or list(SUITES)
-    figures = measure(suites, args.quick)
+    skipped: dict[str, str] = {}
+    figures = measure(suites, args.quick, skipped)
     if args.json:
-        json.dump(figures, sys.stdout, indent=2, sort_keys=True)
+        json.dump({**figures, "skipped": skipped}, sys.stdout, indent=2, sort_keys=True)
         sys.stdout.write("\n")
     else:
         print(format_table(figures))
+        if skipped:
+            print(format_skipped(skipped))
     return 0
