@@ -105,7 +105,7 @@ class TuningConfig:
     robust_r_lat_accel_mps2: float = 0.05
     robust_tire_curvature_init: float = 0.2
     robust_tire_shape_std: float = 0.3
-    robust_q_lat_accel_bias_mps2_per_sqrt_s: float = 0.05
+    robust_q_lat_accel_bias_mps2_per_sqrt_s: float = 0.03
     robust_p0_lat_accel_bias_mps2: float = 1.0
 
 

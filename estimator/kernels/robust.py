@@ -336,7 +336,8 @@ def _set_axle_loads(params, inputs, state, front_source, rear_source, excited):
     wheelbase = params[P.LF] + params[P.LR]
     height = params[P.CG_HEIGHT]
     longitudinal = mass * inputs[IN.LONG_ACCEL] * height / wheelbase
-    lateral = mass * abs(inputs[IN.LAT_ACCEL]) * height / params[P.TRACK] if excited else 0.0
+    # left minus right load of the whole car, 2 m a_y h / d (each side gains or loses m a_y h / d)
+    lateral = 2.0 * mass * abs(inputs[IN.LAT_ACCEL]) * height / params[P.TRACK] if excited else 0.0
     if front_source == _HUBS:
         state[r0 + _ST_FZ_FRONT] = max(inputs[IN.FZ_FL] + inputs[IN.FZ_FR], AXLE_LOAD_FLOOR)
         state[r0 + _ST_R2_FRONT] = _load_transfer2(inputs[IN.FZ_FL], inputs[IN.FZ_FR]) if excited else 0.0

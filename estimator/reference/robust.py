@@ -137,7 +137,7 @@ class RobustReference:
         mass, wheelbase, height = p[P.MASS], p[P.LF] + p[P.LR], p[P.CG_HEIGHT]
         static = mass * p[P.GRAVITY] * np.array([p[P.LR], p[P.LF]]) / wheelbase
         pitch = mass * inputs[IN.LONG_ACCEL] * height / wheelbase * np.array([-1.0, 1.0])  # load to the rear
-        roll = (mass * abs(inputs[IN.LAT_ACCEL]) * height / p[P.TRACK] * np.array([p[P.LR], p[P.LF]]) / wheelbase
+        roll = (2.0 * mass * abs(inputs[IN.LAT_ACCEL]) * height / p[P.TRACK] * np.array([p[P.LR], p[P.LF]]) / wheelbase
                 if excited else np.zeros(2))
         for axle, (left, right) in ((FRONT, (IN.FZ_FL, IN.FZ_FR)), (REAR, (IN.FZ_RL, IN.FZ_RR))):
             if sources[axle] == HUBS:
