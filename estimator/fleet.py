@@ -438,11 +438,13 @@ def process_log(job: LogJob, out_dir: str, every: int = 1) -> dict:
     """Run one log (in a worker): replay it, write its table atomically, return its summary row.
 
     Never raises for a bad log: the row then has status 'failed' and the one-line error. Timing fields:
-    wall_s (this call), estimate_s (the jitted pass), worker (host:pid).
+    started_at (epoch s), wall_s (this call), estimate_s (the jitted pass), worker (host:pid).
     """
+    started_at = time.time()
     started = time.perf_counter()
     with _quiet():
         row = _process(job, Path(out_dir), every)
+    row["started_at"] = started_at
     row["wall_s"] = round(time.perf_counter() - started, 4)
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     return row
@@ -555,6 +557,33 @@ def warm_kernels(config=None) -> float:
     return time.perf_counter() - started
 
 
+def quiet_dask() -> None:
+    """Dask's start/stop chatter (INFO lines of every distributed.* logger) out of the command's output."""
+    for name in list(logging.root.manager.loggerDict):
+        if name == "distributed" or name.startswith(("distributed.", "dask")):
+            logging.getLogger(name).setLevel(logging.ERROR)
+
+
+def local_cluster(workers: int, threads: int = 1, **kwargs):
+    """An embedded LocalCluster of worker processes that takes every task up front.
+
+    worker-saturation inf: each worker is sent its share of the logs at once instead of one at a time (Dask's
+    default queues root tasks on the scheduler), so a worker never waits for a scheduler round trip between
+    two logs; a killed worker's logs are still rescheduled.
+    """
+    import dask
+    from distributed import LocalCluster
+
+    import distributed  # noqa: F401 - registers the distributed config defaults
+
+    quiet_dask()
+    with dask.config.set({"distributed.scheduler.worker-saturation": "inf"}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
+                               silence_logs=logging.ERROR, **kwargs)
+    quiet_dask()
+    return cluster
+
+
 class _Cluster:
     """A Dask client: on an existing scheduler, on a given Client, or on an embedded LocalCluster."""
 
@@ -565,7 +594,7 @@ class _Cluster:
     def __enter__(self):
         if self.client is not None:
             return self.client
-        from distributed import Client, LocalCluster
+        from distributed import Client
 
         if self.scheduler:
             try:
@@ -575,8 +604,7 @@ class _Cluster:
         else:
             workers = self.workers or max(1, os.cpu_count() or 1)
             warm_kernels()
-            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=self.threads, processes=True,
-                                        dashboard_address=":0", silence_logs=logging.ERROR)
+            self.cluster = local_cluster(workers, self.threads, dashboard_address=":0")
             self.client = Client(self.cluster)
         return self.client
 
@@ -589,6 +617,11 @@ class _Cluster:
 
 
 def dashboard_link(client) -> str | None:
+    """The Dask dashboard's address, when the scheduler serves one (it needs bokeh)."""
+    from estimator.benchmarks import missing
+
+    if missing("bokeh"):
+        return None
     try:
         info = client.scheduler_info()
         if "dashboard" not in (info.get("services") or {}):

@@ -2,7 +2,7 @@
 
 Each benchmark module in ``estimator.benchmarks`` returns a dict of figures; this command runs them in
 order, prints one table (with the goal of each figure) and, with ``--json``, one JSON object. A figure whose
-optional dependency is not installed (filterpy: the bench extra) is skipped
+optional dependency is not installed (filterpy: the bench extra; Dask and pyarrow: the fleet extra) is skipped
 and named, with what to install, under the table (``"skipped"`` in the JSON).
 """
 from __future__ import annotations
@@ -17,6 +17,7 @@ SUITES = {
     "kernels": "numba kernels: DD1 step, cycle step, batch, compile/cache start-up, numpy and filterpy peers",
     "loop": "daemon cycle on python-can's virtual bus: back-to-back, CPU at 100 Hz, misses at 1 kHz, naive codec",
     "replay": "replay throughput from a pre-parsed log",
+    "fleet": "estimator fleet on Dask: 1 and 2 workers, overhead per log against replay, first-log overhead, summary",
 }
 
 # figure -> (unit, goal text, check) ; check(figures) -> bool or None when the figure is missing
@@ -31,6 +32,8 @@ GOALS = {
     "cpu_pct_100hz": ("%", "<= 4", lambda f: f["cpu_pct_100hz"] <= 4.0),
     "miss_pct_1khz": ("%", "<= 0.5", lambda f: f["miss_pct_1khz"] <= 0.5),
     "replay_cycles_per_s": ("1/s", ">= 35000", lambda f: f["replay_cycles_per_s"] >= 35000.0),
+    "fleet_2w_over_1w": ("x", ">= 1.7", lambda f: f["fleet_2w_over_1w"] >= 1.7),
+    "fleet_overhead_pct": ("%", "<= 10", lambda f: f["fleet_overhead_pct"] <= 10.0),
     "cycle_step_us": ("us", "", None),
     "dd1_numpy_step_us": ("us", "", None),
     "ukf_filterpy_step_us": ("us", "", None),

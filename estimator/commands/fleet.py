@@ -55,8 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from estimator.commands.replay import load_config
 
     if not logging.getLogger().isEnabledFor(logging.DEBUG):  # Dask's start/stop chatter only with -v
-        for name in ("distributed", "dask"):
-            logging.getLogger(name).setLevel(logging.WARNING)
+        fleet.quiet_dask()
 
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers must be >= 1")
