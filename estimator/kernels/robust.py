@@ -302,7 +302,9 @@ def _write_outputs(params, state, outputs, front_source, rear_source, moving):
         else 0.0
     outputs[OUT.BETA_RAW] = state[r0 + _ST_X + X_BETA]
     outputs[OUT.BETA_STD] = beta_std
-    outputs[OUT.BETA_VALID] = 1.0 if (moving and beta_std < params[P.VALID_BETA_STD]) else 0.0
+    # beta is observable only through some lateral force: with both axles held it is never valid
+    observed = front_source != _HELD or rear_source != _HELD
+    outputs[OUT.BETA_VALID] = 1.0 if (moving and observed and beta_std < params[P.VALID_BETA_STD]) else 0.0
     outputs[OUT.FRONT_SOURCE] = front_source if moving else _HELD
     outputs[OUT.REAR_SOURCE] = rear_source if moving else _HELD
 

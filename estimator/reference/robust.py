@@ -296,7 +296,9 @@ class RobustReference:
                                     and rel_std < p[P.VALID_STIFFNESS_REL_STD])
         out[OUT.BETA_RAW] = self.x[BETA]
         out[OUT.BETA_STD] = math.sqrt(cov[BETA, BETA] * self.nis_scale())
-        out[OUT.BETA_VALID] = float(moving and out[OUT.BETA_STD] < p[P.VALID_BETA_STD])
+        # beta is observable only through some lateral force: with both axles held it is never valid
+        observed = sources[FRONT] != HELD or sources[REAR] != HELD
+        out[OUT.BETA_VALID] = float(moving and observed and out[OUT.BETA_STD] < p[P.VALID_BETA_STD])
         out[OUT.FRONT_SOURCE] = float(sources[FRONT] if moving else HELD)
         out[OUT.REAR_SOURCE] = float(sources[REAR] if moving else HELD)
         return out
