@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 FORMAT_VERSION = 1
 META_KEY = b"estimator.fleet"
 LOG_SUFFIXES = (".log", ".candump", ".asc", ".blf", ".mf4", ".trc", ".csv")  # found in folders (+ .gz)
+TABLE_SUFFIXES = (".csv", ".parquet")  # signal tables found in folders with --signals-map (+ .gz)
 EPOCH_MIN_S = 946_684_800.0  # 2000-01-01: a first timestamp above this is taken as the log's wall-clock start
 BETA_PERCENTILES = (5, 50, 95)
 
@@ -60,6 +61,7 @@ class LogJob:
     config: object | None  # estimator.config.Config; None: the row fails with ``error``
     truth: str | None
     error: str | None = None  # a failure known before running (no vehicle matched)
+    signals_map: str | None = None  # a signal table (estimator.signals) with this map, not a CAN log
 
 
 @dataclass
@@ -136,7 +138,7 @@ def truth_for(path: Path, suffix: str | None) -> str | None:
     return str(candidate) if candidate.is_file() else None
 
 
-def _is_log_name(name: str, truth_suffix: str | None) -> bool:
+def _is_log_name(name: str, truth_suffix: str | None, suffixes: tuple[str, ...] = LOG_SUFFIXES) -> bool:
     lower = name.lower()
     if truth_suffix and lower.endswith(truth_suffix.lower()):
         return False
@@ -144,10 +146,11 @@ def _is_log_name(name: str, truth_suffix: str | None) -> bool:
         return False
     if lower.endswith(".gz"):
         lower = lower[:-3]
-    return lower.endswith(LOG_SUFFIXES)
+    return lower.endswith(suffixes)
 
 
-def discover(inputs: list[str | Path], truth_suffix: str | None = ".truth.csv") -> list[tuple[Path, str]]:
+def discover(inputs: list[str | Path], truth_suffix: str | None = ".truth.csv",
+             suffixes: tuple[str, ...] = LOG_SUFFIXES) -> list[tuple[Path, str]]:
     """(path, relative name) of every log: files as given (any suffix), folders searched for log suffixes.
 
     The relative name of a file in a folder argument is ``<folder name>/<path below it>``; of a file
@@ -161,7 +164,7 @@ def discover(inputs: list[str | Path], truth_suffix: str | None = ".truth.csv") 
             for root, dirs, files in os.walk(item):
                 dirs[:] = sorted(d for d in dirs if not d.startswith("."))
                 for name in sorted(files):
-                    if _is_log_name(name, truth_suffix):
+                    if _is_log_name(name, truth_suffix, suffixes):
                         full = Path(root) / name
                         found.append((full, f"{base}/{full.relative_to(item).as_posix()}"))
         elif item.exists():
@@ -178,24 +181,28 @@ def discover(inputs: list[str | Path], truth_suffix: str | None = ".truth.csv") 
 
 
 def plan_jobs(inputs, *, config=None, vehicles: list[VehicleEntry] | None = None,
-              truth_suffix: str | None = ".truth.csv") -> list[LogJob]:
-    """Every log of ``inputs`` as a job, with its vehicle and config (``vehicles`` first, else ``config``)."""
+              truth_suffix: str | None = ".truth.csv", signals_map: str | Path | None = None) -> list[LogJob]:
+    """Every log of ``inputs`` as a job, with its vehicle and config (``vehicles`` first, else ``config``).
+
+    With ``signals_map``, the inputs are signal tables (``estimator replay --signals TABLE --map MAP``).
+    """
     from estimator import config as config_module
 
     default = config if config is not None else config_module.default()
+    signals = str(Path(signals_map).resolve()) if signals_map else None
     jobs = []
-    for path, name in discover(inputs, truth_suffix):
-        truth = truth_for(path, truth_suffix)
+    for path, name in discover(inputs, truth_suffix, TABLE_SUFFIXES if signals else LOG_SUFFIXES):
+        truth = None if signals else truth_for(path, truth_suffix)
         if vehicles:
             entry = match_vehicle(vehicles, name)
             if entry is None:
-                jobs.append(LogJob(str(path), name, "?", None, truth,
+                jobs.append(LogJob(str(path), name, "?", None, truth, signals_map=signals,
                                    error="no [vehicles] entry of the vehicle map matches this log"))
                 continue
-            jobs.append(LogJob(str(path), name, entry.name, entry.config, truth))
+            jobs.append(LogJob(str(path), name, entry.name, entry.config, truth, signals_map=signals))
         else:
             parent = name.split("/")[-2] if "/" in name else (path.resolve().parent.name or "-")
-            jobs.append(LogJob(str(path), name, parent, default, truth))
+            jobs.append(LogJob(str(path), name, parent, default, truth, signals_map=signals))
     return jobs
 
 
@@ -207,7 +214,7 @@ def code_digest() -> str:
 
     package = Path(__file__).resolve().parent
     digest = hashlib.sha256(kernelcache.sources_digest().encode())
-    for path in [package / "replay.py", package / "logio.py", package / "fleet.py",
+    for path in [package / "replay.py", package / "logio.py", package / "fleet.py", package / "signals.py",
                  *sorted((package / "dbc").glob("*.dbc"))]:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
@@ -225,7 +232,8 @@ def fingerprint(job: LogJob, every: int) -> dict:
     stat = os.stat(job.path)
     return {"version": FORMAT_VERSION, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns,
             "config": config_digest(job.config), "every": every, "code": code_digest(),
-            "truth": _truth_stamp(job.truth), "vehicle": job.vehicle}
+            "truth": _truth_stamp(job.truth), "vehicle": job.vehicle,
+            "signals_map": _truth_stamp(job.signals_map) if job.signals_map else None}
 
 
 def _truth_stamp(truth: str | None) -> list | None:
@@ -452,13 +460,16 @@ def process_log(job: LogJob, out_dir: str, every: int = 1) -> dict:
 
 def _process(job: LogJob, out_dir: Path, every: int) -> dict:
     from estimator import metrics
-    from estimator.replay import replay
+    from estimator.replay import replay, replay_signals
 
     if job.error is not None or job.config is None:
         return failed_row(job, job.error or "no config")
     try:
         stamp = fingerprint(job, every)
-        result = replay(job.path, job.config, output=None, truth=None, progress=False)
+        if job.signals_map:
+            result = replay_signals(job.path, job.signals_map, job.config)
+        else:
+            result = replay(job.path, job.config, output=None, truth=None, progress=False)
         status = result.status
         if status.get("accepted_frames", 0) == 0:
             counts = result.frames.summary()
@@ -632,6 +643,7 @@ def dashboard_link(client) -> str | None:
 
 
 def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | None = None,
+              signals_map: str | Path | None = None,
               workers: int | None = None, scheduler: str | None = None, client=None, force: bool = False,
               every: int = 1, truth_suffix: str | None = ".truth.csv", progress: bool = False,
               plots: bool = True, report=print) -> FleetResult:
@@ -641,7 +653,7 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
     started = time.perf_counter()
     out_dir = Path(out_dir)
     (out_dir / "logs").mkdir(parents=True, exist_ok=True)
-    jobs = plan_jobs(inputs, config=config, vehicles=vehicles, truth_suffix=truth_suffix)
+    jobs = plan_jobs(inputs, config=config, vehicles=vehicles, truth_suffix=truth_suffix, signals_map=signals_map)
     if not jobs:
         raise EstimatorError("no log found in " + ", ".join(str(i) for i in inputs))
     remove_stale_temporaries(out_dir)

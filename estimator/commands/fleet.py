@@ -24,6 +24,9 @@ def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
     which.add_argument("--vehicles", metavar="MAP.toml",
                        help="[vehicles.NAME] tables with match = [globs on folder or file names] and config = "
                             "FILE: a vehicle and its config per log (first match wins)")
+    parser.add_argument("--signals-map", metavar="MAP.toml",
+                        help="the inputs are signal tables (.csv, .csv.gz, .parquet) with this map, as "
+                             "estimator replay --signals TABLE --map MAP.toml")
     parser.add_argument("--mode", choices=("paper", "coupled", "robust"), help="override [estimator] mode")
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, metavar="N",
@@ -63,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = None if vehicles else load_config(args.config, args.mode)
     progress = sys.stderr.isatty() if args.progress is None else args.progress
     result = fleet.run_fleet(args.inputs, args.out, config=cfg, vehicles=vehicles, workers=args.workers,
-                             scheduler=args.scheduler, force=args.force, every=args.every,
+                             scheduler=args.scheduler, force=args.force, signals_map=args.signals_map,
+                             every=args.every,
                              truth_suffix=args.truth_suffix or None, progress=progress, plots=not args.no_plots)
     ok = len(result.rows) - len(result.failed)
     cycles = sum(int(r.get("cycles") or 0) for r in result.rows if r["status"] == "ok" and not r.get("skipped"))
