@@ -26,7 +26,6 @@ from estimator.errors import BusError
 log = logging.getLogger(__name__)
 
 STANDARD_ID_MASK = 0x7FF
-MAX_STAMP_AGE_S = 1.0  # [s] a receive stamp older than this at the drain is a wall-clock step: use the drain time
 HEALTHY_S = 1.0  # [s] a link that failed sooner after opening keeps backing off (an interface that is down)
 # send errors that mean "try again next cycle", not "the interface is gone": the transmit queue is full
 TRANSIENT_SEND_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK})
@@ -101,7 +100,7 @@ class CanLink:
 
     def __init__(self, interface: str, channel: str, input_ids: Sequence[int], *, bitrate: int | None = None,
                  backoff_min_s: float = 0.05, backoff_max_s: float = 2.0,
-                 clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] | None = None):
         self.interface = interface
         self.channel = channel
         self.filters = [{"can_id": frame_id, "can_mask": STANDARD_ID_MASK, "extended": False}
@@ -113,10 +112,15 @@ class CanLink:
         self._backoff_max = backoff_max_s
         self._backoff = backoff_min_s
         self._clock = clock
-        self._wall_clock = wall_clock  # the clock of the bus's receive timestamps (python-can: time.time)
+        # the clock of the bus's receive timestamps (python-can: time.time, which runs at the monotonic clock's
+        # rate); an injected (simulated) link clock without a matching wall clock stamps frames at the drain
+        if wall_clock is None and clock is time.monotonic:
+            wall_clock = time.time
+        self._wall_clock = wall_clock
         self._bus: can.BusABC | None = None
         self._retry_at = 0.0
         self._opened_at = -math.inf
+        self._drained_at = -math.inf
         self._messages: dict[int, can.Message] = {}
         self.faults = 0
         self._new_faults = 0
@@ -168,7 +172,9 @@ class CanLink:
         Each message's timestamp is its receive time (python-can's ``msg.timestamp``: the kernel's SO_TIMESTAMPNS
         on SocketCAN, the send time on the virtual bus), moved from the bus's wall clock onto the link's clock
         (the loop's monotonic clock), so live frames are stamped as a replay stamps them from the log. A stamp
-        more than MAX_STAMP_AGE_S old or in the future (the wall clock stepped) is replaced by the drain time.
+        is clamped to [the previous drain (or the opening of the bus), now]: a frame drained now arrived in that
+        interval, so only a wall-clock step (NTP, settimeofday) could put it outside. A link on an injected clock
+        without a wall_clock (a simulation whose clock does not run in real time) stamps at the drain time.
 
         An exception raised by sink for one message goes to on_error(message) (called inside the except
         block, so it can log the traceback) and the drain goes on; without on_error it propagates.
@@ -180,8 +186,10 @@ class CanLink:
         input_ids = None if self._kernel_filters else self._input_ids
         raw = self._raw
         now = self._clock()
-        offset = now - self._wall_clock()
-        oldest = now - MAX_STAMP_AGE_S
+        wall = self._wall_clock
+        offset = 0.0 if wall is None else now - wall()
+        oldest = now if wall is None else min(max(self._drained_at, self._opened_at), now)
+        self._drained_at = now
         try:
             while count < limit:
                 if raw is not None:
@@ -196,8 +204,7 @@ class CanLink:
                 if input_ids is not None and not message.is_error_frame and (
                         message.is_extended_id or message.arbitration_id not in input_ids):
                     continue  # what the kernel filter would have dropped
-                stamp = message.timestamp + offset
-                message.timestamp = stamp if oldest <= stamp <= now else now
+                message.timestamp = min(max(message.timestamp + offset, oldest), now)
                 try:
                     sink(message)
                 except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
