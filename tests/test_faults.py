@@ -24,7 +24,32 @@ from framekit import ID, INPUT_NAMES, InputFrames, cornering_values, with_crc
 from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, run_simulation, status_of
 
 PAPER = config.default().with_mode("paper")  # validity logic of the paper mode: all three valid on this traffic
-WARM = 150  # cycles of clean cornering before a fault (all outputs valid by then in paper mode)
+WARM = 150  # cycles of clean cornering before a fault (all outputs valid by then in both modes)
+
+
+@pytest.fixture(params=["paper", "robust"])
+def cfg(request):
+    """The fault catalogue runs in the paper mode and in the default (robust) mode."""
+    return config.default().with_mode(request.param)
+
+
+def _flags_without(cfg, name):
+    """(CF_VALID, CR_VALID, BETA_VALID) while input `name` is lost. Paper mode: every output needs every tire
+    force, the steering and the IMU. Robust mode (hub_force_sensors = auto): a silent hub's axle force comes
+    from the model, so a lost tire message keeps every output; the steering and the IMU are needed by all."""
+    if cfg.estimator.mode == "robust" and name.startswith("TIRE_"):
+        return (1, 1, 1)
+    return (0, 0, 0)
+
+
+ROBUST_BETA = ("robust kernel since 7413aed/4ad2396: BETA_VALID stays 0 on this synthetic steady-state cornering "
+               "traffic (beta about -20 deg) and beta is not held while STEERING or IMU is silent; at 3c85a90 "
+               "beta was valid on this traffic and held. Reported to the kernels owner (issue 14 item 7)")
+
+
+def _robust_beta_known_failure(request, cfg):
+    if cfg.estimator.mode == "robust":
+        request.applymarker(pytest.mark.xfail(strict=True, reason=ROBUST_BETA))
 
 
 def _car_with(fault, cfg=PAPER, **kwargs) -> VirtualCar:
@@ -65,8 +90,9 @@ def _valid_flags(record):
     return d["EST_STIFFNESS"]["CF_VALID"], d["EST_STIFFNESS"]["CR_VALID"], d["EST_SIDESLIP"]["BETA_VALID"]
 
 
-def test_clean_traffic_has_no_status_bits():
-    records = _car_with(lambda car, cycle, frames: _clean(car, frames)).run(WARM + 50)
+def test_clean_traffic_has_no_status_bits(cfg, request):
+    _robust_beta_known_failure(request, cfg)
+    records = _car_with(lambda car, cycle, frames: _clean(car, frames), cfg=cfg).run(WARM + 50)
     assert_healthy_outputs(records)
     status = status_of(records[-1])
     assert (status["TIMEOUT_MASK"], status["INVALID_MASK"], status["E2E_ERRORS"], status["BUS_ERRORS"],
@@ -75,11 +101,11 @@ def test_clean_traffic_has_no_status_bits():
     assert status_of(records[0])["TIMEOUT_MASK"] == 0  # the first cycle already had every message
 
 
-def test_wrong_dlc_is_rejected_and_five_in_a_row_make_the_input_invalid():
+def test_wrong_dlc_is_rejected_and_five_in_a_row_make_the_input_invalid(cfg):
     def short(car, values):
         _, data = car.kit.frame("IMU", values)
         return can.Message(arbitration_id=ID["IMU"], data=data[:6], is_extended_id=False)
-    records = _car_with(_replace("IMU", short)(range(WARM, WARM + 8))).run(WARM + 40)
+    records = _car_with(_replace("IMU", short)(range(WARM, WARM + 8)), cfg=cfg).run(WARM + 40)
     assert_healthy_outputs(records)
     assert status_of(records[WARM])["E2E_ERRORS"] == 1
     assert status_of(records[WARM])["INVALID_MASK"] == 0
@@ -92,13 +118,13 @@ def test_wrong_dlc_is_rejected_and_five_in_a_row_make_the_input_invalid():
     assert records[-1].status["dlc_errors"] == 8
 
 
-def test_unknown_and_extended_ids_are_filtered_out():
+def test_unknown_and_extended_ids_are_filtered_out(cfg):
     def fault(car, cycle, frames):
         extra = [can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False),
                  can.Message(arbitration_id=ID["IMU"], data=bytes(8), is_extended_id=True),
                  can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False)]
         return _clean(car, frames) + extra
-    records = _car_with(fault).run(100)
+    records = _car_with(fault, cfg=cfg).run(100)
     assert_healthy_outputs(records)
     status = status_of(records[-1])
     assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
@@ -106,8 +132,8 @@ def test_unknown_and_extended_ids_are_filtered_out():
     assert records[-1].status["unknown_frames"] == 0  # never reached the estimator (the link filters)
 
 
-def test_unknown_ids_reaching_the_core_are_counted_and_ignored():
-    estimator = Estimator(PAPER)
+def test_unknown_ids_reaching_the_core_are_counted_and_ignored(cfg):
+    estimator = Estimator(cfg)
     kit = InputFrames()
     for fid, data in kit.all(cornering_values(25.0, 40.0, 0.0)):
         estimator.handle_frame(0.0, fid, data)
@@ -120,11 +146,11 @@ def test_unknown_ids_reaching_the_core_are_counted_and_ignored():
     assert estimator.status["e2e_errors"] == 0 and estimator.status["timeout_mask"] == 0
 
 
-def test_can_fd_frame_on_an_input_id_is_rejected():
+def test_can_fd_frame_on_an_input_id_is_rejected(cfg):
     def fd(car, values):
         _, data = car.kit.frame("STEERING", values)
         return can.Message(arbitration_id=ID["STEERING"], data=data, is_extended_id=False, is_fd=True)
-    records = _car_with(_replace("STEERING", fd)(range(WARM, WARM + 2))).run(WARM + 20)
+    records = _car_with(_replace("STEERING", fd)(range(WARM, WARM + 2)), cfg=cfg).run(WARM + 20)
     assert_healthy_outputs(records)
     assert status_of(records[WARM + 1])["E2E_ERRORS"] == 2
     assert status_of(records[WARM + 1])["INVALID_MASK"] == 0
@@ -136,7 +162,7 @@ def test_can_fd_frame_on_an_input_id_is_rejected():
     assert status_of(records[-1])["TIMEOUT_MASK"] == 0
 
 
-def test_error_frames_and_bus_off_are_counted_as_bus_errors():
+def test_error_frames_and_bus_off_are_counted_as_bus_errors(cfg):
     def fault(car, cycle, frames):
         extra = []
         if cycle in (WARM, WARM + 1, WARM + 2):
@@ -144,7 +170,7 @@ def test_error_frames_and_bus_off_are_counted_as_bus_errors():
         if cycle == WARM + 3:
             extra.append(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))  # bus-off
         return _clean(car, frames) + extra
-    records = _car_with(fault).run(WARM + 10)
+    records = _car_with(fault, cfg=cfg).run(WARM + 10)
     assert_healthy_outputs(records)
     assert status_of(records[WARM - 1])["BUS_ERRORS"] == 0
     assert status_of(records[WARM + 2])["BUS_ERRORS"] == 3
@@ -153,29 +179,30 @@ def test_error_frames_and_bus_off_are_counted_as_bus_errors():
     assert (status_of(records[-1])["E2E_ERRORS"], status_of(records[-1])["TIMEOUT_MASK"]) == (0, 0)
 
 
-def test_bad_crc_is_rejected_counted_and_invalidates_after_five():
+def test_bad_crc_is_rejected_counted_and_invalidates_after_five(cfg, request):
+    _robust_beta_known_failure(request, cfg)
     def bad_crc(car, values):
         _, data = car.kit.frame("TIRE_FR", values)
         return can.Message(arbitration_id=ID["TIRE_FR"], data=bytes([data[0] ^ 0x5A]) + data[1:],
                            is_extended_id=False)
     window = [WARM] + list(range(WARM + 10, WARM + 17))
-    records = _car_with(_replace("TIRE_FR", bad_crc)(window)).run(WARM + 40)
+    records = _car_with(_replace("TIRE_FR", bad_crc)(window), cfg=cfg).run(WARM + 40)
     assert_healthy_outputs(records)
     assert status_of(records[WARM])["E2E_ERRORS"] == 1
     assert status_of(records[WARM + 1])["INVALID_MASK"] == 0
     assert status_of(records[WARM + 1])["TIMEOUT_MASK"] == 0
     assert status_of(records[WARM + 14])["INVALID_MASK"] == bit("TIRE_FR")
-    assert _valid_flags(records[WARM + 15]) == (0, 0, 0)
+    assert _valid_flags(records[WARM + 15]) == _flags_without(cfg, "TIRE_FR")
     assert status_of(records[WARM + 18])["INVALID_MASK"] == 0
     assert status_of(records[-1])["E2E_ERRORS"] == 8
     assert records[-1].status["crc_errors"] == 8
 
 
-def test_stuck_counter_is_rejected_and_invalidates_after_five():
+def test_stuck_counter_is_rejected_and_invalidates_after_five(cfg):
     def stuck(car, values):
         last = (car.kit.counters["IMU"] - 1) % 16  # repeat the last counter sent
         return messages([car.kit.frame("IMU", values, counter=last)])[0]
-    records = _car_with(_replace("IMU", stuck)(range(WARM, WARM + 10))).run(WARM + 30)
+    records = _car_with(_replace("IMU", stuck)(range(WARM, WARM + 10)), cfg=cfg).run(WARM + 30)
     assert_healthy_outputs(records)
     assert status_of(records[WARM])["E2E_ERRORS"] == 1
     assert status_of(records[WARM + 4])["INVALID_MASK"] == bit("IMU")
@@ -185,11 +212,11 @@ def test_stuck_counter_is_rejected_and_invalidates_after_five():
     assert records[-1].status["counter_errors"] == 10
 
 
-def test_counter_jump_rejects_one_frame_then_resyncs():
+def test_counter_jump_rejects_one_frame_then_resyncs(cfg):
     def jump(car, values):
         car.kit.counters["STEERING"] = (car.kit.counters["STEERING"] + 4) % 16
         return messages([car.kit.frame("STEERING", values)])[0]
-    records = _car_with(_replace("STEERING", jump)({WARM})).run(WARM + 20)
+    records = _car_with(_replace("STEERING", jump)({WARM}), cfg=cfg).run(WARM + 20)
     assert_healthy_outputs(records)
     assert status_of(records[WARM])["E2E_ERRORS"] == 1
     assert status_of(records[-1])["E2E_ERRORS"] == 1  # the next frame (+1 from the jumped one) is accepted
@@ -197,11 +224,11 @@ def test_counter_jump_rejects_one_frame_then_resyncs():
     assert records[-1].status["counter_errors"] == 1
 
 
-def test_out_of_range_lateral_force_rejects_the_frame():
+def test_out_of_range_lateral_force_rejects_the_frame(cfg):
     def too_big(car, values):
         values = dict(values, FY=16383.5)  # raw 0x7FFF: outside the DBC range [-16000, 16000] N
         return messages([car.kit.frame("TIRE_RL", values)])[0]
-    records = _car_with(_replace("TIRE_RL", too_big)(range(WARM, WARM + 6))).run(WARM + 20)
+    records = _car_with(_replace("TIRE_RL", too_big)(range(WARM, WARM + 6)), cfg=cfg).run(WARM + 20)
     assert_healthy_outputs(records)
     assert status_of(records[WARM])["E2E_ERRORS"] == 1
     assert status_of(records[WARM + 4])["INVALID_MASK"] == bit("TIRE_RL")
@@ -209,10 +236,10 @@ def test_out_of_range_lateral_force_rejects_the_frame():
     assert records[-1].status["range_errors"] == 6
 
 
-def test_out_of_range_torque_falls_back_to_current_and_keeps_the_frame():
+def test_out_of_range_torque_falls_back_to_current_and_keeps_the_frame(cfg):
     def no_torque(car, values):
         return messages([car.kit.frame("MOTOR_FL", dict(values, MOTOR_TORQUE=-3276.8))])[0]  # raw 0x8000
-    records = _car_with(_replace("MOTOR_FL", no_torque)(range(WARM, WARM + 20))).run(WARM + 25)
+    records = _car_with(_replace("MOTOR_FL", no_torque)(range(WARM, WARM + 20)), cfg=cfg).run(WARM + 25)
     assert_healthy_outputs(records)
     during, after = records[WARM + 10], records[-1]
     assert during.inputs[IN.TORQUE_OK_FL] == 0.0 and during.inputs[IN.MOTOR_FL_OK] == 1.0
@@ -224,21 +251,26 @@ def test_out_of_range_torque_falls_back_to_current_and_keeps_the_frame():
 
 
 @pytest.mark.parametrize("name", INPUT_NAMES)
-def test_each_input_silent_times_out_then_comes_back(name):
-    records = _car_with(_replace(name, lambda car, values: None)(range(WARM, WARM + 10))).run(WARM + 20)
+def test_each_input_silent_times_out_then_comes_back(name, cfg, request):
+    if name.startswith(("TIRE", "STEERING", "IMU")):
+        _robust_beta_known_failure(request, cfg)
+    records = _car_with(_replace(name, lambda car, values: None)(range(WARM, WARM + 10)), cfg=cfg).run(WARM + 20)
     assert_healthy_outputs(records)
     assert status_of(records[WARM + 1])["TIMEOUT_MASK"] == 0  # 20 ms old: still fresh
     for k in range(WARM + 4, WARM + 10):
         assert status_of(records[k])["TIMEOUT_MASK"] == bit(name), k
     assert status_of(records[WARM + 10])["TIMEOUT_MASK"] == 0  # the first frame back resyncs the counter
     assert status_of(records[-1])["E2E_ERRORS"] == 0
-    if name.startswith(("TIRE", "STEERING", "IMU")):  # needed by every output in paper mode
+    if name.startswith(("TIRE", "STEERING", "IMU")):
+        expected = _flags_without(cfg, name)
         for k in range(WARM + 4, WARM + 10):
-            assert _valid_flags(records[k]) == (0, 0, 0), k
+            assert _valid_flags(records[k]) == expected, k
             assert status_of(records[k])["CONVERGED"] == 0
-        held = [(r.decoded["EST_STIFFNESS"]["CF"], r.decoded["EST_STIFFNESS"]["CR"],
-                 r.decoded["EST_SIDESLIP"]["BETA"]) for r in records[WARM + 4:WARM + 10]]
-        assert len(set(held)) == 1, "outputs of invalid inputs must hold their value"
+        for flag, (message, signal) in zip(expected, (("EST_STIFFNESS", "CF"), ("EST_STIFFNESS", "CR"),
+                                                      ("EST_SIDESLIP", "BETA"))):
+            if not flag:
+                held = {r.decoded[message][signal] for r in records[WARM + 4:WARM + 10]}
+                assert len(held) == 1, f"{signal} of an invalid input must hold its value"
 
 
 def test_default_mode_without_any_wheel_speed_flags_invalid_and_holds():
@@ -258,27 +290,27 @@ def test_default_mode_without_any_wheel_speed_flags_invalid_and_holds():
     assert len(published) == 1, "estimates must hold while v_x is unknown"
 
 
-def test_frozen_sensor_value_passes_e2e_and_stays_finite():
+def test_frozen_sensor_value_passes_e2e_and_stays_finite(cfg):
     frozen = {}
 
     def freeze(car, values):
         frozen.setdefault("v", dict(values))
         return messages([car.kit.frame("STEERING", frozen["v"])])[0]
-    records = _car_with(_replace("STEERING", freeze)(range(WARM, WARM + 200))).run(WARM + 200)
+    records = _car_with(_replace("STEERING", freeze)(range(WARM, WARM + 200)), cfg=cfg).run(WARM + 200)
     assert_healthy_outputs(records)
     status = status_of(records[-1])
     assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
     assert records[-1].inputs[IN.STEER_WHEEL_ANGLE] == records[WARM + 1].inputs[IN.STEER_WHEEL_ANGLE]
 
 
-def test_ten_times_flood_keeps_one_output_per_cycle():
+def test_ten_times_flood_keeps_one_output_per_cycle(cfg):
     def flood(car, cycle, frames):
         out = []
         for _ in range(10):  # every message 10x per cycle, counters consecutive: a 1 kHz sender
             out.extend(_clean(car, frames))
         out.extend(can.Message(arbitration_id=0x600 + i, data=bytes(8), is_extended_id=False) for i in range(50))
         return out
-    records = _car_with(flood).run(100)
+    records = _car_with(flood, cfg=cfg).run(100)
     assert_healthy_outputs(records)
     status = status_of(records[-1])
     assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
@@ -286,10 +318,10 @@ def test_ten_times_flood_keeps_one_output_per_cycle():
     assert records[-1].status["dropped_frames"] == 0
 
 
-def test_clock_jump_forward_reanchors_the_schedule():
+def test_clock_jump_forward_reanchors_the_schedule(cfg):
     def jump(car):
         car.t += 5.0  # e.g. a suspend: the monotonic clock is far ahead of the schedule
-    car = _car_with(lambda car, cycle, frames: _clean(car, frames), events={WARM: jump})
+    car = _car_with(lambda car, cycle, frames: _clean(car, frames), events={WARM: jump}, cfg=cfg)
     records = car.run(WARM + 50)
     assert_healthy_outputs(records)
     assert car.daemon.clock_jumps == 1
@@ -298,8 +330,8 @@ def test_clock_jump_forward_reanchors_the_schedule():
     assert (status_of(records[-1])["TIMEOUT_MASK"], status_of(records[-1])["E2E_ERRORS"]) == (0, 0)
 
 
-def test_clock_stepping_back_restarts_the_ages_and_a_silent_input_still_times_out():
-    estimator = Estimator(PAPER)
+def test_clock_stepping_back_restarts_the_ages_and_a_silent_input_still_times_out(cfg):
+    estimator = Estimator(cfg)
     kit = InputFrames()
     t = 50.0
     for k in range(100):
@@ -321,7 +353,7 @@ def test_clock_stepping_back_restarts_the_ages_and_a_silent_input_still_times_ou
     assert estimator.status["clock_jumps"] == 1 and estimator.status["e2e_errors"] == 0
 
 
-def test_standstill_and_reversing_hold_and_flag_invalid():
+def test_standstill_and_reversing_hold_and_flag_invalid(cfg):
     def slow(car, cycle, frames):
         if cycle >= WARM:
             speed = 0.0 if cycle < WARM + 100 else -5.0
@@ -330,7 +362,7 @@ def test_standstill_and_reversing_hold_and_flag_invalid():
                 values[f"MOTOR_{wheel}"]["WHEEL_SPEED"] = speed / 0.3
             frames = [(name, values[name]) for name in INPUT_NAMES]
         return _clean(car, frames)
-    records = _car_with(slow).run(WARM + 200)
+    records = _car_with(slow, cfg=cfg).run(WARM + 200)
     assert_healthy_outputs(records)
     for record in records[WARM + 5:]:
         assert _valid_flags(record) == (0, 0, 0)
