@@ -81,14 +81,31 @@ def test_real_time_loop_sends_every_cycle_and_speaks_sd_notify(tmp_path):
     assert any(n.startswith("STATUS=") for n in notes[1:])
     assert notes[-1].startswith("STOPPING=1\nSTATUS=")
     stiffness = [m for m in received if m.arbitration_id == 768]
-    rate = len(stiffness) / elapsed
-    assert 60.0 <= rate <= 105.0, rate  # 100 Hz; missed deadlines are skipped: generous for a shared machine
+    assert len(stiffness) > 0.2 * 100 * elapsed  # it ran on the wall clock; the rate itself: the next test
     counters = [m.data[1] & 0xF for m in stiffness]
     assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:]))
     assert all(output_crc_ok(m.arbitration_id, bytes(m.data)) for m in received)
     assert not daemon.cycle_exceptions
     last_status = ESTIMATOR.decode_message(770, [m for m in received if m.arbitration_id == 770][-1].data)
     assert last_status["TIMEOUT_MASK"] == 0 and last_status["E2E_ERRORS"] == 0
+
+
+def test_the_loop_runs_at_the_configured_rate_on_absolute_deadlines():
+    """On an injected clock (no wall-clock flakiness): 100 Hz means one output set at every t0 + k * 10 ms, and
+    a clock that costs time per reading (cycles overrunning) skips deadlines instead of drifting or bursting."""
+    for rate_hz in (100.0, 250.0):
+        car = VirtualCar(config.default().with_values("estimator", rate_hz=rate_hz))
+        records = car.run(300)
+        period = 1.0 / rate_hz
+        times = np.array([r.t for r in records])
+        np.testing.assert_allclose(np.diff(times), period, rtol=0, atol=1e-9)  # sleep ends at each deadline
+        assert all([fid for fid, _ in r.frames] == [768, 769, 770] for r in records)
+        assert (len(records) - 1) / (times[-1] - times[0]) == pytest.approx(rate_hz, rel=1e-9)
+    car = VirtualCar()
+    car.daemon._clock = _SlowClock(car, 0.004)  # every reading 4 ms: a cycle takes ~12 ms of a 10 ms period
+    records = car.run(200)
+    assert car.daemon.overruns > 50 and car.estimator.status["overruns"] == car.daemon.overruns
+    assert np.all(np.diff(np.array([r.t for r in records])) > 0.0)
 
 
 def test_firmware_sim_slalom_through_the_loop_tracks_the_truth():

@@ -3,6 +3,7 @@ EST_STATUS bits on the bus, the validity flags, and that every cycle still sent 
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -300,7 +301,13 @@ def test_frozen_sensor_value_passes_e2e_and_stays_finite(cfg):
     assert_healthy_outputs(records)
     status = status_of(records[-1])
     assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
-    assert records[-1].inputs[IN.STEER_WHEEL_ANGLE] == records[WARM + 1].inputs[IN.STEER_WHEEL_ANGLE]
+    # the estimator used the frozen frames: its input is the value frozen at WARM, not the live steering
+    frozen_rad = math.radians(frozen["v"]["STEER_WHEEL_ANGLE"])
+    live_rad = [math.radians(cornering_values(25.0, 40.0, k * cfg.period_s)["STEERING"]["STEER_WHEEL_ANGLE"])
+                for k in range(WARM + 1, WARM + 200)]
+    used = [r.inputs[IN.STEER_WHEEL_ANGLE] for r in records[WARM + 1:WARM + 200]]
+    assert used == pytest.approx([frozen_rad] * len(used), abs=1e-3)
+    assert max(abs(frozen_rad - v) for v in live_rad) > 0.5  # while the live steering swept +-0.7 rad
 
 
 def test_ten_times_flood_keeps_one_output_per_cycle(cfg):

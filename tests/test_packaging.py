@@ -18,9 +18,16 @@ def test_wheel_ships_dbcs_example_config_and_vehicles(tmp_path):
         assert required in names, f"{required} missing from {wheel.name}"
 
 
-def test_console_scripts_declared():
-    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    assert project["scripts"] == {"estimator": "estimator.cli:main", "firmware-sim": "firmware_sim.cli:main"}
+def test_console_scripts_are_installed_and_run():
+    """Both scripts the README uses exist in the environment's bin and answer --help (not a copy of pyproject)."""
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    assert {"estimator", "firmware-sim"} <= set(scripts)
+    for name in ("estimator", "firmware-sim"):
+        script = Path(sys.executable).parent / name
+        assert script.exists(), f"{script} not installed"
+        result = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.startswith("usage: "), result.stdout[:200]
 
 
 def test_example_config_is_the_systemd_one_and_valid():

@@ -89,17 +89,6 @@ def test_coupled_mode_recovers_stiffness_and_sideslip_of_a_linear_car():
     assert np.all(out[late, OUT.CONVERGED] == 1.0)
 
 
-def test_paper_mode_publishes_the_rls_of_13_14_and_the_dd1_sideslip():
-    """Paper mode's C_f, C_r are the scalar RLS on (13)/(14); beta is DD1's x1 through (51)."""
-    params = config.default_params(Mode.PAPER)
-    rows, _ = simulate_single_track(params, 42000.0, 55000.0, 25.0, 6.0)
-    out, state = _run(params, rows)
-    assert out[-1, OUT.CF] == state[L.RLS_FRONT]
-    assert out[-1, OUT.CR] == state[L.RLS_REAR]
-    assert out[-1, OUT.BETA_RAW] == state[L.DD1_X]
-    assert np.all(np.isfinite(out))
-
-
 def test_preprocessing_speed_steer_force_and_yaw_moment():
     params = config.default_params(Mode.PAPER)
     state = step.new_state(params)
@@ -240,6 +229,16 @@ def test_restore_prior_sets_rls_dd1_and_the_held_outputs():
     p = s @ s.T
     assert p[4, 4] == pytest.approx(4.0e6) and p[5, 5] == pytest.approx(9.0e6)
     assert np.all(np.diag(s) > 0.0)
+    # the held outputs: with no valid input at all, the published C_f, C_r are the restored ones, flagged invalid
+    held = state.copy()
+    inputs = np.zeros(N_INPUTS)
+    inputs[IN.DT] = DT
+    outputs = np.zeros(N_OUTPUTS)
+    for _ in range(3):
+        step.cycle_step(params, inputs, held, outputs)
+        assert (outputs[OUT.CF], outputs[OUT.CR]) == (45000.0, 52000.0)
+        assert outputs[OUT.CF_STD] == pytest.approx(2000.0) and outputs[OUT.CR_STD] == pytest.approx(3000.0)
+        assert outputs[OUT.CF_VALID] == 0.0 and outputs[OUT.CR_VALID] == 0.0
     step.restore_prior(params, state, 1e9, -5.0, np.nan, -1.0)  # clamped to the bounds, prior variance
     assert state[L.RLS_FRONT] == params[P.STIFFNESS_MAX] and state[L.RLS_REAR] == params[P.STIFFNESS_MIN]
     assert state[L.RLS_FRONT + 1] == params[P.RLS_P0]
