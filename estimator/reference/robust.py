@@ -5,10 +5,13 @@ differences (44)/(48), the a priori step (42)/(43) with the diagonal process noi
 measurement the gain (35)/(47)/(50), the update (34) and the square-root Joseph form of (40), on the state
 of the kernel's docstring: x = [beta, gamma, alpha_f, alpha_r, ln C_f0, ln C_r0, gyro bias, s, q, b_y].
 
-Per axle the lateral force comes from its hubs (ForceSource.HUBS), from the tire model checked against the
-IMU a_y (MODEL, hub-free) or from nowhere (HELD, stiffness held); the IMU a_y noise and the summed hub
-force noise are measured online from first differences; a windowed NIS against its 99 % chi-square bound
-scales beta's process noise and its published std.
+The yaw dynamics (2) always take the tire model's axle forces (hubs or not); gamma's random walk is
+inflated with the model's friction utilisation (25). Per axle the measured lateral force comes from its
+hubs (ForceSource.HUBS), from the tire model checked against the IMU a_y (MODEL, hub-free) or from nowhere
+(HELD, stiffness held); the IMU a_y noise and the summed hub force noise are measured online from first
+differences (the hub ones only between two cycles that both used the hubs); a windowed NIS against its
+99 % chi-square bound scales beta's process noise and its published std. The tire curve's s is capped at
+4 / (27 grip^2), grip the friction the car has shown (decaying max of the low-passed sqrt(a_x^2 + a_y^2) / g).
 """
 from __future__ import annotations
 
@@ -30,6 +33,10 @@ NOISE_WINDOW = 2.0  # [s] first-difference noise estimates
 NIS_WINDOW = 1.0  # [s] windowed NIS
 NIS_QUANTILE = 2.326  # 99 % one-sided normal quantile
 NIS_SCALE_MAX = 100.0
+PLANAR_ACCEL_WINDOW = 0.2  # [s] low-pass of the horizontal acceleration
+GRIP_MEMORY = 20.0  # [s] time constant of the decaying max of the shown friction
+CUBIC_PEAK_SHARE = 4.0 / 27.0  # the cubic 2 C alpha (1 - s w^2) peaks at F_z sqrt(4 / (27 s))
+GRIP_FLOOR = 1.0e-3  # [-] the shown friction used in the curvature cap never goes below this
 HUBS, MODEL, HELD = ForceSource.HUBS, ForceSource.MODEL, ForceSource.HELD
 
 
@@ -72,27 +79,28 @@ class RobustReference:
         self.lat_noise_var = p[P.ROBUST_R_LAT_ACCEL] ** 2  # online a_y noise variance
         self.force_noise_var = np.zeros(2)  # online summed hub force noise variance per axle
         self.nis = 1.0
+        self.planar_accel = 0.0  # [m/s^2] low-passed sqrt(a_x^2 + a_y^2)
+        self.grip = 0.0  # [-] the friction the car has shown: decaying max of planar_accel / g
+        self.prev_hubs = [None, None]  # summed hub forces of the previous cycle per axle, None if not used
 
     # ---- model
     def axle_forces(self, x) -> np.ndarray:
         """Front and rear axle lateral force [N] (wheel frame) of the load-sensitive, bent tire curve."""
         forces = np.zeros(2)
+        # the curve bends no more than lets its peak F_z sqrt(4 / (27 s)) reach the shown friction
+        curvature = min(x[CURVATURE], CUBIC_PEAK_SHARE / max(self.grip, GRIP_FLOOR) ** 2)
         for axle, log_c, alpha in ((FRONT, LN_CF, ALPHA_F), (REAR, LN_CR, ALPHA_R)):
             c = math.exp(x[log_c]) * (1.0 - x[LOAD_SENS] * self.transfer2[axle])  # C = C_0 (1 - q r^2)
-            forces[axle] = tire_curve(c, x[alpha], x[CURVATURE], self.axle_load[axle])
+            forces[axle] = tire_curve(c, x[alpha], curvature, self.axle_load[axle])
         return forces
 
     def f(self, x, u, dt):
-        """(33) with midpoint inputs u; an axle without hubs takes its force from the tire model of x."""
+        """(33) with midpoint inputs u; the yaw moment (2) is that of the tire model's axle forces of x."""
         p = self.p
         vx, delta, ay, ax = u["vx"], u["delta"], u["ay"], u["ax"]
-        front_body, rear = u["front_body"], u["rear"]
-        if u["front_model"] or u["rear_model"]:
-            model = self.axle_forces(x)
-            if u["front_model"]:
-                front_body = model[FRONT] * math.cos(delta) + u["fx_front"] * math.sin(delta)
-            if u["rear_model"]:
-                rear = model[REAR]
+        model = self.axle_forces(x)
+        front_body = model[FRONT] * math.cos(delta) + u["fx_front"] * math.sin(delta)  # on the body, y
+        rear = model[REAR]
         yaw_accel = (p[P.LF] * front_body - p[P.LR] * rear + u["yaw_moment"]) / p[P.YAW_INERTIA]  # (2)
         lateral = ay - x[LAT_BIAS]  # the kinematics' a_y: the IMU less b_y
         beta_rate = lateral / vx - x[GAMMA] - x[BETA] * ax / vx  # (1)/(4)
@@ -170,19 +178,22 @@ class RobustReference:
         self.delta = delta
         self.fx_front = out[OUT.FX_FL] + out[OUT.FX_FR]
         fy = np.array([inputs[IN.FY_FL] + inputs[IN.FY_FR], inputs[IN.FY_RL] + inputs[IN.FY_RR]])  # wheel frame
-        front_body = fy[FRONT] * math.cos(delta) + self.fx_front * math.sin(delta)
-        now = dict(vx=vx, delta=delta, ay=ay, ax=inputs[IN.LONG_ACCEL], front_body=front_body, rear=fy[REAR],
-                   yaw_moment=out[OUT.YAW_MOMENT])
+        now = dict(vx=vx, delta=delta, ay=ay, ax=inputs[IN.LONG_ACCEL], yaw_moment=out[OUT.YAW_MOMENT])
         if self.prev is not None:
             # white noise: var(first difference) = 2 sigma^2, tracked with a 2 s time constant
             k_noise = min(dt / NOISE_WINDOW, 1.0)
             self.lat_noise_var += k_noise * (0.5 * (ay - self.prev["ay"]) ** 2 - self.lat_noise_var)
-            for axle, key in ((FRONT, "front_body"), (REAR, "rear")):
-                if sources[axle] == HUBS:
-                    step = now[key] - self.prev[key]
+            # shown friction: low-passed planar acceleration / g, held as a max that decays with 20 s
+            self.planar_accel += min(dt / PLANAR_ACCEL_WINDOW, 1.0) * (
+                math.hypot(ay, inputs[IN.LONG_ACCEL]) - self.planar_accel)
+            self.grip = max(self.planar_accel / p[P.GRAVITY], self.grip * math.exp(-dt / GRIP_MEMORY))
+            for axle in (FRONT, REAR):  # hub noise only between two cycles that both used the hubs
+                if sources[axle] == HUBS and self.prev_hubs[axle] is not None:
+                    step = fy[axle] - self.prev_hubs[axle]
                     self.force_noise_var[axle] += k_noise * (0.5 * step ** 2 - self.force_noise_var[axle])
             mid = {key: 0.5 * (self.prev[key] + now[key]) for key in now}
-            mid.update(front_model=sources[FRONT] != HUBS, rear_model=sources[REAR] != HUBS, fx_front=self.fx_front)
+            # F_x of this cycle (observer (22)), not midpoint
+            mid.update(fx_front=self.fx_front, fx_rear=out[OUT.FX_RL] + out[OUT.FX_RR])
             self._predict(mid, dt)
             self.since_excitation = 0.0 if excited else self.since_excitation + dt
             # C learns only while the kinematics move beta: |(a_y - b_y) / v_x - gamma| > 1 x gyro noise
@@ -192,6 +203,7 @@ class RobustReference:
         else:
             self.x[GAMMA] = gyro - self.x[BIAS]
         self.prev = now
+        self.prev_hubs = [fy[axle] if sources[axle] == HUBS else None for axle in (FRONT, REAR)]
         return self._outputs(out, sources, True)
 
     def _predict(self, u, dt):
@@ -200,12 +212,12 @@ class RobustReference:
                                / (2.0 * H) for j in range(N)])  # (44)
         self.x = self.f(self.x, u, dt)  # (42)
         prior_var = np.sum(sxx ** 2, axis=1)
-        vx, ay = u["vx"], u["ay"]
-        axle_noise = math.sqrt(2.0) * p[P.ROBUST_R_FORCE_ABS] + p[P.ROBUST_R_FORCE_REL] * abs(ay) * p[P.MASS] * 0.5
+        vx = u["vx"]
         q = np.zeros(N)
         q[BETA] = math.sqrt(p[P.ROBUST_Q_BETA] ** 2 * dt * self.nis_scale() + (dt * self.lat_noise() / vx) ** 2)
-        q[GAMMA] = (p[P.DD1_Q_YAW_RATE] * math.sqrt(dt) if (u["front_model"] or u["rear_model"])
-                    else dt * math.hypot(p[P.LF], p[P.LR]) * axle_noise / p[P.YAW_INERTIA])
+        # gamma: a random walk the gyro measures, inflated with the tire model's utilisation (25) at x_bar
+        q[GAMMA] = p[P.DD1_Q_YAW_RATE] * math.sqrt(dt) * self._utilisation_inflation(
+            self.model_utilisation(np.array([u["fx_front"], u["fx_rear"]])))
         q[ALPHA_F] = (1.0 - math.exp(-dt * vx / p[P.RELAXATION_LENGTH])) * p[P.ROBUST_R_STEER]
         walk = {LN_CF: (p[P.ROBUST_Q_STIFFNESS_REL], p[P.ROBUST_P0_STIFFNESS_REL]),
                 LN_CR: (p[P.ROBUST_Q_STIFFNESS_REL], p[P.ROBUST_P0_STIFFNESS_REL]),
@@ -231,12 +243,15 @@ class RobustReference:
                   math.hypot(inputs[fr], outputs[xr]) / (mu * max(inputs[zr], TIRE_LOAD_FLOOR)))
         return math.sqrt(max(2.0 * tire ** 2, self.force_noise_var[axle])) * self._utilisation_inflation(use)
 
+    def model_utilisation(self, fx) -> float:
+        """Friction utilisation (25) of the tire model's axle forces at x with F_x per axle, the larger axle."""
+        return float(np.max(np.hypot(self.axle_forces(self.x), fx) / (self.p[P.FRICTION_COEFFICIENT] * self.axle_load)))
+
     def _lat_accel_std(self, outputs, predicted):
         """IMU a_y std [m/s^2] against the tire model: sensor noise (+) relative model error, inflated near mu."""
         p = self.p
-        forces = self.axle_forces(self.x)
-        fx = np.array([outputs[OUT.FX_FL] + outputs[OUT.FX_FR], outputs[OUT.FX_RL] + outputs[OUT.FX_RR]])
-        use = np.max(np.hypot(forces, fx) / (p[P.FRICTION_COEFFICIENT] * self.axle_load))
+        use = self.model_utilisation(np.array([outputs[OUT.FX_FL] + outputs[OUT.FX_FR],
+                                               outputs[OUT.FX_RL] + outputs[OUT.FX_RR]]))
         return math.hypot(self.lat_noise(), p[P.ROBUST_R_FORCE_REL] * abs(predicted)) * self._utilisation_inflation(use)
 
     def _scalar_update(self, row, measured, std, gate_front, gate_rear):
