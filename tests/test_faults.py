@@ -43,16 +43,6 @@ def _flags_without(cfg, name):
     return (0, 0, 0)
 
 
-ROBUST_BETA = ("robust kernel since 7413aed/4ad2396: BETA_VALID stays 0 on this synthetic steady-state cornering "
-               "traffic (beta about -20 deg) and beta is not held while STEERING or IMU is silent; at 3c85a90 "
-               "beta was valid on this traffic and held. Reported to the kernels owner (issue 14 item 7)")
-
-
-def _robust_beta_known_failure(request, cfg):
-    if cfg.estimator.mode == "robust":
-        request.applymarker(pytest.mark.xfail(strict=True, reason=ROBUST_BETA))
-
-
 def _car_with(fault, cfg=PAPER, **kwargs) -> VirtualCar:
     """A car whose traffic is clean cornering, passed through fault(car, cycle, frames) -> frames."""
     car = VirtualCar(cfg, **kwargs)
@@ -91,8 +81,7 @@ def _valid_flags(record):
     return d["EST_STIFFNESS"]["CF_VALID"], d["EST_STIFFNESS"]["CR_VALID"], d["EST_SIDESLIP"]["BETA_VALID"]
 
 
-def test_clean_traffic_has_no_status_bits(cfg, request):
-    _robust_beta_known_failure(request, cfg)
+def test_clean_traffic_has_no_status_bits(cfg):
     records = _car_with(lambda car, cycle, frames: _clean(car, frames), cfg=cfg).run(WARM + 50)
     assert_healthy_outputs(records)
     status = status_of(records[-1])
@@ -180,8 +169,7 @@ def test_error_frames_and_bus_off_are_counted_as_bus_errors(cfg):
     assert (status_of(records[-1])["E2E_ERRORS"], status_of(records[-1])["TIMEOUT_MASK"]) == (0, 0)
 
 
-def test_bad_crc_is_rejected_counted_and_invalidates_after_five(cfg, request):
-    _robust_beta_known_failure(request, cfg)
+def test_bad_crc_is_rejected_counted_and_invalidates_after_five(cfg):
     def bad_crc(car, values):
         _, data = car.kit.frame("TIRE_FR", values)
         return can.Message(arbitration_id=ID["TIRE_FR"], data=bytes([data[0] ^ 0x5A]) + data[1:],
@@ -252,9 +240,7 @@ def test_out_of_range_torque_falls_back_to_current_and_keeps_the_frame(cfg):
 
 
 @pytest.mark.parametrize("name", INPUT_NAMES)
-def test_each_input_silent_times_out_then_comes_back(name, cfg, request):
-    if name.startswith(("TIRE", "STEERING", "IMU")):
-        _robust_beta_known_failure(request, cfg)
+def test_each_input_silent_times_out_then_comes_back(name, cfg):
     records = _car_with(_replace(name, lambda car, values: None)(range(WARM, WARM + 10)), cfg=cfg).run(WARM + 20)
     assert_healthy_outputs(records)
     assert status_of(records[WARM + 1])["TIMEOUT_MASK"] == 0  # 20 ms old: still fresh
@@ -266,7 +252,7 @@ def test_each_input_silent_times_out_then_comes_back(name, cfg, request):
         expected = _flags_without(cfg, name)
         for k in range(WARM + 4, WARM + 10):
             assert _valid_flags(records[k]) == expected, k
-            assert status_of(records[k])["CONVERGED"] == 0
+            assert status_of(records[k])["CONVERGED"] == int(all(expected))  # CONVERGED = all three valid
         for flag, (message, signal) in zip(expected, (("EST_STIFFNESS", "CF"), ("EST_STIFFNESS", "CR"),
                                                       ("EST_SIDESLIP", "BETA"))):
             if not flag:

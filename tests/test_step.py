@@ -314,8 +314,8 @@ def test_a_motor_that_comes_back_restarts_its_observer_without_a_kick():
 
 @pytest.mark.parametrize("mode", [Mode.PAPER, Mode.COUPLED, Mode.ROBUST])
 def test_beta_is_the_lowpass_51_of_beta_raw_and_holds_while_invalid(mode):
-    """Paper and coupled hold an invalid beta; robust's BETA_RAW is its own best estimate (frozen by the filter
-    while it cannot run), so its BETA is the low-pass of it in every cycle, valid or not."""
+    """An invalid beta holds; robust's BETA_RAW is its own best estimate while the filter runs on a lateral-force
+    source, so its BETA is the low-pass of it then, valid or not (and it holds while the IMU is out)."""
     params = config.default_params(mode)
     rows, _ = simulate_single_track(params, 42000.0, 55000.0, 25.0, 6.0)
     rows[300:320, IN.IMU_OK] = 0.0  # a gyro timeout in the middle
@@ -325,7 +325,8 @@ def test_beta_is_the_lowpass_51_of_beta_raw_and_holds_while_invalid(mode):
     valid = out[:, OUT.BETA_VALID] == 1.0
     assert valid.sum() > 200
     for k in range(1, rows.shape[0]):
-        if valid[k] or mode == Mode.ROBUST:
+        robust_runs = mode == Mode.ROBUST and out[k, OUT.FRONT_SOURCE] + out[k, OUT.REAR_SOURCE] > 0.0
+        if valid[k] or robust_runs:
             expected = (DT * out[k, OUT.BETA_RAW] + time_constant * out[k - 1, OUT.BETA]) / (time_constant + DT)
             assert out[k, OUT.BETA] == pytest.approx(expected, rel=1e-12, abs=1e-15)
         else:

@@ -9,6 +9,7 @@ API (all @njit(cache=True) except new_state):
 
 Per cycle, for every mode: dt clamp, v_x from the valid wheels' speeds * r, delta_f = steering-wheel
 angle / steering ratio, the force observer (22) per wheel clamped by the friction circle (25), M_z (3).
+Then the hub fault check (kernels/hubcheck.py) -> OUT.HUB_FAULTS.
 Then PAPER: RLS on (13)/(14) -> C_f, C_r (published, as in the paper's Figs 7-14) and as pseudo-
 measurements y4, y5 of DD1 on (31)/(32) -> beta. COUPLED: the same with the 2-parameter RLS on (9) and the
 corrected (12). ROBUST: kernels/robust.py. Then (51) on BETA_RAW -> BETA, CONVERGED, and the guard that
@@ -21,18 +22,20 @@ from numba import njit
 
 from estimator.kernels import state_layout as L
 from estimator.kernels.dd1 import dd1_step
+from estimator.kernels.hubcheck import hub_check
 from estimator.kernels.model import VEHICLE_MODEL, yaw_moment
 from estimator.kernels.observers import (force_observer_prime, force_observer_step, friction_circle_clamp,
                                          lowpass51)
 from estimator.kernels.rls import coupled_regressors, paper_regressors, rls_pair_update, rls_scalar_update
 from estimator.kernels.robust import robust_reset, robust_restore, robust_update
-from estimator.kernels.slots import (IN, N_OUTPUTS, N_STATE, OUT, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, Mode,
-                                     P)
+from estimator.kernels.slots import (IN, N_OUTPUTS, N_STATE, OUT, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE,
+                                     ForceSource, Mode, P)
 
 _PAPER = int(Mode.PAPER)
 _COUPLED = int(Mode.COUPLED)
 _ROBUST = int(Mode.ROBUST)
 _NEVER = 1.0e9  # [s] excitation age meaning "never excited"
+_FORCE_HELD = float(ForceSource.HELD)
 _NX = L.NX
 _NY = L.NY
 _IN_TORQUE = int(IN.MOTOR_TORQUE_FL)
@@ -387,6 +390,7 @@ def _step(params, inputs, state, outputs):
         outputs[OUT.CONVERGED] = 0.0
         return
     speed_measured = _preprocess(params, inputs, state, outputs, dt)
+    hub_check(params, inputs, state, outputs)  # OUT.HUB_FAULTS, read by robust_update's choice of force source
     usable = (speed_measured and _lateral_inputs_valid(inputs) and outputs[OUT.VX] >= params[P.MIN_SPEED])
     if mode == _ROBUST:
         if speed_measured:
@@ -408,9 +412,11 @@ def _step(params, inputs, state, outputs):
     # every mode: published stiffness within the configured physical bounds [C_min, C_max]
     for slot in (OUT.CF, OUT.CR):
         outputs[slot] = min(max(outputs[slot], params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
-    # (51) on the raw sideslip; an invalid beta holds, except in robust mode, whose BETA_RAW is the filter's own
-    # best estimate (held by the filter itself while it cannot run) with its std: a stale hold would be worse
-    tracks = outputs[OUT.BETA_VALID] > 0.5 or (mode == _ROBUST and speed_measured)
+    # (51) on the raw sideslip; an invalid beta holds, except while the robust filter runs on some lateral-force
+    # source: its BETA_RAW is then its own best estimate with its std, and a stale hold would be worse
+    robust_runs = mode == _ROBUST and speed_measured and (outputs[OUT.FRONT_SOURCE] != _FORCE_HELD or
+                                                          outputs[OUT.REAR_SOURCE] != _FORCE_HELD)
+    tracks = outputs[OUT.BETA_VALID] > 0.5 or robust_runs
     if tracks and math.isfinite(outputs[OUT.BETA_RAW]):
         outputs[OUT.BETA] = lowpass51(held[OUT.BETA], outputs[OUT.BETA_RAW], params[P.BETA_LPF_TIME_CONSTANT], dt)
     else:
