@@ -381,8 +381,13 @@ def robust_update(params, inputs, state, outputs):
     delta = outputs[OUT.STEER_ANGLE]
     gyro = inputs[IN.YAW_RATE]
     imu_ok = inputs[IN.IMU_OK] == 1.0 and inputs[IN.STEERING_OK] == 1.0
-    front_source = _force_source(params, inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0)
-    rear_source = _force_source(params, inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0)
+    # an axle's hubs are usable while both tires' frames are valid and the force-balance check (kernels/
+    # hubcheck.py, run before this in the cycle) flags neither: a flagged sensor teaches the stiffness nothing
+    faults = int(outputs[OUT.HUB_FAULTS])
+    front_source = _force_source(params, inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0
+                                 and (faults & 0b0011) == 0)
+    rear_source = _force_source(params, inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0
+                                and (faults & 0b1100) == 0)
     moving = vx >= params[P.MIN_SPEED] and imu_ok and math.isfinite(vx)
     if not moving:
         # hold: no prediction, no update, everything invalid; restart the kinematics when moving again

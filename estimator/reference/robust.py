@@ -164,8 +164,11 @@ class RobustReference:
         out = outputs.copy()
         dt = min(max(inputs[IN.DT], 0.1 * p[P.DT]), 10.0 * p[P.DT])
         vx, delta, gyro, ay = out[OUT.VX], out[OUT.STEER_ANGLE], inputs[IN.YAW_RATE], inputs[IN.LAT_ACCEL]
-        sources = (self.force_source(inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0),
-                   self.force_source(inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0))
+        faults = int(out[OUT.HUB_FAULTS])  # the hub check's bits (FL, FR, RL, RR): a flagged axle is not used
+        sources = (self.force_source(inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0
+                                     and not faults & 0b0011),
+                   self.force_source(inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0
+                                     and not faults & 0b1100))
         moving = (vx >= p[P.MIN_SPEED] and inputs[IN.IMU_OK] == 1.0 and inputs[IN.STEERING_OK] == 1.0
                   and math.isfinite(vx))
         if not moving:
