@@ -45,7 +45,8 @@ def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
         f"cd {shlex.quote(str(vmkit.ROOT))}",
         "env " + " ".join(f"{k}={shlex.quote(v)}" for k, v in guest_env.items()) + " "
         + shlex.join([sys.executable, "-m", "pytest", "-m", "vcan", "tests/vcan", "-p", "no:cacheprovider",
-                      "-q", "-ra", f"--basetemp={tmp_path / 'guest'}", f"--junitxml={junit}"]),
+                      "-q", "-ra", f"--basetemp={tmp_path / 'guest'}", f"--junitxml={junit}",
+                      "-o", "junit_family=xunit1"]),  # xunit1 keeps per-test <property> (record_property)
     ])
     vng_dir = str(Path(vcan_access.vng).parent)  # vng runs virtme-run from PATH
     command = [vcan_access.vng, "--disable-kvm", "--run", vcan_access.kernel, "--memory", "2G", "--cpus", "2",
@@ -69,5 +70,7 @@ def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
                             f"{counts['skipped']} skipped, {len(failed)} failed {failed}")
     vmkit.VM_SUMMARY.extend(f"  skipped in the VM: {case.get('name')}: {case.find('skipped').get('message')}"
                             for case in suite.iter("testcase") if case.find("skipped") is not None)
+    vmkit.VM_SUMMARY.extend(f"  {case.get('name')}: {prop.get('name')} = {prop.get('value')}"
+                            for case in suite.iter("testcase") for prop in case.iter("property"))
     assert vm.returncode == 0 and not failed, f"inside the VM: {counts}, failed {failed}:\n{output}"
     assert passed >= 1, f"inside the VM nothing passed: {counts}\n{output}"
