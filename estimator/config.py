@@ -107,6 +107,12 @@ class TuningConfig:
     robust_tire_shape_std: float = 0.3
     robust_q_lat_accel_bias_mps2_per_sqrt_s: float = 0.03
     robust_p0_lat_accel_bias_mps2: float = 1.0
+    hub_check_force_tolerance_n: float = 300.0
+    hub_check_relative_tolerance: float = 0.10
+    hub_check_balance_noise_n: float = 150.0
+    hub_check_time_constant_s: float = 0.1
+    hub_check_stuck_s: float = 0.2
+    hub_check_hold_s: float = 1.0
 
 
 # TuningConfig field -> params slot (values are SI already).
@@ -151,6 +157,12 @@ _TUNING_SLOTS: dict[str, P] = {
     "robust_tire_shape_std": P.ROBUST_TIRE_SHAPE_STD,
     "robust_q_lat_accel_bias_mps2_per_sqrt_s": P.ROBUST_Q_LAT_ACCEL_BIAS,
     "robust_p0_lat_accel_bias_mps2": P.ROBUST_P0_LAT_ACCEL_BIAS,
+    "hub_check_force_tolerance_n": P.HUB_CHECK_FORCE_TOLERANCE,
+    "hub_check_relative_tolerance": P.HUB_CHECK_RELATIVE_TOLERANCE,
+    "hub_check_balance_noise_n": P.HUB_CHECK_BALANCE_NOISE,
+    "hub_check_time_constant_s": P.HUB_CHECK_TIME_CONSTANT,
+    "hub_check_stuck_s": P.HUB_CHECK_STUCK,
+    "hub_check_hold_s": P.HUB_CHECK_HOLD,
 }
 
 _VEHICLE_SLOTS: dict[str, P] = {
@@ -294,6 +306,8 @@ def _check_ranges(cfg: Config) -> None:
     if not tun.stiffness_min_n_per_rad <= tun.stiffness_init_n_per_rad <= tun.stiffness_max_n_per_rad:
         raise ConfigError(f"[tuning] stiffness_init_n_per_rad: expected within [stiffness_min_n_per_rad, "
                           f"stiffness_max_n_per_rad], got {tun.stiffness_init_n_per_rad!r}")
+    if not tun.hub_check_time_constant_s > 0.0:
+        raise ConfigError(f"[tuning] hub_check_time_constant_s: expected > 0 s, got {tun.hub_check_time_constant_s!r}")
     if veh.steering_ratio < 1.0:
         raise ConfigError(f"[vehicle] steering_ratio: expected >= 1, got {veh.steering_ratio!r}")
     if est.bad_frames_to_invalid > 100:

@@ -96,6 +96,13 @@ class P(IntEnum):
     HUB_FORCE_SENSORS = 49  # [-] HubSensors: which lateral-force source the robust filter may use
     ROBUST_Q_LAT_ACCEL_BIAS = 50  # [m/s^2/sqrt(s)] random walk of the lateral kinematic disturbance (bank, roll, offset)
     ROBUST_P0_LAT_ACCEL_BIAS = 51  # [m/s^2] initial std of that disturbance
+    # --- hub fault check (kernels/hubcheck.py) ---
+    HUB_CHECK_FORCE_TOLERANCE = 52  # [N] an axle's force-balance residual beyond this is a fault at any load (offset)
+    HUB_CHECK_RELATIVE_TOLERANCE = 53  # [-] residual / the tire force it would be a gain error of (gain, partner)
+    HUB_CHECK_BALANCE_NOISE = 54  # [N] residuals below this are the balance's own error, never a fault
+    HUB_CHECK_TIME_CONSTANT = 55  # [s] low-pass of the residuals and hub forces
+    HUB_CHECK_STUCK = 56  # [s] a live tire's F_y bit-identical this long while its partner's changes: stuck
+    HUB_CHECK_HOLD = 57  # [s] a flagged tire is cleared after passing every check this long
 
 
 N_PARAMS = len(P)
@@ -190,6 +197,6 @@ N_OUTPUTS = len(OUT)
 
 # Size of the state array. Its internal layout belongs to the kernels (kernels/state_layout.py);
 # the last ROBUST_STATE_SIZE entries are reserved for kernels/robust.py.
-N_STATE = 768
-ROBUST_STATE_OFFSET = 256
+N_STATE = 800
+ROBUST_STATE_OFFSET = 288  # the kernels' blocks (incl. the hub check's) fit below it (kernels/state_layout.py)
 ROBUST_STATE_SIZE = 512
