@@ -178,6 +178,7 @@ _VEHICLE_SLOTS: dict[str, P] = {
 }
 
 _MODES = {m.name.lower(): m for m in Mode}
+_KIND_NAMES = {str: "a string", int: "an integer", float: "a finite number"}  # a default's type, as errors say it
 _HUB_SENSORS = {h.name.lower(): h for h in HubSensors}
 
 
@@ -243,8 +244,8 @@ def _check_section(name: str, cls: type, values: Any) -> Any:
         if name == "can" and key == "e2e_data_id_lists":
             checked[key] = _check_data_id_lists(where, value)
             continue
-        if isinstance(default, bool) or isinstance(value, bool):
-            raise ConfigError(f"{where}: expected a {type(default).__name__}, got {value!r}")
+        if isinstance(value, bool):  # TOML true/false is never a number or a string here
+            raise ConfigError(f"{where}: expected {_KIND_NAMES[type(default)]}, got {value!r}")
         if isinstance(default, str):
             if not isinstance(value, str):
                 raise ConfigError(f"{where}: expected a string, got {value!r}")

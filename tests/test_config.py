@@ -54,9 +54,8 @@ def test_params_carry_the_vehicle_and_mode():
     ("[estimator]\nrate_hz = 2000.0\n", "[estimator] rate_hz: expected 1 .. 1000 Hz, got 2000.0"),
     ("[estimator]\nmode = \"magic\"\n", "[estimator] mode: expected one of paper, coupled, robust, got 'magic'"),
     ("[estimator]\nbad_frames_to_invalid = 2.5\n", "[estimator] bad_frames_to_invalid: expected an integer"),
-    pytest.param("[can]\nbitrate = true\n", "[can] bitrate: expected an integer, got True",
-                 marks=pytest.mark.xfail(strict=True, reason="config._check_section's bool branch says 'a int' "
-                                         "(issue 14 item 8; config.py is not this change's to edit)")),
+    ("[can]\nbitrate = true\n", "[can] bitrate: expected an integer, got True"),
+    ("[tuning]\ngravity_mps2 = false\n", "[tuning] gravity_mps2: expected a finite number, got False"),
     ("[tuning]\nrls_forgetting = 0.0995\n", "[tuning] rls_forgetting: expected a forgetting factor in (0.9, 1]"),
     ("[wheels]\ncount = 4\n", "[wheels]: unknown section"),
     ("[vehicle\nmass_kg = 1.0\n", "not valid TOML"),
