@@ -23,14 +23,14 @@ CASES = {
     "track": ("track", {}),
 }
 
-#: (case, vehicle) the current estimator misses, with the figures measured on it (remove when the filter passes)
+#: (case, vehicle) the current estimator misses, with the figures measured on it at 6cdba1d (remove when it passes)
 FAILING: dict[tuple[str, str], str] = {
-    ("corner_brake", "default"): "measured: C_r bias -6.06 %, beta RMS 0.292 deg (raw 0.432)",
-    ("corner_brake", "heavy"): "measured: C_f bias -18.9 %, C_r -28.7 %, beta RMS 0.531 deg (raw 1.283)",
-    ("banked_corner", "default"): "measured: C_f bias -31.7 %, C_r -38.0 %, beta RMS 0.685 deg (raw 1.703)",
-    ("banked_corner", "heavy"): "measured: C_f bias -51.8 %, C_r -55.0 %, beta RMS 1.208 deg (raw 3.001)",
-    ("track", "default"): "measured: C_f bias +6.80 %, beta RMS 0.681 deg (raw 0.583)",
-    ("track", "heavy"): "measured: C_r bias -6.98 %, beta RMS 0.371 deg (raw 0.721)",
+    ("corner_brake", "default"): "measured: beta RMS 0.530 deg (raw 0.529)",
+    ("corner_brake", "heavy"): "measured: beta RMS 0.615 deg (raw 0.614)",
+    ("banked_corner", "default"): "measured: C_f bias -27.4 %, C_r -32.2 %, beta RMS 0.962 deg",
+    ("banked_corner", "heavy"): "measured: C_f bias -29.9 %, C_r -30.4 %, beta RMS 0.694 deg",
+    ("track", "default"): "measured: C_f bias +18.5 %, C_r +14.6 %, beta RMS 1.008 deg",
+    ("track", "heavy"): "measured: C_f bias +25.0 %, C_r +21.5 %, beta RMS 0.904 deg",
 }
 
 
