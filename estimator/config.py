@@ -10,12 +10,13 @@ import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import Any, TYPE_CHECKING
 
 from estimator.errors import ConfigError
 from estimator.kernels.slots import N_PARAMS, HubSensors, Mode, P
+
+if TYPE_CHECKING:  # numpy is imported where the params array is built: check-config stays light
+    import numpy as np
 
 EXAMPLE_CONFIG = Path(__file__).resolve().parent / "data" / "estimator.toml"
 
@@ -211,6 +212,8 @@ class Config:
 
     def to_params(self) -> np.ndarray:
         """The kernels' params array [N_PARAMS], SI."""
+        import numpy as np
+
         params = np.zeros(N_PARAMS, dtype=np.float64)
         params[P.MODE] = float(self.mode)
         params[P.DT] = self.period_s
