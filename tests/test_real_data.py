@@ -1,9 +1,9 @@
 """The real race-track run (tests/data/real, Stanford test car, GNSS/INS sideslip truth) through
 ``estimator replay --signals``: the product path, the shipped defaults, nothing tuned to the run.
 
-The limits are what the estimator must never lose again (the issue's targets are in docs/real-data.md,
-with what is still missing): never worse than publishing beta = 0, better than the data authors' fixed
-linear KF without hub sensors, C off its clamps, and valid most of the time.
+The limits are what the estimator must never lose again (the issues' targets are in docs/real-data.md,
+with what is still missing): better than publishing beta = 0 in every |a_y| band and than the data authors'
+fixed linear KF overall, the issue targets it meets, C off its clamps, and valid most of the time.
 """
 from pathlib import Path
 
@@ -29,26 +29,35 @@ def replay(map_name: str, cfg) -> dict:
     return result.report["real_data"]
 
 
-def test_without_hub_sensors_beats_beta_zero_and_the_authors_kf(car):
-    report = replay("stanford_map_nohubs.toml", car)
+def _assert_beats_beta_zero(report):
     beta, bands = report["beta"], report["beta_bands_lat_accel_mps2"]
-    assert beta["rmse_deg"] < AUTHORS_KF_RMSE, beta
     for band, limit in BETA_ZERO.items():
         got = beta if band == "all" else bands[band]
         assert got["rmse_deg"] < limit, (band, got)
-    assert beta["max_abs_deg"] < 4.0, beta
+    for axle in ("cf", "cr"):
+        assert not report[axle]["touches_clamp"], (axle, report[axle])
+
+
+def test_without_hub_sensors(car):
+    """Issue 11's targets this meets on this half: |a_y| < 4 <= 0.20 deg, max |e| <= 3 deg, valid >= 80 %."""
+    report = replay("stanford_map_nohubs.toml", car)
+    _assert_beats_beta_zero(report)
+    beta = report["beta"]
+    assert beta["rmse_deg"] < AUTHORS_KF_RMSE, beta
+    assert report["beta_bands_lat_accel_mps2"]["<4"]["rmse_deg"] <= 0.20, report["beta_bands_lat_accel_mps2"]
+    assert beta["max_abs_deg"] <= 3.0, beta
     assert beta["valid_fraction"] >= 0.80, beta
-    for axle in ("cf", "cr"):
-        assert not report[axle]["touches_clamp"], (axle, report[axle])
 
 
-def test_with_virtual_hub_forces_straight_driving_and_stiffness(car):
-    """With the rigid-body virtual hub forces only the low-a_y band beats beta = 0 today (overall 1.45 deg
-    against 1.43: docs/real-data.md); that band, and C off its clamps, must hold."""
+def test_with_virtual_hub_forces(car):
+    """Issue 10's targets this meets on this half: |a_y| < 4 <= 0.20 deg, valid >= 80 %, C off its clamps."""
     report = replay("stanford_map.toml", car)
-    assert report["beta_bands_lat_accel_mps2"]["<4"]["rmse_deg"] < BETA_ZERO["<4"], report["beta_bands_lat_accel_mps2"]
-    for axle in ("cf", "cr"):
-        assert not report[axle]["touches_clamp"], (axle, report[axle])
+    _assert_beats_beta_zero(report)
+    beta = report["beta"]
+    assert beta["rmse_deg"] < AUTHORS_KF_RMSE, beta
+    assert report["beta_bands_lat_accel_mps2"]["<4"]["rmse_deg"] <= 0.20, report["beta_bands_lat_accel_mps2"]
+    assert beta["max_abs_deg"] <= 3.0, beta
+    assert beta["valid_fraction"] >= 0.80, beta
 
 
 def test_required_hubs_on_a_car_without_them_hold_everything_invalid(car):
