@@ -38,20 +38,12 @@ def _assert_beats_beta_zero(report):
         assert not report[axle]["touches_clamp"], (axle, report[axle])
 
 
-def test_without_hub_sensors(car):
-    """Issue 11's targets this meets on this half: |a_y| < 4 <= 0.20 deg, max |e| <= 3 deg, valid >= 80 %."""
-    report = replay("stanford_map_nohubs.toml", car)
-    _assert_beats_beta_zero(report)
-    beta = report["beta"]
-    assert beta["rmse_deg"] < AUTHORS_KF_RMSE, beta
-    assert report["beta_bands_lat_accel_mps2"]["<4"]["rmse_deg"] <= 0.20, report["beta_bands_lat_accel_mps2"]
-    assert beta["max_abs_deg"] <= 3.0, beta
-    assert beta["valid_fraction"] >= 0.80, beta
-
-
-def test_with_virtual_hub_forces(car):
-    """Issue 10's targets this meets on this half: |a_y| < 4 <= 0.20 deg, valid >= 80 %, C off its clamps."""
-    report = replay("stanford_map.toml", car)
+@pytest.mark.parametrize("map_name", ["stanford_map.toml", "stanford_map_nohubs.toml"],
+                         ids=["virtual-hub-forces", "no-hub-sensors"])
+def test_real_run(car, map_name):
+    """The issue targets met on this half, with the virtual hub forces (issue 10) and without hubs (issue 11):
+    |a_y| < 4 <= 0.20 deg, max |e| <= 3 deg, valid >= 80 %, C off its clamps."""
+    report = replay(map_name, car)
     _assert_beats_beta_zero(report)
     beta = report["beta"]
     assert beta["rmse_deg"] < AUTHORS_KF_RMSE, beta
