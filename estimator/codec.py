@@ -80,7 +80,9 @@ assert tuple(INPUT_CONTRACT) == INPUT_MESSAGES
 
 @unique
 class STATUS(IntEnum):
-    """EST_STATUS fields that do not come from the kernel outputs (placed after OUT in the encode source)."""
+    """Encode sources that are not an OUT slot as is (placed after OUT in the encode source vector): the
+    EST_STATUS fields the shell and the cycle kernel count, and the per-tire bits of OUT.HUB_FAULTS for EST_DIAG
+    (filled by :func:`fill_derived_sources`)."""
 
     MODE = 0  # [-] params[P.MODE]
     BUS_FAULT = 1  # [-] interface down/removed since the last status frame sent
@@ -89,6 +91,10 @@ class STATUS(IntEnum):
     E2E_ERRORS = 4  # [-] rejected frames since start
     OVERRUNS = 5  # [-] missed deadlines since start
     BUS_ERRORS = 6  # [-] error frames + bus-off events since start
+    HUB_FAULT_FL = 7  # [-] bit 0 of OUT.HUB_FAULTS (the wheels in WHEELS order from here)
+    HUB_FAULT_FR = 8  # [-] bit 1
+    HUB_FAULT_RL = 9  # [-] bit 2
+    HUB_FAULT_RR = 10  # [-] bit 3
 
 
 N_STATUS = len(STATUS)
@@ -113,6 +119,8 @@ OUTPUT_CONTRACT: dict[str, tuple[tuple[str, int, str], ...]] = {
                    ("E2E_ERRORS", _status(STATUS.E2E_ERRORS), ""),
                    ("OVERRUNS", _status(STATUS.OVERRUNS), ""),
                    ("BUS_ERRORS", _status(STATUS.BUS_ERRORS), "")),
+    "EST_DIAG": (("FRONT_FORCE_SOURCE", OUT.FRONT_SOURCE, ""), ("REAR_FORCE_SOURCE", OUT.REAR_SOURCE, ""),
+                 *((f"HUB_FAULT_{w}", _status(STATUS[f"HUB_FAULT_{w}"]), "") for w in WHEELS)),
 }
 OUTPUT_MESSAGES = tuple(OUTPUT_CONTRACT)
 E2E_SIGNALS = ("CHECKSUM", "COUNTER")
@@ -253,6 +261,19 @@ def encode_frame(sources, k, msg_int, sig_int, sig_float, counter, held_raw, crc
     for i in range(8):
         out[i] = np.uint8((word >> np.uint64(8 * i)) & np.uint64(0xFF))
     out[0] = np.uint8(e2e_crc(out, msg_int[k, MSG.DATA_ID], crc_table))
+
+
+_HUB_FAULT_FIRST = N_OUTPUTS + int(STATUS.HUB_FAULT_FL)
+_N_WHEELS = len(WHEELS)
+
+
+@njit(cache=True)
+def fill_derived_sources(outputs, sources):
+    """The encode sources computed from the kernel outputs: one 0/1 per tire from the OUT.HUB_FAULTS mask."""
+    mask = outputs[OUT.HUB_FAULTS]
+    faults = np.int64(mask) if math.isfinite(mask) and mask >= 0.0 else np.int64(0)
+    for w in range(_N_WHEELS):
+        sources[_HUB_FAULT_FIRST + w] = float((faults >> w) & 1)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@
 frames (DLC, E2E CRC, counter, raw range), tracks the age of every input message (timeout = timeout_factor x
 its DBC cycle time) and its run of consecutive bad frames (``bad_frames_to_invalid`` of them mark the input
 invalid, as opendbc does), assembles the IN array, calls :func:`estimator.kernels.step.cycle_step` and encodes
-EST_STIFFNESS, EST_SIDESLIP and EST_STATUS with COUNTER (+1 mod 16) and CHECKSUM.
+EST_STIFFNESS, EST_SIDESLIP, EST_STATUS and EST_DIAG with COUNTER (+1 mod 16) and CHECKSUM.
 :meth:`~Estimator.run_log` replays a whole pre-parsed log through the same kernel on the log's own clock.
 """
 from __future__ import annotations
@@ -19,12 +19,13 @@ from numba import njit
 
 from estimator import codec as codec_module
 from estimator import kernelcache
-from estimator.codec import (FRAME_LENGTH, MAX_SIGNALS, MSG, N_SOURCES, NO_SLOT, SIG, STATUS, Codec, decode_values,
-                             e2e_crc, encode_frame)
+from estimator.codec import (FRAME_LENGTH, MAX_SIGNALS, MSG, N_SOURCES, NO_SLOT, OUTPUT_MESSAGES, SIG, STATUS, Codec,
+                             decode_values, e2e_crc, encode_frame, fill_derived_sources)
 from estimator.config import Config
 from estimator.errors import EstimatorError, LogError
 from estimator.kernels import step
-from estimator.kernels.slots import FIRST_OK_SLOT, IN, INPUT_MESSAGES, N_INPUTS, N_OUTPUTS, N_PARAMS, N_STATE, OUT, P
+from estimator.kernels.slots import (FIRST_OK_SLOT, IN, INPUT_MESSAGES, N_INPUTS, N_OUTPUTS, N_PARAMS, N_STATE, OUT,
+                                     WHEELS, ForceSource, P)
 
 class KernelArrayError(EstimatorError, ValueError):
     """An array handed to the jitted kernels has the wrong dtype, shape, layout or index values."""
@@ -33,6 +34,8 @@ class KernelArrayError(EstimatorError, ValueError):
 QUEUE_CAPACITY = 4096  # frames per cycle; more are dropped and counted (a CAN bus carries < 100 per 10 ms)
 CAN_ERR_BUSOFF = 0x40  # SocketCAN error class bit in the error frame's ID (linux/can/error.h)
 COUNTER_MODULO = 16
+# STATUS= words for an axle's ForceSource (EST_DIAG FRONT_FORCE_SOURCE / REAR_FORCE_SOURCE)
+SOURCE_WORDS = {ForceSource.HELD: "held", ForceSource.HUBS: "hubs", ForceSource.MODEL: "model"}
 
 
 @unique
@@ -185,7 +188,7 @@ def cycle_kernel(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_d
                  id_to_input, dec_msg, dec_sig, dec_scale, enc_msg, enc_sig, enc_scale, crc_table, data_ids,
                  max_delta_counter, timeouts, bad_limit, params, inputs, state, outputs,
                  track, counters, clock, out_counters, held_raw, sources, values, in_range, out_data):
-    """One whole cycle at time t [s]: ingest frames, timeouts/validity, cycle_step, encode out_data[3, 8]."""
+    """One whole cycle at time t [s]: ingest frames, timeouts/validity, cycle_step, encode out_data[4, 8]."""
     n_messages = track.shape[0]
     # time since the previous cycle; a clock that stepped back restarts the ages of fresh messages
     if clock[CLK.STARTED] == 0.0:
@@ -232,6 +235,7 @@ def cycle_kernel(t, n_frames, frame_t, frame_id, frame_dlc, frame_flags, frame_d
     sources[N_OUTPUTS + STATUS.E2E_ERRORS] = counters[CNT.E2E_ERRORS]
     sources[N_OUTPUTS + STATUS.OVERRUNS] = counters[CNT.OVERRUNS]
     sources[N_OUTPUTS + STATUS.BUS_ERRORS] = counters[CNT.ERROR_FRAMES] + counters[CNT.LINK_ERRORS]
+    fill_derived_sources(outputs, sources)  # EST_DIAG's per-tire bits of OUT.HUB_FAULTS
     for k in range(out_data.shape[0]):
         encode_frame(sources, k, enc_msg, enc_sig, enc_scale, out_counters[k], held_raw, crc_table, out_data[k])
         out_counters[k] = (out_counters[k] + 1) % COUNTER_MODULO
@@ -282,6 +286,21 @@ def e2e_data_ids(config: Config, codec: Codec) -> np.ndarray:
 
 
 kernelcache.refresh_estimator_caches()  # numba tracks only each function's own file
+
+
+def _source_word(value: float) -> str:
+    """held | hubs | model (as EST_DIAG's *_FORCE_SOURCE), or the raw value if the kernel wrote another."""
+    try:
+        return SOURCE_WORDS[ForceSource(int(value))]
+    except ValueError:
+        return f"{value:g}"
+
+
+def _hub_fault_words(mask: float) -> str:
+    """The flagged tires of OUT.HUB_FAULTS joined by '+' (FL+RR), or none."""
+    bits = int(mask) if math.isfinite(mask) else 0
+    flagged = [w for i, w in enumerate(WHEELS) if bits >> i & 1]
+    return "+".join(flagged) if flagged else "none"
 
 
 class Estimator:
@@ -338,8 +357,8 @@ class Estimator:
         or mistyped array would corrupt memory silently). Raises KernelArrayError naming the array."""
         c = self.codec
         n_in, n_out = len(INPUT_MESSAGES), len(c.output_ids)
-        if n_out != 3:
-            raise KernelArrayError(f"codec: expected 3 output messages, got {n_out}")
+        if n_out != len(OUTPUT_MESSAGES):
+            raise KernelArrayError(f"codec: expected {len(OUTPUT_MESSAGES)} output messages, got {n_out}")
         cols_msg, cols_sig, cols_scale = len(codec_module.MSG), len(codec_module.SIG), len(codec_module.SCALE)
         expected = (
             ("frame queue t", self._q_t, np.float64, (QUEUE_CAPACITY,)),
@@ -462,13 +481,14 @@ class Estimator:
         self._remember_valid()
         data = self._out_data
         ids = c.output_ids
-        return [(ids[0], data[0].tobytes()), (ids[1], data[1].tobytes()), (ids[2], data[2].tobytes())]
+        return [(ids[0], data[0].tobytes()), (ids[1], data[1].tobytes()), (ids[2], data[2].tobytes()),
+                (ids[3], data[3].tobytes())]
 
     def run_log(self, timestamps, ids, dlcs, data, flags=None):
         """Replay a time-sorted log through the cycle kernel at the configured rate, on the log's clock.
 
         timestamps [s] float64[n], ids int[n], dlcs int[n], data uint8[n, 8], flags int[n] (FLAG bits) or None.
-        Returns (out_timestamps [s] float64[3m], out_ids int64[3m], out_data uint8[3m, 8],
+        Returns (out_timestamps [s] float64[4m], out_ids int64[4m], out_data uint8[4m, 8],
         outputs_matrix float64[m, N_OUTPUTS]) for the m cycles t0 + k * period, k = 0 .. m-1, that cover the log
         (t0 = the first timestamp). The estimator's state and counters carry on afterwards.
         """
@@ -536,7 +556,9 @@ class Estimator:
         return (f"mode={self.config.estimator.mode} cycles={s['cycles']} "
                 f"cf={o[OUT.CF]:.0f}{'' if o[OUT.CF_VALID] else '?'} cr={o[OUT.CR]:.0f}"
                 f"{'' if o[OUT.CR_VALID] else '?'} beta_deg={math.degrees(o[OUT.BETA]):.2f}"
-                f"{'' if o[OUT.BETA_VALID] else '?'} timeout=0x{s['timeout_mask']:03x} "
+                f"{'' if o[OUT.BETA_VALID] else '?'} front={_source_word(o[OUT.FRONT_SOURCE])} "
+                f"rear={_source_word(o[OUT.REAR_SOURCE])} hub_faults={_hub_fault_words(o[OUT.HUB_FAULTS])} "
+                f"timeout=0x{s['timeout_mask']:03x} "
                 f"invalid=0x{s['invalid_mask']:03x} e2e={s['e2e_errors']} overruns={s['overruns']} "
                 f"bus_errors={s['bus_errors']}{' BUS_FAULT' if s['bus_fault'] else ''}")
 

@@ -2,7 +2,7 @@
 
 Each log goes through :func:`estimator.replay.replay` (read with ``estimator.logio``, one jitted
 ``Estimator.run_log`` pass) inside a Dask worker; there is no second implementation of the estimation. The
-worker turns the EST_* frames into a Parquet table (one row per cycle: the decoded signals of the three
+worker turns the EST_* frames into a Parquet table (one row per cycle: the decoded signals of the four
 output messages and their raw 8-byte payloads) and one summary row, and writes the table atomically
 (temporary file in the same directory, fsync, rename). The summary row also travels in the Parquet file's
 metadata, so a rerun reads it back from the finished table instead of replaying the log again.
@@ -278,7 +278,7 @@ def output_layout() -> list[tuple[int, str, list[tuple[str, int, int, bool, floa
 
 
 def decode_outputs(cycle_times: np.ndarray, out_ids: np.ndarray, out_data: np.ndarray) -> dict[str, np.ndarray]:
-    """EST_* frames (three per cycle, in the order of out_ids) -> one column per signal and per payload."""
+    """EST_* frames (four per cycle, in the order of out_ids) -> one column per signal and per payload."""
     cycles = cycle_times.shape[0]
     per_cycle = out_ids.shape[0] // max(cycles, 1)
     ids = out_ids.reshape(cycles, per_cycle)

@@ -22,7 +22,7 @@ from estimator.sdnotify import Notifier
 from framekit import ESTIMATOR, INPUT_NAMES, InputFrames, cornering_values, output_crc_ok
 
 _channels = itertools.count()
-OUTPUT_IDS = (768, 769, 770)
+OUTPUT_IDS = (768, 769, 770, 771)  # EST_STIFFNESS, EST_SIDESLIP, EST_STATUS, EST_DIAG
 
 
 def messages(frames) -> list[can.Message]:
@@ -103,7 +103,7 @@ class VirtualCar:
 
 
 def assert_healthy_outputs(records: list[Record]) -> None:
-    """Every cycle: the 3 EST_* frames, CHECKSUM valid, COUNTER +1 mod 16, finite in-range values."""
+    """Every cycle: the 4 EST_* frames, CHECKSUM valid, COUNTER +1 mod 16, finite in-range values."""
     previous = None
     for k, record in enumerate(records):
         ids = [fid for fid, _ in record.frames]

@@ -10,9 +10,11 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from estimator.codec import (INPUT_CONTRACT, OUTPUT_CONTRACT, UNIT_TO_SI, e2e_crc, load_codec, load_codec_from)
+from estimator.codec import (INPUT_CONTRACT, MAX_SIGNALS, N_SOURCES, OUTPUT_CONTRACT, OUTPUT_MESSAGES, UNIT_TO_SI,
+                             e2e_crc, encode_frame, fill_derived_sources, load_codec, load_codec_from)
 from estimator.dbc import ESTIMATOR_DBC, VEHICLE_DBC
 from estimator.errors import DbcError
+from estimator.kernels.slots import N_OUTPUTS, OUT, WHEELS, ForceSource
 
 CODEC = load_codec()
 
@@ -62,6 +64,52 @@ def test_hot_encode_equals_cantools_encode(name, data, counter):
     expected[0] = compute_profile2_crc(bytes(expected), message.frame_id & 0xFF)
     assert ours == bytes(expected)
     assert message.decode(ours)["COUNTER"] == counter
+
+
+def _encode_from_outputs(name, outputs, counter):
+    """What the cycle kernel sends: the OUT slots, the derived sources, encode_frame (all jitted)."""
+    codec = CODEC
+    sources = np.zeros(N_SOURCES)
+    sources[:N_OUTPUTS] = outputs
+    fill_derived_sources(outputs, sources)
+    k = OUTPUT_MESSAGES.index(name)
+    held = np.zeros((len(OUTPUT_MESSAGES), MAX_SIGNALS), dtype=np.int64)
+    out = np.zeros(8, dtype=np.uint8)
+    encode_frame(sources, k, codec.enc_msg, codec.enc_sig, codec.enc_scale, counter, held, codec.crc_table, out)
+    return out.tobytes()
+
+
+@pytest.mark.parametrize("front", list(ForceSource))
+@pytest.mark.parametrize("rear", list(ForceSource))
+def test_diag_from_the_kernel_outputs_equals_cantools_encode(front, rear):
+    """EST_DIAG from OUT.FRONT_SOURCE, OUT.REAR_SOURCE and every 4-bit OUT.HUB_FAULTS mask (bit w = WHEELS[w])
+    is the frame cantools encodes from the same values, with COUNTER and the E2E CRC."""
+    message = CODEC.estimator_db.get_message_by_name("EST_DIAG")
+    for mask in range(16):
+        counter = (mask + 3 * int(front) + int(rear)) % 16
+        outputs = np.zeros(N_OUTPUTS)
+        outputs[OUT.FRONT_SOURCE], outputs[OUT.REAR_SOURCE], outputs[OUT.HUB_FAULTS] = front, rear, mask
+        ours = _encode_from_outputs("EST_DIAG", outputs, counter)
+        values = {"CHECKSUM": 0, "COUNTER": counter, "FRONT_FORCE_SOURCE": int(front), "REAR_FORCE_SOURCE": int(rear),
+                  **{f"HUB_FAULT_{w}": mask >> i & 1 for i, w in enumerate(WHEELS)}}
+        expected = bytearray(message.encode(values))
+        expected[0] = compute_profile2_crc(bytes(expected), message.frame_id & 0xFF)
+        assert ours == bytes(expected), (mask, ours.hex(), expected.hex())
+        decoded = message.decode(ours)  # with the DBC's choices
+        assert str(decoded["FRONT_FORCE_SOURCE"]) == {0: "held", 1: "hub forces", 2: "hub-free model"}[int(front)]
+        assert [str(decoded[f"HUB_FAULT_{w}"]) for w in WHEELS] == ["fault" if mask >> i & 1 else "ok"
+                                                                    for i in range(4)]
+
+
+def test_diag_signals_have_units_ranges_comments_and_choices():
+    message = CODEC.estimator_db.get_message_by_name("EST_DIAG")
+    status = CODEC.estimator_db.get_message_by_name("EST_STATUS")
+    assert (message.frame_id, message.length, message.cycle_time) == (0x303, 8, status.cycle_time)
+    assert message.comment
+    for signal in message.signals:  # unit "" (cantools reads it as None), as EST_STATUS's flags and enums
+        assert not signal.unit and signal.comment and signal.minimum == 0, signal.name
+        if signal.name not in ("CHECKSUM", "COUNTER"):
+            assert signal.choices and set(signal.choices) == set(range(int(signal.maximum) + 1)), signal.name
 
 
 def test_encode_clamps_to_the_dbc_range_and_never_emits_nan():

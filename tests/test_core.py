@@ -9,7 +9,7 @@ import pytest
 
 from estimator import config
 from estimator.core import QUEUE_CAPACITY, Estimator
-from estimator.kernels.slots import IN, OUT, Mode
+from estimator.kernels.slots import IN, OUT, WHEELS, ForceSource, Mode
 from framekit import ID, INPUT_NAMES, InputFrames, cornering_values, decode_output, output_crc_ok
 
 PAPER = config.default().with_mode("paper")
@@ -27,15 +27,40 @@ def _drive(estimator, cycles, *, t0=0.0, period=0.01, skip=(), kit=None):
     return frames
 
 
-def test_three_frames_per_cycle_with_counter_and_checksum():
+def test_four_frames_per_cycle_with_counter_and_checksum():
     estimator = Estimator(config.default())
     cycles = _drive(estimator, 40)
     for k, frames in enumerate(cycles):
-        assert [fid for fid, _ in frames] == [768, 769, 770]
+        assert [fid for fid, _ in frames] == [768, 769, 770, 771]
         for fid, data in frames:
             assert len(data) == 8 and output_crc_ok(fid, data)
             assert data[1] & 0xF == k % 16  # +1 mod 16 from 0
     assert np.all(np.isfinite(estimator.outputs))
+
+
+def test_diag_frame_carries_the_force_sources_and_hub_faults_of_every_cycle():
+    """EST_DIAG = OUT.FRONT_SOURCE, OUT.REAR_SOURCE and the OUT.HUB_FAULTS bits (FL, FR, RL, RR) of the same cycle,
+    whatever the kernels decide (framekit's synthetic forces do not balance a_y: the hub check flags them)."""
+    estimator = Estimator(config.default())
+    kit = InputFrames()
+    seen = set()
+    for k in range(80):
+        t = k * 0.01
+        for fid, data in kit.all(cornering_values(25.0, 40.0, t)):
+            if k < 40 or fid != ID["TIRE_RR"]:  # TIRE_RR silent from 0.4 s
+                estimator.handle_frame(t, fid, data)
+        cycle = estimator.run_cycle(t)
+        diag = decode_output(*cycle[3])
+        o = estimator.outputs
+        assert (diag["FRONT_FORCE_SOURCE"], diag["REAR_FORCE_SOURCE"]) == (o[OUT.FRONT_SOURCE], o[OUT.REAR_SOURCE]), k
+        mask = int(o[OUT.HUB_FAULTS])
+        assert [diag[f"HUB_FAULT_{w}"] for w in WHEELS] == [mask >> i & 1 for i in range(4)], (k, mask)
+        seen.add((diag["FRONT_FORCE_SOURCE"], diag["REAR_FORCE_SOURCE"], mask))
+    assert len(seen) > 1, seen  # the frame followed the kernel's changes, not a constant
+    words = {0: "held", 1: "hubs", 2: "model"}
+    flagged = "+".join(w for i, w in enumerate(WHEELS) if mask >> i & 1) or "none"
+    assert (f" front={words[int(o[OUT.FRONT_SOURCE])]} rear={words[int(o[OUT.REAR_SOURCE])]} hub_faults={flagged} "
+            in estimator.summary())
 
 
 def test_inputs_are_decoded_to_si_and_flagged_ok():
@@ -61,9 +86,10 @@ def test_no_frames_means_everything_timed_out_and_nothing_valid():
         frames = estimator.run_cycle(k * 0.01)
     assert estimator.status["timeout_mask"] == (1 << len(INPUT_NAMES)) - 1
     assert np.all(estimator.inputs[IN.MOTOR_FL_OK:IN.IMU_OK + 1] == 0.0)
-    stiffness, sideslip, status = (decode_output(fid, data) for fid, data in frames)
+    stiffness, sideslip, status, diag = (decode_output(fid, data) for fid, data in frames)
     assert (stiffness["CF_VALID"], stiffness["CR_VALID"], sideslip["BETA_VALID"], status["CONVERGED"]) == (0, 0, 0, 0)
     assert status["TIMEOUT_MASK"] == 0x3FF
+    assert (diag["FRONT_FORCE_SOURCE"], diag["REAR_FORCE_SOURCE"]) == (ForceSource.HELD, ForceSource.HELD)
     assert np.all(np.isfinite(estimator.outputs))
 
 
@@ -124,7 +150,7 @@ def test_run_log_is_the_same_code_path_as_run_cycle():
     assert list(out_ids) == [fid for fid, _ in live_frames]
     assert [bytes(row) for row in out_data] == [d for _, d in live_frames]
     np.testing.assert_array_equal(outputs_matrix, np.array(live_outputs))
-    np.testing.assert_allclose(out_t[::3], t0 + np.arange(300) * period)
+    np.testing.assert_allclose(out_t[::4], t0 + np.arange(300) * period)
     assert batch.status == live.status
     assert outputs_matrix[-1, OUT.CF_VALID] == 1.0  # the log really exercised the filters
 
@@ -199,7 +225,7 @@ def _id_out_of_range(table):
     ("crc_table", lambda a: a[:255], "codec crc_table: expected uint8[256] C-contiguous, got uint8[255]"),
     ("dec_scale", _non_contiguous, "codec dec_scale: expected float64[10, 8, 7] C-contiguous, got float64[10, 8, 7] "
                                    "non-contiguous"),
-    ("enc_msg", lambda a: a[:2], "codec enc_msg: expected int64[3, 4] C-contiguous, got int64[2, 4]"),
+    ("enc_msg", lambda a: a[:2], "codec enc_msg: expected int64[4, 4] C-contiguous, got int64[2, 4]"),
     ("dec_sig", _slot_out_of_range, "codec dec_sig[0]: SLOT outside 0 .. "),
     ("id_to_input", _id_out_of_range, "codec id_to_input: values must be -1 or 0 .. 9"),
 ])

@@ -99,7 +99,7 @@ def test_the_loop_runs_at_the_configured_rate_on_absolute_deadlines():
         period = 1.0 / rate_hz
         times = np.array([r.t for r in records])
         np.testing.assert_allclose(np.diff(times), period, rtol=0, atol=1e-9)  # sleep ends at each deadline
-        assert all([fid for fid, _ in r.frames] == [768, 769, 770] for r in records)
+        assert all([fid for fid, _ in r.frames] == [768, 769, 770, 771] for r in records)
         assert (len(records) - 1) / (times[-1] - times[0]) == pytest.approx(rate_hz, rel=1e-9)
     car = VirtualCar()
     car.daemon._clock = _SlowClock(car, 0.004)  # every reading 4 ms: a cycle takes ~12 ms of a 10 ms period
@@ -535,7 +535,7 @@ def test_live_and_replay_stamp_frames_alike_and_send_the_same_payloads():
     _, _, out_data, _ = Estimator(cfg).run_log(np.array([f[0] for f in log]), np.array([f[1] for f in log]),
                                               np.array([len(f[2]) for f in log]),
                                               np.array([np.frombuffer(f[2], dtype=np.uint8) for f in log]))
-    replayed = [out_data[3 * k:3 * k + 3].tobytes() for k in range(cycles)]
+    replayed = [out_data[4 * k:4 * k + 4].tobytes() for k in range(cycles)]
     timeouts = [status_of(r)["TIMEOUT_MASK"] for r in records]
     assert timeouts[1] == 0 and any(timeouts[100:110]), "the lost STEERING frames time out"  # 0: not all in yet
     differing = [k for k in range(cycles) if live[k] != replayed[k]]

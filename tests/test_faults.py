@@ -1,5 +1,5 @@
 """The fault catalogue on python-can's virtual bus: each fault drives the real loop, and each test checks the
-EST_STATUS bits on the bus, the validity flags, and that every cycle still sent 3 healthy frames (no NaN)."""
+EST_STATUS bits on the bus, the validity flags, and that every cycle still sent 4 healthy frames (no NaN)."""
 from __future__ import annotations
 
 import json
@@ -339,7 +339,7 @@ def test_clock_stepping_back_restarts_the_ages_and_a_silent_input_still_times_ou
             if fid != ID["IMU"]:
                 estimator.handle_frame(t + k * 0.01, fid, data)
         frames = estimator.run_cycle(t + k * 0.01)
-        assert np.all(np.isfinite(estimator.outputs)) and len(frames) == 3
+        assert np.all(np.isfinite(estimator.outputs)) and len(frames) == 4
         if k == 0:
             assert estimator.status["timeout_mask"] == 0  # ages restarted, nothing timed out by the jump
     assert estimator.status["timeout_mask"] == bit("IMU")

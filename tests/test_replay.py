@@ -113,9 +113,13 @@ def test_output_decodes_with_cantools_with_counters_and_crcs(output_log):
     decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(ESTIMATOR_DBC)],
                              stdin=path.open(), capture_output=True, text=True, check=True, timeout=120).stdout
     lines = decoded.splitlines()
-    assert len(lines) == 3 * result.cycles
+    assert len(lines) == 4 * result.cycles
     names = [line.split(" :: ")[1].split("(")[0] for line in lines]
-    assert names[:3] == ["EST_STIFFNESS", "EST_SIDESLIP", "EST_STATUS"] and set(names) == set(names[:3])
+    assert names[:4] == ["EST_STIFFNESS", "EST_SIDESLIP", "EST_STATUS", "EST_DIAG"] and set(names) == set(names[:4])
+    # EST_DIAG with its choices: both axles on the hub forces of this log, no hub flagged
+    diag = [line.split(" :: ")[1] for line in lines if " :: EST_DIAG(" in line]
+    assert all("HUB_FAULT_FL: ok, HUB_FAULT_FR: ok, HUB_FAULT_RL: ok, HUB_FAULT_RR: ok" in d for d in diag), diag[:3]
+    assert any("FRONT_FORCE_SOURCE: hub forces, REAR_FORCE_SOURCE: hub forces" in d for d in diag), diag[:3]
     assert "Unknown" not in decoded
     frames = logio.read_log(path)
     assert frames.channel == "vcan0" and not frames.problems

@@ -1,9 +1,9 @@
-"""Daemon-cycle benchmark on python-can's virtual bus, in one process: 15 frames in, 3 frames out per cycle.
+"""Daemon-cycle benchmark on python-can's virtual bus, in one process: 15 frames in, 4 frames out per cycle.
 
 Figures (see ``estimator bench``):
 
 * ``cycle_us``: median back-to-back cycle of the real loop body (``Daemon.cycle``: drain 15 frames from the
-  virtual bus, the one jitted estimator call, send 3 frames); the car side sends and drains outside the timing.
+  virtual bus, the one jitted estimator call, send 4 frames); the car side sends and drains outside the timing.
 * ``naive_cycle_us``: the same cycle with cantools ``decode_message``/``encode_message``, the library CRC and a
   Python E2E/timeout check around the same jitted ``cycle_step``.
 * ``cpu_pct_100hz``: CPU time of the loop thread over wall time, paced at 100 Hz (the car's work excluded).
@@ -92,7 +92,7 @@ def _median_us(samples: list[int]) -> float:
 
 
 def hot_cycle_us(iterations: int) -> float:
-    """Median of Daemon.cycle (drain 15, one jitted call, send 3)."""
+    """Median of Daemon.cycle (drain 15, one jitted call, send 4)."""
     bench = _Bench()
     try:
         samples = []
