@@ -20,7 +20,7 @@ from pathlib import Path
 import cantools
 import pytest
 
-from vcankit import (RATE_HZ, SIDESLIP_ID, STATUS_ID, STIFFNESS_ID, TRUTH, Frame, NotifyListener, Process,
+from vcankit import (DIAG_ID, RATE_HZ, SIDESLIP_ID, STATUS_ID, STIFFNESS_ID, TRUTH, Frame, NotifyListener, Process,
                      candump, canplayer, capture_drops, e2e_problems, ip_link, outputs, read_capture, start_daemon,
                      wait_ready, write_config)
 from vmkit import CHANNEL, EMULATED_ENV, ROOT
@@ -176,9 +176,28 @@ def test_replay_sd_notify_e2e_and_cantools_decode(first_run):
     assert decode.returncode == 0, decode.stderr
     decoded = [m for m in map(_DECODED.search, decode.stdout.splitlines()) if m]
     assert len(decoded) == len(outputs(run.frames))
-    assert {m[1] for m in decoded} == {"EST_STIFFNESS", "EST_SIDESLIP", "EST_STATUS"}
+    assert {m[1] for m in decoded} == {"EST_STIFFNESS", "EST_SIDESLIP", "EST_STATUS", "EST_DIAG"}
     stiffness = [dict(field.split(": ") for field in m[2].split(", ")) for m in decoded if m[1] == "EST_STIFFNESS"]
     assert all(2000.0 <= float(s["CF"].split()[0]) <= 120000.0 for s in stiffness)
+
+    # EST_DIAG through the cantools CLI with the DBC's choices (VAL_): every frame decodes to named values, an
+    # axle on its hub forces has no flagged hub, and the hubs of the replayed log are in use before the faults
+    with (run.directory / "bus.log").open() as capture:
+        decode = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(ESTIMATOR_DBC)],
+                                stdin=capture, capture_output=True, text=True, timeout=300)
+    assert decode.returncode == 0, decode.stderr
+    diag = [dict(field.split(": ") for field in m[2].split(", "))
+            for m in map(_DECODED.search, decode.stdout.splitlines()) if m and m[1] == "EST_DIAG"]
+    assert len(diag) == len(outputs(run.frames, DIAG_ID)) > 0
+    sources, faults = {"held", "hub forces", "hub-free model"}, {"ok", "fault"}
+    for d in diag:
+        assert {d["FRONT_FORCE_SOURCE"], d["REAR_FORCE_SOURCE"]} <= sources, d
+        assert {d[f"HUB_FAULT_{w}"] for w in ("FL", "FR", "RL", "RR")} <= faults, d
+        for axle, wheels in (("FRONT", ("FL", "FR")), ("REAR", ("RL", "RR"))):
+            if d[f"{axle}_FORCE_SOURCE"] == "hub forces":
+                assert all(d[f"HUB_FAULT_{w}"] == "ok" for w in wheels), d  # a flagged hub is never used
+    before = len(outputs(frames, DIAG_ID))
+    assert any("hub forces" in (d["FRONT_FORCE_SOURCE"], d["REAR_FORCE_SOURCE"]) for d in diag[:before]), diag[:5]
 
 
 def _cycles_with_fresh_inputs(run: Run) -> list[tuple[dict, dict]]:
@@ -187,7 +206,7 @@ def _cycles_with_fresh_inputs(run: Run) -> list[tuple[dict, dict]]:
     start, end = run.played
     frames = [f for f in outputs(run.frames) if start <= f.t <= end]
     cycles, stiffness = [], None
-    for f in frames:  # each cycle sends EST_STIFFNESS, EST_SIDESLIP, EST_STATUS in that order
+    for f in frames:  # each cycle sends EST_STIFFNESS, EST_SIDESLIP, EST_STATUS, EST_DIAG in that order
         decoded = DB.decode_message(f.frame_id, f.data, decode_choices=False)
         if f.frame_id == STIFFNESS_ID:
             stiffness = decoded

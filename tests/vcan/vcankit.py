@@ -17,8 +17,8 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 from vmkit import CHANNEL, ROOT
 
-OUTPUT_IDS = (0x300, 0x301, 0x302)  # EST_STIFFNESS, EST_SIDESLIP, EST_STATUS (dbc/estimator.dbc)
-STIFFNESS_ID, SIDESLIP_ID, STATUS_ID = OUTPUT_IDS
+OUTPUT_IDS = (0x300, 0x301, 0x302, 0x303)  # EST_STIFFNESS, EST_SIDESLIP, EST_STATUS, EST_DIAG (dbc/estimator.dbc)
+STIFFNESS_ID, SIDESLIP_ID, STATUS_ID, DIAG_ID = OUTPUT_IDS
 LOG = ROOT / "tests" / "data" / "lane_change_90.log"
 TRUTH = ROOT / "tests" / "data" / "lane_change_90.truth.csv"
 RATE_HZ = 25.0  # headroom for the emulated VM (a 100 Hz cycle there takes longer than 10 ms)
