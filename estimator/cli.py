@@ -68,6 +68,7 @@ def setup_logging(verbose: bool) -> None:
     """journald-friendly: no timestamps (journald adds them), level and logger name first."""
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("numexpr").setLevel(logging.WARNING)  # "NumExpr defaulting to N threads" (via pandas)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -47,3 +47,22 @@ def test_report_has_the_metrics_of_the_road_change(demo_out):
     assert len(m["stiffness_changes_s"]) == 1  # dry -> wet
     assert m["beta"]["rms_deg"] is not None and m["cf"]["bias_pct"] is not None
     assert {c["event"] for c in m["convergence"]} == {"start", "change"}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--out", "/proc/x"], "estimator demo: error: --out /proc/x: cannot write there"),
+    (["--scenario", "nosuch"], "estimator demo: error: --scenario nosuch: unknown scenario (choices: constant_radius,"),
+    (["--speed", "-5"], "speed -5.0 km/h outside 3.6..360 km/h"),
+])
+def test_bad_demo_arguments_exit_2_with_one_line(tmp_path, argv, message):
+    """issue 14 item 14: each used to end in a traceback and exit 1."""
+    import subprocess
+    import sys
+
+    out = [] if "--out" in argv else ["--out", str(tmp_path / "never")]
+    result = subprocess.run([sys.executable, "-m", "estimator", "demo", "--fast", *out, *argv],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], result.stderr
+    assert not (tmp_path / "never").exists()  # refused before anything was written
