@@ -341,9 +341,21 @@ def load(path: str | Path) -> Config:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     try:
-        return from_dict(data)
+        cfg = from_dict(data)
+        _require_vehicle(data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
+    return cfg
+
+
+def _require_vehicle(data: dict[str, Any]) -> None:
+    """A config file gives the whole car: every [vehicle] key (the built-in car serves only the demo and tests)."""
+    given = data.get("vehicle", {})
+    missing = [f.name for f in fields(VehicleConfig) if f.name not in given]
+    if missing:
+        raise ConfigError(f"[vehicle] {', '.join(missing)}: required key{'s' if len(missing) > 1 else ''} missing "
+                          "(a config file must give every [vehicle] key; the built-in car is only for the demo "
+                          "and the tests)")
 
 
 def default() -> Config:

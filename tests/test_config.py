@@ -13,7 +13,8 @@ from estimator import config
 from estimator.errors import ConfigError
 from estimator.kernels.slots import Mode, P
 
-EXAMPLE = Path(__file__).resolve().parent.parent / "estimator" / "data" / "estimator.toml"
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "estimator" / "data" / "estimator.toml"
 
 
 def _write(tmp_path: Path, text: str) -> Path:
@@ -74,10 +75,47 @@ def test_missing_file_is_a_config_error(tmp_path):
         config.load(tmp_path / "absent.toml")
 
 
+def _vehicle_table(**values: float) -> str:
+    vehicle = dataclasses.asdict(config.default().vehicle) | values
+    return "[vehicle]\n" + "".join(f"{key} = {float(value)!r}\n" for key, value in vehicle.items()) + "\n"
+
+
 def test_partial_file_keeps_the_other_defaults(tmp_path):
-    cfg = config.load(_write(tmp_path, "[estimator]\nrate_hz = 500\n"))
+    cfg = config.load(_write(tmp_path, _vehicle_table(mass_kg=1500.0) + "[estimator]\nrate_hz = 500\n"))
     assert cfg.estimator.rate_hz == 500.0 and cfg.period_s == pytest.approx(0.002)
-    assert cfg.vehicle == config.default().vehicle
+    assert cfg.vehicle.mass_kg == 1500.0 and cfg.tuning == config.default().tuning
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[estimator]\nrate_hz = 500\n", "[vehicle] mass_kg, lf_m, lr_m, track_m, cg_height_m, yaw_inertia_kgm2, "
+                                       "wheel_radius_m, wheel_inertia_kgm2, steering_ratio: required keys missing"),
+    ("", "[vehicle] mass_kg, lf_m,"),
+    (_vehicle_table().replace("track_m = 1.5\n", ""), "[vehicle] track_m: required key missing"),
+])
+def test_every_vehicle_key_is_required_in_a_file(tmp_path, text, message):
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        config.load(path)
+    assert str(info.value).startswith(f"{path}: {message}") and "\n" not in str(info.value)
+    result = _check_config(path)
+    assert result.returncode == 2 and result.stdout == ""
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], result.stderr
+
+
+@pytest.mark.parametrize("path", ["systemd/estimator.toml", "estimator/data/estimator.toml",
+                                  "tests/data/real/stanford.toml"])
+def test_shipped_configs_give_the_whole_vehicle(path):
+    config.load(ROOT / path)
+
+
+def test_run_logs_the_vehicle_it_uses():
+    from estimator.commands.run import vehicle_line
+
+    line = vehicle_line(config.load(ROOT / "tests/data/real/stanford.toml"), "stanford.toml")
+    assert line.startswith("vehicle from stanford.toml: mass_kg ")
+    assert all(f"{f.name} " in line for f in dataclasses.fields(config.VehicleConfig))
+    assert "built-in defaults" in vehicle_line(config.default(), None)
 
 
 def _check_config(path: Path) -> subprocess.CompletedProcess:

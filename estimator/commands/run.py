@@ -40,10 +40,20 @@ def build_config(args: argparse.Namespace) -> config_module.Config:
     return cfg
 
 
+def vehicle_line(cfg: config_module.Config, source: str | None) -> str:
+    """The car the daemon drives, in one log line, with where it came from."""
+    v = cfg.vehicle
+    origin = source if source else "the built-in defaults (the demo and test car; give --config FILE for a real car)"
+    return (f"vehicle from {origin}: mass_kg {v.mass_kg:g}, lf_m {v.lf_m:g}, lr_m {v.lr_m:g}, track_m {v.track_m:g}, "
+            f"cg_height_m {v.cg_height_m:g}, yaw_inertia_kgm2 {v.yaw_inertia_kgm2:g}, wheel_radius_m "
+            f"{v.wheel_radius_m:g}, wheel_inertia_kgm2 {v.wheel_inertia_kgm2:g}, steering_ratio {v.steering_ratio:g}")
+
+
 def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     install_stop_handlers(stop)  # before the slow start-up, so an early SIGTERM still exits cleanly
     cfg = build_config(args)
+    log.info("%s", vehicle_line(cfg, args.config))
     codec = load_codec()
     Estimator(cfg, codec).run_cycle(0.0)  # warm-up: load the compiled kernels before the first real cycle
     estimator = Estimator(cfg, codec)
