@@ -100,7 +100,7 @@ def _view(state: dict, truth: dict, daemon, estimator) -> object:
     table.add_column("flag")
     table.add_row("beta [deg]", f"{math.degrees(o[OUT.BETA]):+.3f}", f"{at('beta_deg'):+.3f}", flag(o[OUT.BETA_VALID]))
     table.add_row("beta raw [deg]", f"{math.degrees(o[OUT.BETA_RAW]):+.3f}", "",
-                  f"std {math.degrees(o[OUT.BETA_STD]):.3f}")
+                  f"std {math.degrees(o[OUT.BETA_STD]):.3f} deg")
     table.add_row("C_f [N/rad]", f"{o[OUT.CF]:,.0f}", f"{at('cf_n_per_rad'):,.0f}", flag(o[OUT.CF_VALID]))
     table.add_row("C_r [N/rad]", f"{o[OUT.CR]:,.0f}", f"{at('cr_n_per_rad'):,.0f}", flag(o[OUT.CR_VALID]))
     table.add_row("road mu", "", f"{at('mu'):.2f}", "[green]converged[/]" if o[OUT.CONVERGED] > 0.5 else "")

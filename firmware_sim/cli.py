@@ -7,6 +7,11 @@ import sys
 import time
 
 from .errors import SimError
+from .faults import KINDS as FAULT_KINDS
+
+# the ECUs a --fault can name: the input messages of dbc/vehicle.dbc (tests/test_sim_cli.py checks the list)
+FAULT_ECUS = ("MOTOR_FL", "MOTOR_FR", "MOTOR_RL", "MOTOR_RR", "TIRE_FL", "TIRE_FR", "TIRE_RL", "TIRE_RR", "STEERING",
+              "IMU")
 
 
 def _value(text: str):
@@ -27,14 +32,16 @@ def _params(items: list[str]) -> dict:
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", required=True, help="scenario name (see `firmware-sim list`)")
+    p.add_argument("--scenario", required=True, help="scenario name (see firmware-sim list)")
     p.add_argument("--speed", type=float, default=None, help="speed [km/h] (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed -> identical log)")
     p.add_argument("--vehicle", default=None, help="vehicle TOML file or shipped name (default, heavy)")
     p.add_argument("--duration", type=float, default=None, help="override the scenario duration [s]")
     p.add_argument("--param", action="append", metavar="KEY=VALUE", help="scenario parameter (repeatable)")
     p.add_argument("--fault", action="append", metavar="SPEC",
-                   help="fault kind:ECU[:start-end][:key=value,...] (repeatable), e.g. bad_crc:IMU:2-3")
+                   help="fault kind:ECU[:start-end][:key=value,...] (repeatable), e.g. bad_crc:IMU:2-3 or "
+                        "drop:TIRE_FL::p=0.5; kinds: " + ", ".join(FAULT_KINDS) + "; ECUs: "
+                        + ", ".join(FAULT_ECUS) + ", or a pattern of them (*, TIRE_*, TIRE_F?)")
     p.add_argument("--gyro-bias", type=float, default=0.0, help="gyro bias [rad/s]")
     p.add_argument("--force-gain-error", type=float, default=0.0,
                    help="lateral-force sensor gain error, relative (0.05 = +5 %%)")
@@ -154,26 +161,36 @@ def cmd_make_test_data(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="firmware-sim", description="Simulated EV and its CAN ECUs")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("record", help="simulate as fast as possible into a candump -L log and a truth CSV")
+    p = sub.add_parser("record", help="simulate as fast as possible into a candump -L log and a truth CSV",
+                       description="Simulate a scenario as fast as possible and write its ECUs' frames as a "
+                                   "candump -L log, and the plant's truth (beta, C_f, C_r, mu, ...) as a CSV.")
     _add_scenario_args(p)
     p.add_argument("--output", "-o", required=True, help="candump -L log to write")
     p.add_argument("--truth", default=None, help="truth CSV to write")
     p.add_argument("--all-columns", action="store_true", help="write every truth column, not the core set")
     p.set_defaults(func=cmd_record)
-    p = sub.add_parser("run", help="send a scenario live in real time on a python-can bus")
+    p = sub.add_parser("run", help="send a scenario live in real time on a python-can bus",
+                       description="Simulate a scenario, then send its frames on a python-can bus in real time "
+                                   "(or as fast as possible with --fast), e.g. on vcan0 beside estimator run.")
     _add_scenario_args(p)
     p.add_argument("--interface", default="socketcan", help="python-can interface (virtual, socketcan, ...)")
-    p.add_argument("--channel", default="vcan0")
+    p.add_argument("--channel", default="vcan0", help="CAN channel (default vcan0)")
     p.add_argument("--repeat", type=int, default=1, help="send the run this many times")
     p.add_argument("--fast", action="store_true", help="send as fast as possible, not in real time")
     p.set_defaults(func=cmd_run)
-    p = sub.add_parser("list", help="list the scenarios and their parameters")
+    p = sub.add_parser("list", help="list the scenarios and their parameters",
+                       description="List every scenario with its description, default speed and parameters "
+                                   "(set them with --param KEY=VALUE).")
     p.set_defaults(func=cmd_list)
-    p = sub.add_parser("bench", help="time the recording of a 10 s manoeuvre (goal <= 2 s)")
-    p.add_argument("--duration", type=float, default=10.0)
+    p = sub.add_parser("bench", help="time the recording of a 10 s manoeuvre (goal <= 2 s)",
+                       description="Time the recording (simulate at a 1 kHz plant rate + write the log) of a "
+                                   "lane change; the goal is <= 2 s for 10 s.")
+    p.add_argument("--duration", type=float, default=10.0, help="manoeuvre length [s] (default 10)")
     p.set_defaults(func=cmd_bench)
-    p = sub.add_parser("make-test-data", help="regenerate the shipped logs + truth (tests/data)")
-    p.add_argument("directory")
+    p = sub.add_parser("make-test-data", help="regenerate the shipped logs + truth (tests/data)",
+                       description="Regenerate the shipped test logs and their truth CSVs into DIRECTORY "
+                                   "(tests/data in this repository).")
+    p.add_argument("directory", help="where to write the logs and truth CSVs")
     p.add_argument("--only", action="append", help="regenerate only this file stem (repeatable)")
     p.set_defaults(func=cmd_make_test_data)
     return parser

@@ -37,3 +37,27 @@ def test_selected_command():
     assert cli.selected_command(["-v", "check-config", "x.toml"]) == "check-config"
     assert cli.selected_command(["--help"]) is None
     assert cli.selected_command(["nosuch"]) is None
+
+
+def _help(argv: list[str]) -> str:
+    out = subprocess.run([sys.executable, "-m", "estimator", *argv, "--help"], capture_output=True, text=True,
+                         cwd=ROOT, check=True)
+    return out.stdout
+
+
+@pytest.mark.parametrize("command", ["demo"])
+def test_help_has_no_rst_backticks(command):
+    """issue 14 item 16 (bench's help is outside this change)."""
+    assert "`" not in _help([command])
+
+
+def test_choices_are_listed():
+    """issue 14 item 16: demo --scenario and run --mode list their choices."""
+    from firmware_sim.scenarios import REGISTRY
+
+    demo = " ".join(_help(["demo"]).split())
+    assert all(name in demo for name in REGISTRY)
+    assert "{paper,coupled,robust}" in _help(["run"])
+    with pytest.raises(SystemExit) as info:
+        cli.main(["run", "--mode", "magic"])
+    assert info.value.code == 2

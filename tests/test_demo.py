@@ -66,3 +66,32 @@ def test_bad_demo_arguments_exit_2_with_one_line(tmp_path, argv, message):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], result.stderr
     assert not (tmp_path / "never").exists()  # refused before anything was written
+
+
+def test_demo_scenario_list_is_firmware_sims():
+    from firmware_sim.scenarios import REGISTRY
+
+    from estimator.commands import demo
+
+    assert demo.SCENARIOS == tuple(sorted(REGISTRY))
+
+
+def test_live_view_gives_every_figure_its_unit():
+    """issue 14 item 16: the beta raw row's std had no unit."""
+    from types import SimpleNamespace
+
+    from rich.console import Console
+
+    from estimator import config, demo
+    from estimator.kernels.slots import N_OUTPUTS, OUT
+
+    outputs = np.zeros(N_OUTPUTS)
+    outputs[OUT.BETA_STD] = np.radians(0.25)
+    estimator = SimpleNamespace(outputs=outputs, config=config.default(),
+                                status={"accepted_frames": 0, "e2e_errors": 0, "timeout_mask": 0})
+    truth = {k: np.zeros(2) for k in ("beta_deg", "cf_n_per_rad", "cr_n_per_rad", "mu")} | {"t": np.array([0.0, 1.0])}
+    state = {"sim_time": lambda: 0.5, "duration": 1.0, "title": "t", "fast": True}
+    console = Console(width=200, record=True)
+    console.print(demo._view(state, truth, SimpleNamespace(cycles=0, overruns=0), estimator))
+    (row,) = [line for line in console.export_text().splitlines() if "beta raw" in line]
+    assert "std 0.250 deg" in row

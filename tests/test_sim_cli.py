@@ -115,3 +115,21 @@ def test_can_utils_parses_every_frame_of_a_shipped_log():
     assert proc.returncode == 0, proc.stderr
     frames = [ln for ln in proc.stdout.splitlines() if " Rx " in ln]
     assert len(frames) == len(path.read_text().splitlines())
+
+
+def test_every_subcommand_has_a_description_and_fault_lists_its_kinds_and_ecus():
+    """issue 14 item 16."""
+    import cantools
+
+    from firmware_sim.cli import FAULT_ECUS, build_parser
+    from firmware_sim.faults import KINDS
+
+    parser = build_parser()
+    (action,) = parser._subparsers._group_actions
+    for name, sub in action.choices.items():
+        assert sub.description and len(sub.description) > 20, name
+    dbc = cantools.database.load_file(str(ROOT / "dbc" / "vehicle.dbc"))
+    assert sorted(FAULT_ECUS) == sorted(m.name for m in dbc.messages)
+    for name in ("record", "run"):
+        (fault,) = [a for a in action.choices[name]._actions if a.dest == "fault"]
+        assert all(kind in fault.help for kind in KINDS) and all(ecu in fault.help for ecu in FAULT_ECUS)

@@ -1,4 +1,4 @@
-"""``estimator demo``: firmware_sim and the daemon loop in one process on python-can's virtual bus.
+"""estimator demo: firmware_sim and the daemon loop in one process on python-can's virtual bus.
 
 A simulated car drives the scenario (default: a 90 km/h lane change on dry road, the road turning wet, a lane
 change on wet road) and sends its ECUs' frames on python-can's in-process virtual bus; the daemon loop runs
@@ -14,6 +14,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+# firmware_sim's scenarios (tests/test_cli.py checks this list against firmware_sim.scenarios.REGISTRY; it is
+# spelt out here because importing firmware_sim takes numba and over a second)
+SCENARIOS = ("constant_radius", "corner_brake", "faulty_lane_change", "lane_change", "mu_split", "paper_case",
+             "road_change", "sine_with_dwell", "slalom", "step_steer", "straight_cruise", "track")
 MODES = ("paper", "coupled", "robust")
 
 
@@ -24,9 +28,11 @@ def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
     parser.add_argument("--fast", action="store_true", help="no real-time pacing (simulated clock)")
     parser.add_argument("--out", metavar="DIR", default="demo-out", help="output directory (default demo-out)")
     parser.add_argument("--config", metavar="FILE", help="estimator TOML config (default: built-in defaults)")
-    parser.add_argument("--mode", choices=MODES, help="override [estimator] mode")
-    parser.add_argument("--scenario", default="road_change", help="firmware_sim scenario (default road_change)")
-    parser.add_argument("--speed", type=float, default=90.0, help="speed [km/h] (default 90)")
+    parser.add_argument("--mode", choices=MODES, help="override [estimator] mode: " + ", ".join(MODES))
+    parser.add_argument("--scenario", default="road_change", metavar="NAME",
+                        help="firmware_sim scenario, one of: " + ", ".join(SCENARIOS) + " (default road_change)")
+    parser.add_argument("--speed", type=float, default=90.0,
+                        help="speed [km/h], 3.6 to 360 (default 90)")
     parser.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     parser.set_defaults(func=run)
 

@@ -25,7 +25,8 @@ def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
     parser.add_argument("--config", metavar="FILE", help="TOML config (default: the built-in defaults)")
     parser.add_argument("--interface", help="python-can interface, overrides [can] interface (socketcan, virtual)")
     parser.add_argument("--channel", help="CAN channel, overrides [can] channel (can0)")
-    parser.add_argument("--mode", help="paper | coupled | robust, overrides [estimator] mode")
+    parser.add_argument("--mode", choices=("paper", "coupled", "robust"),
+                        help="overrides [estimator] mode: paper, coupled or robust")
     parser.add_argument("--cycles", type=int, default=None, help=argparse.SUPPRESS)  # tests: stop after N cycles
     parser.set_defaults(func=run)
 
