@@ -33,6 +33,7 @@ from estimator.kernels.slots import IN, OUT, P
 
 _IN_FY = int(IN.FY_FL)
 _IN_TIRE_OK = int(IN.TIRE_FL_OK)
+BALANCE_NOISE_SIGMAS = 3.0  # [-] a residual within this many stds of the sensors' noise is the balance's own
 
 
 @njit(cache=True)
@@ -55,6 +56,23 @@ def _axle_balance_residual(params, inputs, outputs, axle, yaw_accel):
         longitudinal = (outputs[OUT.FX_FL] + outputs[OUT.FX_FR]) * math.sin(delta)
         return hub_sum - (body_force - longitudinal) / math.cos(delta)
     return hub_sum - (lf * mass_accel - yaw_term) / wheelbase
+
+
+@njit(cache=True)
+def _balance_noise(params, dt):
+    """BALANCE_NOISE_SIGMAS x the std [N] of an axle's low-passed balance residual from the sensors' own noise.
+
+    The gyro's first difference has std sqrt(2) sigma_gyro / dt; a first-order low-pass of time constant tau
+    keeps dt / (2 tau) of a white variance, so gamma' carries sigma_gyro / sqrt(dt tau) and a_y carries
+    sigma_ay sqrt(dt / (2 tau)); through the inversion they weigh I_z / L and m l / L on the larger axle.
+    """
+    tau = params[P.HUB_CHECK_TIME_CONSTANT]
+    wheelbase = params[P.LF] + params[P.LR]
+    yaw_accel_std = params[P.DD1_R_YAW_RATE] / math.sqrt(dt * tau)
+    lat_accel_std = params[P.ROBUST_R_LAT_ACCEL] * math.sqrt(dt / (2.0 * tau))
+    lever = max(params[P.LF], params[P.LR])
+    std = math.hypot(params[P.YAW_INERTIA] * yaw_accel_std, params[P.MASS] * lever * lat_accel_std) / wheelbase
+    return BALANCE_NOISE_SIGMAS * std
 
 
 @njit(cache=True)
@@ -87,6 +105,7 @@ def hub_check(params, inputs, state, outputs):
         else:
             state[L.HUB_UNCHANGED_TIME + w] = 0.0
 
+    noise_floor = max(params[P.HUB_CHECK_BALANCE_NOISE], _balance_noise(params, dt))
     mask = 0
     for axle in range(2):
         left = 2 * axle
@@ -105,8 +124,7 @@ def hub_check(params, inputs, state, outputs):
         balance_force = state[L.HUB_FORCE + left] + state[L.HUB_FORCE + right] - residual  # the inversion's
         straight = abs(balance_force) <= force_tolerance
         implied = min(abs(state[L.HUB_FORCE + left] - residual), abs(state[L.HUB_FORCE + right] - residual))
-        threshold = max(params[P.HUB_CHECK_BALANCE_NOISE],
-                        min(force_tolerance, params[P.HUB_CHECK_RELATIVE_TOLERANCE] * implied))
+        threshold = max(noise_floor, min(force_tolerance, params[P.HUB_CHECK_RELATIVE_TOLERANCE] * implied))
         # The balance sees only the axle sum: a residual r is explained as well by an offset r on either tire
         # as by a gain F_w / (F_w - r) on either, so it flags both. Nor can the partner comparison pick one:
         # load-sensitive tires at the same slip do not share F_y / F_z (the lightly loaded inner tire's is
