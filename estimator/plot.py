@@ -18,6 +18,9 @@ def _pyplot():
     return plt
 
 
+RAW_ZORDER = 3  # above the low-passed beta (zorder 2)
+
+
 def _shade(ax, t: np.ndarray, mask: np.ndarray, color: str, label: str | None) -> None:
     """Shade the spans of t where mask is true."""
     padded = np.concatenate(([False], np.asarray(mask, dtype=bool), [False])).astype(np.int8)
@@ -27,7 +30,8 @@ def _shade(ax, t: np.ndarray, mask: np.ndarray, color: str, label: str | None) -
 
 
 def plot_run(path: str | Path, truth: dict[str, np.ndarray] | None, est: Estimates, title: str = "") -> Path:
-    """Five panels: beta raw+filtered vs truth; beta error; C_f and C_r vs truth with validity; C errors.
+    """Five panels: beta raw+filtered vs truth; beta error; C_f and C_r vs truth with validity; C errors with
+    the span where both are valid shaded.
 
     Without truth: the three estimate panels only.
     """
@@ -40,8 +44,10 @@ def plot_run(path: str | Path, truth: dict[str, np.ndarray] | None, est: Estimat
     ax = axes[0]
     if truth is not None:
         ax.plot(truth["t"], truth["beta_deg"], "k-", lw=1.6, label="truth")
-    ax.plot(est.t, est.beta_raw_deg, color="tab:orange", lw=0.7, alpha=0.8, label="estimate, raw")
-    ax.plot(est.t, est.beta_deg, color="tab:blue", lw=1.1, label="estimate, low-pass (51)")
+    # the raw trace is drawn over the low-passed one (it used to hide under it), thin and see-through
+    ax.plot(est.t, est.beta_deg, color="tab:blue", lw=1.4, zorder=2, label="estimate, low-pass (51)")
+    ax.plot(est.t, est.beta_raw_deg, color="tab:orange", lw=0.7, alpha=0.8, zorder=RAW_ZORDER,
+            label="estimate, raw")
     _shade(ax, est.t, ~est.beta_valid, "tab:red", "BETA_VALID = 0")
     ax.set_ylabel("sideslip β [deg]")
     ax.legend(loc="upper right", fontsize=8)
@@ -60,8 +66,9 @@ def plot_run(path: str | Path, truth: dict[str, np.ndarray] | None, est: Estimat
         t = truth["t"]
         ax = axes[1]
         truth_on_est = np.interp(est.t, t, truth["beta_deg"])
-        ax.plot(est.t, est.beta_raw_deg - truth_on_est, color="tab:orange", lw=0.7, alpha=0.8, label="raw")
-        ax.plot(est.t, est.beta_deg - truth_on_est, color="tab:blue", lw=1.0, label="low-pass")
+        ax.plot(est.t, est.beta_deg - truth_on_est, color="tab:blue", lw=1.3, zorder=2, label="low-pass")
+        ax.plot(est.t, est.beta_raw_deg - truth_on_est, color="tab:orange", lw=0.7, alpha=0.8, zorder=RAW_ZORDER,
+                label="raw")
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel("β error [deg]")
         ax.legend(loc="upper right", fontsize=8)
@@ -70,6 +77,7 @@ def plot_run(path: str | Path, truth: dict[str, np.ndarray] | None, est: Estimat
                                              ("C_r", est.cr, "cr_n_per_rad", "tab:purple")):
             c_true = np.interp(est.t, t, truth[column])
             ax.plot(est.t, 100.0 * (values - c_true) / c_true, color=color, lw=1.0, label=label)
+        _shade(ax, est.t, est.cf_valid & est.cr_valid, "tab:green", "C_f and C_r valid")
         ax.axhline(0.0, color="k", lw=0.5)
         for level in (-10.0, 10.0):
             ax.axhline(level, color="grey", lw=0.5, ls="--")
