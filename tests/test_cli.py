@@ -45,7 +45,7 @@ def _help(argv: list[str]) -> str:
     return out.stdout
 
 
-@pytest.mark.parametrize("command", ["demo"])
+@pytest.mark.parametrize("command", ["demo", "paper"])
 def test_help_has_no_rst_backticks(command):
     """issue 14 item 16 (bench's help is outside this change)."""
     assert "`" not in _help([command])
@@ -61,3 +61,49 @@ def test_choices_are_listed():
     with pytest.raises(SystemExit) as info:
         cli.main(["run", "--mode", "magic"])
     assert info.value.code == 2
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "0"], "estimator paper: error: --seeds: expected a whole number >= 1, got 0"),
+    (["--seeds", "x"], "estimator paper: error: --seeds: expected a whole number >= 1, got 'x'"),
+    (["--out", "/proc/x"], "estimator paper: error: --out /proc/x: cannot write there"),
+    (["--docs", "/proc/d.md"], "estimator paper: error: --docs /proc/d.md: cannot write there"),
+])
+def test_bad_paper_arguments_exit_2_with_one_line(tmp_path, argv, message):
+    """issue 14 item 9: --seeds 0 used to exit 1, an unwritable --out or --docs to end in a traceback."""
+    result = subprocess.run([sys.executable, "-m", "estimator", "paper", *argv], capture_output=True, text=True,
+                            cwd=tmp_path, timeout=600)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(message), result.stderr
+
+
+def test_paper_writes_into_the_working_directory_by_default(tmp_path, monkeypatch):
+    """issue 14 item 9: the summary defaulted to <package tree>/../docs/paper-results.md (site-packages once
+    installed)."""
+    from estimator import paper
+
+    calls = []
+
+    def fake_run_paper(**kwargs):
+        calls.append(kwargs)
+        return {"thresholds": [], "figures": [], "elapsed_s": 0.0, "out": kwargs["out"], "docs": kwargs["docs"]}
+
+    monkeypatch.setattr(paper, "run_paper", fake_run_paper)
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["paper", "--seeds", "1"]) == 0
+    (call,) = calls
+    assert Path(call["out"]) == Path("paper-out") and Path(call["docs"]) == Path("paper-out") / "paper-results.md"
+    assert not Path(call["docs"]).is_absolute()
+    assert cli.main(["paper", "--seeds", "1", "--docs", ""]) == 0 and calls[-1]["docs"] is None
+
+
+@pytest.mark.parametrize("name", ["demo", "paper"])
+def test_commands_are_thin(name):
+    """issue 14 item 9: the library logic lives in estimator.<name>; the command parses and prints."""
+    import ast
+
+    source = (ROOT / "estimator" / "commands" / f"{name}.py").read_text()
+    functions = [n.name for n in ast.parse(source).body if isinstance(n, (ast.FunctionDef, ast.ClassDef))]
+    assert set(functions) <= {"add_subparser", "run", "_seeds"}, functions
+    assert len(source.splitlines()) < 80
