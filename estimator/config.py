@@ -358,6 +358,12 @@ def _require_vehicle(data: dict[str, Any]) -> None:
                           "and the tests)")
 
 
+def vehicle_table(vehicle: VehicleConfig | None = None) -> str:
+    """The [vehicle] table as TOML text (the built-in car unless given): the start of a config file."""
+    values = dataclasses.asdict(vehicle or VehicleConfig())
+    return "[vehicle]\n" + "".join(f"{key} = {float(value)!r}\n" for key, value in values.items()) + "\n"
+
+
 def default() -> Config:
     """The built-in defaults (the same values as the shipped example config)."""
     return Config()

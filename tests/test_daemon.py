@@ -254,7 +254,7 @@ def test_restored_prior_is_on_the_bus_from_the_first_frame_with_inflated_varianc
     """`estimator run` in this process on a virtual channel: the first EST_STIFFNESS carries the prior."""
     state = tmp_path / "state.json"
     _prior(state, front=41000.0, rear=52000.0)  # variances 4e6, 9e6 (std 2000, 3000)
-    (tmp_path / "c.toml").write_text(f'[estimator]\nstate_file = "{state}"\nprior_variance_inflation = 4.0\n')
+    (tmp_path / "c.toml").write_text(config.vehicle_table() + f'[estimator]\nstate_file = "{state}"\nprior_variance_inflation = 4.0\n')
     listener = can.Bus(interface="virtual", channel="restore-check")
     handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     try:
@@ -280,7 +280,7 @@ def test_restarts_without_excitation_never_widen_the_saved_prior(tmp_path):
     std stays the first one (it used to be saved inflated, x4 variance at every restart: 64x after three)."""
     state = tmp_path / "state.json"
     _prior(state, front=41000.0, rear=52000.0)  # variances 4e6, 9e6
-    (tmp_path / "c.toml").write_text(f'[estimator]\nstate_file = "{state}"\nprior_variance_inflation = 4.0\n')
+    (tmp_path / "c.toml").write_text(config.vehicle_table() + f'[estimator]\nstate_file = "{state}"\nprior_variance_inflation = 4.0\n')
     handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     saved = []
     try:

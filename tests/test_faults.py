@@ -493,7 +493,7 @@ def _prior(path: Path, front=41000.0, rear=52000.0):
 
 def _config_file(tmp_path: Path, state: Path, save_interval_s: float = 60.0) -> Path:
     path = tmp_path / "estimator.toml"
-    path.write_text(f'[estimator]\nstate_file = "{state}"\nsave_interval_s = {save_interval_s}\n')
+    path.write_text(config.vehicle_table() + f'[estimator]\nstate_file = "{state}"\nsave_interval_s = {save_interval_s}\n')
     return path
 
 

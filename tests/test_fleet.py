@@ -6,7 +6,6 @@ logs that cannot be used. One LocalCluster with 2 worker processes serves the mo
 """
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import signal
@@ -171,9 +170,7 @@ def test_scheduler_address_gives_the_same_results_and_a_rerun_skips_complete_log
 
 def test_vehicle_map_gives_each_folder_its_config(corpus, cluster, tmp_path):
     def write_config(path: Path, mode: str) -> None:
-        vehicle = dataclasses.asdict(config.default().vehicle)
-        path.write_text("[vehicle]\n" + "".join(f"{k} = {float(v)!r}\n" for k, v in vehicle.items())
-                        + f'\n[estimator]\nmode = "{mode}"\n')
+        path.write_text(config.vehicle_table() + f'[estimator]\nmode = "{mode}"\n')
 
     write_config(tmp_path / "a.toml", "robust")
     write_config(tmp_path / "b.toml", "paper")

@@ -15,6 +15,8 @@ from pathlib import Path
 
 from cantools.autosar.end_to_end import compute_profile2_crc
 
+from estimator import config
+
 from vmkit import CHANNEL, ROOT
 
 OUTPUT_IDS = (0x300, 0x301, 0x302, 0x303)  # EST_STIFFNESS, EST_SIDESLIP, EST_STATUS, EST_DIAG (dbc/estimator.dbc)
@@ -69,7 +71,7 @@ def e2e_problems(frames: list[Frame]) -> list[str]:
 
 def write_config(directory: Path, *, state_file: Path) -> Path:
     path = directory / "estimator.toml"
-    path.write_text(f'[estimator]\nrate_hz = {RATE_HZ}\nstate_file = "{state_file}"\n')
+    path.write_text(config.vehicle_table() + f'[estimator]\nrate_hz = {RATE_HZ}\nstate_file = "{state_file}"\n')
     return path
 
 
