@@ -106,12 +106,16 @@ def hub_check(params, inputs, state, outputs):
             state[L.HUB_UNCHANGED_TIME + w] = 0.0
 
     noise_floor = max(params[P.HUB_CHECK_BALANCE_NOISE], _balance_noise(params, dt))
+    # near the friction limit the inversion's own errors (load-transfer and roll lags, frame timing) grow past
+    # the tolerances: the balance is judged only below the utilisation where the filter down-weights forces
+    within_linear_range = abs(inputs[IN.LAT_ACCEL]) <= params[P.ROBUST_FRICTION_UTILISATION] * \
+        params[P.FRICTION_COEFFICIENT] * params[P.GRAVITY]
     mask = 0
     for axle in range(2):
         left = 2 * axle
         right = left + 1
         axle_live = inputs[_IN_TIRE_OK + left] > 0.5 and inputs[_IN_TIRE_OK + right] > 0.5
-        balanced = axle_live and balance_possible
+        balanced = axle_live and balance_possible and within_linear_range
         if balanced:
             state[L.HUB_RESIDUAL + axle] += smoothing * (
                 _axle_balance_residual(params, inputs, outputs, axle, yaw_accel) - state[L.HUB_RESIDUAL + axle])
