@@ -44,7 +44,7 @@ GOALS = {
 
 def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
     parser = sub.add_parser(name, help="measure the speed figures (medians) and print them with their goals",
-                            description=__doc__.splitlines()[0])
+                            description=__doc__.splitlines()[0].replace("``", ""))
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, noisier figures)")
     parser.add_argument("--only", choices=sorted(SUITES), action="append",
