@@ -33,6 +33,7 @@ from estimator.kernels.slots import IN, OUT, P
 
 _IN_FY = int(IN.FY_FL)
 _IN_TIRE_OK = int(IN.TIRE_FL_OK)
+NOISE_WINDOW = 2.0  # [s] time constant of the residual's first-difference noise estimate
 BALANCE_NOISE_SIGMAS = 3.0  # [-] a residual within this many stds of the sensors' noise is the balance's own
 
 
@@ -116,19 +117,29 @@ def hub_check(params, inputs, state, outputs):
         right = left + 1
         axle_live = inputs[_IN_TIRE_OK + left] > 0.5 and inputs[_IN_TIRE_OK + right] > 0.5
         balanced = axle_live and balance_possible and within_linear_range
+        noise = L.HUB_RAW_NOISE + 3 * axle
         if balanced:
-            state[L.HUB_RESIDUAL + axle] += smoothing * (
-                _axle_balance_residual(params, inputs, outputs, axle, yaw_accel) - state[L.HUB_RESIDUAL + axle])
+            raw = _axle_balance_residual(params, inputs, outputs, axle, yaw_accel)
+            if state[noise] > 0.5:  # the residual's own noise, from its first differences (as the robust filter)
+                step = raw - state[noise + 1]
+                state[noise + 2] += min(dt / NOISE_WINDOW, 1.0) * (0.5 * step * step - state[noise + 2])
+            state[noise] = 1.0
+            state[noise + 1] = raw
+            state[L.HUB_RESIDUAL + axle] += smoothing * (raw - state[L.HUB_RESIDUAL + axle])
             state[L.HUB_PARTNER_DIFF + axle] += smoothing * (
                 inputs[_IN_FY + left] - inputs[_IN_FY + right] - state[L.HUB_PARTNER_DIFF + axle])
         else:  # restart from zero when the balance can be formed again (stale memories would judge new data)
+            state[noise] = 0.0
             state[L.HUB_RESIDUAL + axle] = 0.0
             state[L.HUB_PARTNER_DIFF + axle] = 0.0
         residual = state[L.HUB_RESIDUAL + axle]
         balance_force = state[L.HUB_FORCE + left] + state[L.HUB_FORCE + right] - residual  # the inversion's
         straight = abs(balance_force) <= force_tolerance
         implied = min(abs(state[L.HUB_FORCE + left] - residual), abs(state[L.HUB_FORCE + right] - residual))
-        threshold = max(noise_floor, min(force_tolerance, params[P.HUB_CHECK_RELATIVE_TOLERANCE] * implied))
+        # the measured noise of this axle's residual after the low-pass (a white variance keeps dt / (2 tau))
+        measured_floor = BALANCE_NOISE_SIGMAS * math.sqrt(state[noise + 2] * dt / (2.0 * params[P.HUB_CHECK_TIME_CONSTANT]))
+        threshold = max(noise_floor, measured_floor,
+                        min(force_tolerance, params[P.HUB_CHECK_RELATIVE_TOLERANCE] * implied))
         # The balance sees only the axle sum: a residual r is explained as well by an offset r on either tire
         # as by a gain F_w / (F_w - r) on either, so it flags both. Nor can the partner comparison pick one:
         # load-sensitive tires at the same slip do not share F_y / F_z (the lightly loaded inner tire's is

@@ -63,6 +63,7 @@ HUB_PREV_FY = HUB_EVER_VALID + N_WHEELS  # [N] per wheel: F_y of the last valid 
 HUB_UNCHANGED_TIME = HUB_PREV_FY + N_WHEELS  # [s] per wheel: how long F_y has been bit-identical
 HUB_FLAGGED = HUB_UNCHANGED_TIME + N_WHEELS  # [-] per wheel: 1.0 while flagged
 HUB_PASS_TIME = HUB_FLAGGED + N_WHEELS  # [s] per wheel: how long every check has passed without a break
+HUB_RAW_NOISE = _block(3 * 2)  # per axle: [have previous 0/1, previous raw residual N, its noise variance N^2]
 
 KERNEL_STATE_SIZE = _offset
 assert KERNEL_STATE_SIZE <= ROBUST_STATE_OFFSET, "kernel state overlaps the robust filter's region"
