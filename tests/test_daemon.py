@@ -476,7 +476,8 @@ def test_native_receive_reads_kernel_timestamps_and_counts_kernel_drops():
     assert 0 < len(got) < sent  # the queue overflowed
     assert count == sent - len(got)
     assert last.arbitration_id == 0x7FF and last.dlc == 0
-    assert all(before <= m.timestamp <= after for m in got)  # the kernel's receive time
+    # the kernel's receive time (1 ms of slack: the kernel and time.time() read the realtime clock apart)
+    assert all(before - 1e-3 <= m.timestamp <= after + 1e-3 for m in got), (before, after, got[0].timestamp)
     assert [m.arbitration_id for m in got[:1]] == [0x100] and not got[0].is_extended_id
     assert bytes(got[0].data) == bytes(8) and got[0].dlc == 8
 
