@@ -83,10 +83,10 @@ class TuningConfig:
     gate_steer_rad: float = 0.005
     gate_yaw_rate_rad_s: float = 0.02
     gate_lat_accel_mps2: float = 1.0
-    dd1_q_beta_rad: float = 0.01
-    dd1_q_yaw_rate_rad_s: float = 0.05
-    dd1_q_force_n: float = 500.0
-    dd1_q_stiffness_n_per_rad: float = 2000.0
+    dd1_q_beta_rad_per_sqrt_s: float = 0.01
+    dd1_q_yaw_rate_rad_s_per_sqrt_s: float = 0.05
+    dd1_q_force_n_per_sqrt_s: float = 500.0
+    dd1_q_stiffness_n_per_rad_per_sqrt_s: float = 2000.0
     dd1_r_yaw_rate_rad_s: float = 0.005
     dd1_r_force_n: float = 150.0
     dd1_r_stiffness_n_per_rad: float = 1000.0
@@ -94,9 +94,9 @@ class TuningConfig:
     valid_stiffness_rel_std: float = 0.10
     valid_beta_std_rad: float = 0.01
     valid_excitation_hold_s: float = 2.0
-    robust_q_beta_rad: float = 0.001
-    robust_q_stiffness_rel: float = 0.05
-    robust_q_gyro_bias_rad_s: float = 1.0e-4
+    robust_q_beta_rad_per_sqrt_s: float = 0.001
+    robust_q_stiffness_rel_per_sqrt_s: float = 0.05
+    robust_q_gyro_bias_rad_s_per_sqrt_s: float = 1.0e-4
     robust_r_force_rel: float = 0.05
     robust_r_force_abs_n: float = 30.0
     robust_friction_utilisation: float = 0.55
@@ -133,10 +133,10 @@ _TUNING_SLOTS: dict[str, P] = {
     "gate_steer_rad": P.GATE_STEER,
     "gate_yaw_rate_rad_s": P.GATE_YAW_RATE,
     "gate_lat_accel_mps2": P.GATE_LAT_ACCEL,
-    "dd1_q_beta_rad": P.DD1_Q_BETA,
-    "dd1_q_yaw_rate_rad_s": P.DD1_Q_YAW_RATE,
-    "dd1_q_force_n": P.DD1_Q_FORCE,
-    "dd1_q_stiffness_n_per_rad": P.DD1_Q_STIFFNESS,
+    "dd1_q_beta_rad_per_sqrt_s": P.DD1_Q_BETA,
+    "dd1_q_yaw_rate_rad_s_per_sqrt_s": P.DD1_Q_YAW_RATE,
+    "dd1_q_force_n_per_sqrt_s": P.DD1_Q_FORCE,
+    "dd1_q_stiffness_n_per_rad_per_sqrt_s": P.DD1_Q_STIFFNESS,
     "dd1_r_yaw_rate_rad_s": P.DD1_R_YAW_RATE,
     "dd1_r_force_n": P.DD1_R_FORCE,
     "dd1_r_stiffness_n_per_rad": P.DD1_R_STIFFNESS,
@@ -144,9 +144,9 @@ _TUNING_SLOTS: dict[str, P] = {
     "valid_stiffness_rel_std": P.VALID_STIFFNESS_REL_STD,
     "valid_beta_std_rad": P.VALID_BETA_STD,
     "valid_excitation_hold_s": P.VALID_EXCITATION_HOLD,
-    "robust_q_beta_rad": P.ROBUST_Q_BETA,
-    "robust_q_stiffness_rel": P.ROBUST_Q_STIFFNESS_REL,
-    "robust_q_gyro_bias_rad_s": P.ROBUST_Q_GYRO_BIAS,
+    "robust_q_beta_rad_per_sqrt_s": P.ROBUST_Q_BETA,
+    "robust_q_stiffness_rel_per_sqrt_s": P.ROBUST_Q_STIFFNESS_REL,
+    "robust_q_gyro_bias_rad_s_per_sqrt_s": P.ROBUST_Q_GYRO_BIAS,
     "robust_r_force_rel": P.ROBUST_R_FORCE_REL,
     "robust_r_force_abs_n": P.ROBUST_R_FORCE_ABS,
     "robust_friction_utilisation": P.ROBUST_FRICTION_UTILISATION,
@@ -259,10 +259,18 @@ def _check_section(name: str, cls: type, values: Any) -> Any:
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"{where}: expected a finite number, got {value!r}")
             value = float(value)
-            if value <= 0.0:
+            if _zero_means_off(key):
+                if value < 0.0:
+                    raise ConfigError(f"{where}: expected a number >= 0 (0 = off), got {value!r}")
+            elif value <= 0.0:
                 raise ConfigError(f"{where}: expected a number > 0, got {value!r}")
         checked[key] = value
     return cls(**checked)
+
+
+def _zero_means_off(key: str) -> bool:
+    """Keys where 0 switches a mechanism off: random-walk densities, excitation gates, the (51) low-pass."""
+    return key.endswith("_per_sqrt_s") or key.startswith("gate_") or key == "beta_lpf_time_constant_s"
 
 
 def _check_data_id_lists(where: str, value: Any) -> tuple[tuple[str, tuple[int, ...]], ...]:

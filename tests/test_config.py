@@ -58,6 +58,8 @@ def test_params_carry_the_vehicle_and_mode():
     ("[can]\nbitrate = true\n", "[can] bitrate: expected an integer, got True"),
     ("[tuning]\ngravity_mps2 = false\n", "[tuning] gravity_mps2: expected a finite number, got False"),
     ("[tuning]\nrls_forgetting = 0.0995\n", "[tuning] rls_forgetting: expected a forgetting factor in (0.9, 1]"),
+    ("[tuning]\ngate_steer_rad = -0.1\n", "[tuning] gate_steer_rad: expected a number >= 0 (0 = off), got -0.1"),
+    ("[tuning]\ndd1_q_beta_rad = 0.01\n", "[tuning] dd1_q_beta_rad: unknown key"),
     ("[wheels]\ncount = 4\n", "[wheels]: unknown section"),
     ("[vehicle\nmass_kg = 1.0\n", "not valid TOML"),
 ])
@@ -135,3 +137,21 @@ def test_check_config_bad_value_is_one_line_and_exit_2(tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "[estimator] timeout_factor: expected >= 1, got 0.5" in lines[0]
     assert result.stdout == ""
+
+
+@pytest.mark.parametrize("key", ["gate_steer_rad", "gate_lat_accel_mps2", "robust_q_beta_rad_per_sqrt_s",
+                                 "robust_q_stiffness_rel_per_sqrt_s", "beta_lpf_time_constant_s"])
+def test_zero_switches_off_where_it_means_off(key):
+    """Densities (named ..._per_sqrt_s), gates and the (51) low-pass accept 0 = off; the kernels run with it."""
+    import numpy as np
+
+    from estimator.kernels.slots import N_INPUTS, N_OUTPUTS, IN
+    from estimator.kernels.step import new_state, run_batch
+
+    cfg = config.from_dict({"tuning": {key: 0.0}})
+    params = cfg.to_params()
+    rows = np.zeros((50, N_INPUTS))
+    rows[:, IN.DT] = 0.01
+    out = np.zeros((50, N_OUTPUTS))
+    run_batch(params, rows, new_state(params), out)
+    assert np.isfinite(out).all()
