@@ -401,6 +401,8 @@ def _step(params, inputs, state, outputs):
             outputs[OUT.BETA_VALID] = 0.0
             for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.BETA_RAW, OUT.BETA_STD):
                 outputs[slot] = held[slot]
+            outputs[OUT.FRONT_SOURCE] = _FORCE_HELD  # this cycle's sources, not the last cycle's
+            outputs[OUT.REAR_SOURCE] = _FORCE_HELD
         if not _robust_region_finite(state):
             robust_reset(params, state)
             state[L.RESETS] += 1.0
