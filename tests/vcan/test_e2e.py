@@ -279,9 +279,11 @@ def test_sigterm_saves_and_restart_comes_up_with_the_learned_stiffness(first_run
     # the restore is observable only if the saved pair is not the cold start (the DBC resolution is 2 N/rad);
     # the first run started from PRIOR, so the pair is PRIOR or what it learned from there
     assert max(abs(front - COLD_START_N_PER_RAD), abs(rear - COLD_START_N_PER_RAD)) > 100.0, saved
-    # the filter's own variance: it started from the prior x prior_variance_inflation (4) and learned from
-    # there, so the saved value is at most that, never the restored prior inflated once more when saved
-    assert saved["front_variance_n2_per_rad2"] <= 4.0 * PRIOR["front_variance_n2_per_rad2"] * 1.0001
+    # the filter's own variance (it learns, and its random walk grows it while unexcited), never the restored
+    # prior x prior_variance_inflation (4) saved back as it was (issue 14 item 1; the no-excitation restarts
+    # that must not widen it are tests/test_daemon.py's)
+    inflated_prior = 4.0 * PRIOR["front_variance_n2_per_rad2"]
+    assert abs(saved["front_variance_n2_per_rad2"] - inflated_prior) > 1e-3 * inflated_prior, saved
     assert outputs(run.frames)[0].frame_id == STIFFNESS_ID  # the capture starts with the daemon's first frame
     first = run.decoded(STIFFNESS_ID)[:3]
     assert len(first) == 3
