@@ -512,7 +512,7 @@ def _add_process_noises(params, state, u, dt):
     model's utilisation; the steering noise in the front slip; then the random walks of C, the gyro bias, the
     tire shape and b_y.
     """
-    vx, lat_accel = u[0], u[2]
+    vx = u[0]
     sqrt_dt = math.sqrt(dt)
     beta_rate_noise = _lat_accel_noise(params, state) / vx  # the IMU a_y integrated by (1)
     beta_std = math.sqrt(params[P.ROBUST_Q_BETA] ** 2 * dt * _nis_scale(params, state) + (dt * beta_rate_noise) ** 2)
