@@ -1,20 +1,32 @@
 """Daemon-cycle benchmark on python-can's virtual bus, in one process: 15 frames in, 4 frames out per cycle.
 
+An absolute figure here mostly measures python-can and the machine, so each comes with a floor measured in the
+same run, side by side: python-can alone moving the same frames (a plain virtual bus on a channel of its own,
+with its own car; issue 12). ``estimator bench`` derives the differences (``cycle_overhead_us``, ``*_excess``).
+
 Figures (see ``estimator bench``):
 
 * ``cycle_us``: median back-to-back cycle of the real loop body (``Daemon.cycle``: drain 15 frames from the
   virtual bus, the one jitted estimator call, send 4 frames); the car side sends and drains outside the timing.
+* ``bus_floor_us``: median of the same 15 receives (``recv(0.0)`` until empty) and 4 sends of prebuilt
+  messages on a plain python-can virtual bus, nothing else; timed interleaved with ``cycle_us`` (alternating
+  which goes first), so both see the same machine.
 * ``naive_cycle_us``: the same cycle with cantools ``decode_message``/``encode_message``, the library CRC and a
   Python E2E/timeout check around the same jitted ``cycle_step``.
-* ``cpu_pct_100hz``: CPU time of the loop thread over wall time, paced at 100 Hz (the car's work excluded).
-* ``miss_pct_1khz``: overruns (deadlines missed) per 100 cycles of the real loop paced at 1 kHz.
+* ``cpu_pct_100hz``: CPU time of the loop thread over wall time, paced at 100 Hz (the car's work excluded);
+  ``cpu_pct_100hz_floor``: the same for a loop that only sleeps to the same deadlines and moves the same frames
+  with python-can. Medians of interleaved repeats (daemon, floor, floor, daemon, ...).
+* ``miss_pct_1khz``: overruns (deadlines missed) per 100 cycles of the real loop paced at 1 kHz;
+  ``miss_pct_1khz_floor``: the same for the sleep-only loop. Medians of interleaved repeats.
 """
 from __future__ import annotations
 
+import gc
 import itertools
 import math
 import statistics
 import time
+from typing import NamedTuple
 
 import can
 import numpy as np
@@ -30,6 +42,7 @@ from estimator.kernels.slots import FIRST_OK_SLOT, IN, INPUT_MESSAGES, N_INPUTS,
 from estimator.sdnotify import Notifier
 
 FRAMES_PER_CYCLE = 15  # the 10 input messages, 5 of them twice (e.g. motors and steering at 200 Hz)
+FRAMES_OUT = len(OUTPUT_CONTRACT)  # EST_STIFFNESS, EST_SIDESLIP, EST_STATUS, EST_DIAG
 DOUBLED = ("MOTOR_FL", "MOTOR_FR", "MOTOR_RL", "MOTOR_RR", "STEERING")
 _channels = itertools.count()
 
@@ -57,19 +70,13 @@ def _input_batches(codec, n_batches: int = 16) -> list[list[can.Message]]:
     return batches
 
 
-class _Bench:
-    """A car bus and the daemon's link on one virtual channel."""
+class _Car:
+    """The car's side of one virtual channel: sends the input frames, takes the outputs (not the loop's work)."""
 
-    def __init__(self, rate_hz: float = 100.0):
-        self.cfg = config_module.default().with_values("estimator", rate_hz=rate_hz)
-        self.codec = load_codec()
-        channel = f"bench-loop-{next(_channels)}"
-        self.car = can.Bus(interface="virtual", channel=channel)
-        self.link = CanLink("virtual", channel, self.codec.input_ids)
-        self.link.open(required=True)
-        self.estimator = Estimator(self.cfg, self.codec)
-        self.daemon = Daemon(self.cfg, self.estimator, self.link, Notifier({}))
-        self.batches = _input_batches(self.codec)
+    def __init__(self, codec):
+        self.channel = f"bench-loop-{next(_channels)}"
+        self.car = can.Bus(interface="virtual", channel=self.channel)
+        self.batches = _input_batches(codec)
         self._next = itertools.cycle(self.batches)
 
     def feed(self) -> None:
@@ -82,8 +89,86 @@ class _Bench:
             count += 1
         return count
 
+
+class _Bench(_Car):
+    """A car bus and the daemon's link on one virtual channel."""
+
+    def __init__(self, rate_hz: float = 100.0):
+        self.cfg = config_module.default().with_values("estimator", rate_hz=rate_hz)
+        self.codec = load_codec()
+        super().__init__(self.codec)
+        self.link = CanLink("virtual", self.channel, self.codec.input_ids)
+        self.link.open(required=True)
+        self.estimator = Estimator(self.cfg, self.codec)
+        self.daemon = Daemon(self.cfg, self.estimator, self.link, Notifier({}))
+
+    def counts(self) -> tuple[int, int]:
+        return self.daemon.cycles, self.daemon.overruns
+
+    def set_sleep(self, sleep) -> None:
+        self.daemon._sleep = sleep
+
+    def run(self, max_cycles: int) -> None:
+        self.daemon.run(max_cycles=max_cycles)  # closes the link
+
     def close(self) -> None:
         self.link.close()
+        self.car.shutdown()
+
+
+class _Floor(_Car):
+    """python-can alone: a car bus and one plain virtual bus on a channel of their own, the same frames moved.
+
+    ``cycle`` is the bus floor: receive until the queue is empty (the 15 frames and the empty ``recv`` that ends
+    every drain), then send the 4 output frames, prebuilt. ``run`` is the sleep-only loop: the daemon's schedule
+    (absolute deadlines, a late cycle's missed deadlines counted and skipped) around nothing but ``cycle``.
+    """
+
+    def __init__(self, codec, rate_hz: float = 100.0):
+        super().__init__(codec)
+        self.period = 1.0 / rate_hz
+        self.bus = can.Bus(interface="virtual", channel=self.channel)
+        self.outputs = [can.Message(arbitration_id=frame_id, data=bytes(8), is_extended_id=False)
+                        for frame_id in codec.output_ids]
+        self.cycles = 0
+        self.overruns = 0
+        self._sleep = time.sleep
+
+    def cycle(self) -> int:
+        recv, count = self.bus.recv, 0
+        while recv(0.0) is not None:
+            count += 1
+        send = self.bus.send
+        for message in self.outputs:
+            send(message, timeout=0.0)
+        return count
+
+    def counts(self) -> tuple[int, int]:
+        return self.cycles, self.overruns
+
+    def set_sleep(self, sleep) -> None:
+        self._sleep = sleep
+
+    def run(self, max_cycles: int) -> None:
+        clock, period = time.monotonic, self.period
+        next_deadline = clock()
+        gc.collect()
+        gc.freeze()  # as the daemon does before its loop
+        while self.cycles < max_cycles:
+            self.cycle()
+            self.cycles += 1
+            next_deadline += period
+            end = clock()
+            if end > next_deadline:
+                missed = int(math.floor((end - next_deadline) / period)) + 1
+                self.overruns += missed
+                next_deadline += missed * period
+            delay = next_deadline - clock()
+            if delay > 0.0:
+                self._sleep(delay)
+
+    def close(self) -> None:
+        self.bus.shutdown()
         self.car.shutdown()
 
 
@@ -91,23 +176,35 @@ def _median_us(samples: list[int]) -> float:
     return statistics.median(samples) / 1000.0
 
 
-def hot_cycle_us(iterations: int) -> float:
-    """Median of Daemon.cycle (drain 15, one jitted call, send 4)."""
+def hot_cycle_and_floor_us(iterations: int) -> tuple[float, float]:
+    """Medians of Daemon.cycle (drain 15, one jitted call, send 4) and of the bus floor, timed interleaved."""
     bench = _Bench()
+    floor = _Floor(bench.codec)
     try:
-        samples = []
+        cycle, bare = [], []
+        clock = time.perf_counter_ns
         for k in range(iterations + 50):
             bench.feed()
-            start = time.perf_counter_ns()
-            bench.daemon.cycle(k * 0.01)
-            samples.append(time.perf_counter_ns() - start)
-            if bench.drain_car() != 3:
-                raise RuntimeError("the benchmark cycle did not send its 3 frames")
+            floor.feed()
+            for daemon_first in ((True, False) if k % 2 == 0 else (False, True)):
+                if daemon_first:
+                    start = clock()
+                    bench.daemon.cycle(k * 0.01)
+                    cycle.append(clock() - start)
+                else:
+                    start = clock()
+                    received = floor.cycle()
+                    bare.append(clock() - start)
+            if bench.drain_car() != FRAMES_OUT or floor.drain_car() != FRAMES_OUT:
+                raise RuntimeError(f"the benchmark cycle did not send its {FRAMES_OUT} frames")
+            if received != FRAMES_PER_CYCLE:
+                raise RuntimeError(f"the bus floor received {received} frames, not {FRAMES_PER_CYCLE}")
         if bench.estimator.status["e2e_errors"] or bench.estimator.status["timeout_mask"]:
             raise RuntimeError(f"benchmark traffic was not clean: {bench.estimator.summary()}")
-        return _median_us(samples[50:])
+        return _median_us(cycle[50:]), _median_us(bare[50:])
     finally:
         bench.close()
+        floor.close()
 
 
 class _NaiveCycle:
@@ -183,8 +280,8 @@ def naive_cycle_us(iterations: int) -> float:
             start = time.perf_counter_ns()
             naive.cycle(k * 0.01)
             samples.append(time.perf_counter_ns() - start)
-            if bench.drain_car() != 3:
-                raise RuntimeError("the naive cycle did not send its 3 frames")
+            if bench.drain_car() != FRAMES_OUT:
+                raise RuntimeError(f"the naive cycle did not send its {FRAMES_OUT} frames")
         if naive.e2e_errors:
             raise RuntimeError("naive benchmark traffic was not clean")
         return _median_us(samples[50:])
@@ -192,12 +289,12 @@ def naive_cycle_us(iterations: int) -> float:
         bench.close()
 
 
-def _paced(rate_hz: float, duration_s: float, feed_every: int) -> tuple[float, float]:
-    """Run the real loop paced at rate_hz; returns (CPU % of the loop's work, missed-deadline %).
+def _paced(loop: _Bench | _Floor, rate_hz: float, duration_s: float, feed_every: int) -> tuple[float, float]:
+    """Run a loop (the daemon's or the sleep-only one) paced at rate_hz; returns (CPU % of the loop's work,
+    missed-deadline %).
 
     Both are taken over the steady state: from the first sleep (after start-up and the first cycle) on.
     """
-    bench = _Bench(rate_hz)
     excluded = [0.0]
     start = {}
     calls = itertools.count()
@@ -206,33 +303,64 @@ def _paced(rate_hz: float, duration_s: float, feed_every: int) -> tuple[float, f
         # the car's work (sending the next frames, taking the outputs) is another ECU's: not the loop's CPU
         begin = time.thread_time()
         if not start:
-            start.update(wall=time.monotonic(), cpu=begin, overruns=bench.daemon.overruns,
-                         cycles=bench.daemon.cycles)
+            cycles, overruns = loop.counts()
+            start.update(wall=time.monotonic(), cpu=begin, overruns=overruns, cycles=cycles)
         if next(calls) % feed_every == 0:
-            bench.feed()
-        bench.drain_car()
+            loop.feed()
+        loop.drain_car()
         car_work = time.thread_time() - begin
         excluded[0] += car_work
         time.sleep(max(0.0, delay - car_work))
 
-    bench.daemon._sleep = sleep
+    loop.set_sleep(sleep)
     try:
-        bench.feed()
-        bench.daemon.run(max_cycles=int(duration_s * rate_hz) + 1)
+        loop.feed()
+        loop.run(max_cycles=int(duration_s * rate_hz) + 1)
+        if not start:
+            raise RuntimeError(f"no cycle of the {rate_hz:g} Hz loop ended before its deadline")
         wall = time.monotonic() - start["wall"]
         cpu = time.thread_time() - start["cpu"] - excluded[0]
-        cycles = bench.daemon.cycles - start["cycles"]
-        return 100.0 * cpu / wall, 100.0 * (bench.daemon.overruns - start["overruns"]) / max(1, cycles)
+        cycles, overruns = loop.counts()
+        return 100.0 * cpu / wall, 100.0 * (overruns - start["overruns"]) / max(1, cycles - start["cycles"])
     finally:
-        bench.car.shutdown()
+        loop.close()
+
+
+def side_by_side(rate_hz: float, duration_s: float, feed_every: int,
+                 repeats: int) -> dict[str, list[tuple[float, float]]]:
+    """Interleaved paced runs of the daemon and of the sleep-only loop (daemon, floor, floor, daemon, ...).
+
+    Returns {"daemon": [(cpu %, miss %), ...], "floor": [...]}, one pair per repeat.
+    """
+    codec = load_codec()
+    runs: dict[str, list[tuple[float, float]]] = {"daemon": [], "floor": []}
+    for r in range(repeats):
+        for kind in (("daemon", "floor") if r % 2 == 0 else ("floor", "daemon")):
+            loop = _Bench(rate_hz) if kind == "daemon" else _Floor(codec, rate_hz)
+            runs[kind].append(_paced(loop, rate_hz, duration_s, feed_every))
+    return runs
+
+
+class Sizes(NamedTuple):
+    iterations: int  # timed cycles of cycle_us / bus_floor_us / naive_cycle_us (after 50 warm-up ones)
+    repeats: int  # paced runs of each loop, interleaved, at each rate
+    paced_s: float  # [s] each paced run
+
+
+SIZES = {False: Sizes(3000, 10, 1.0), True: Sizes(300, 2, 0.5)}  # by quick; short repeats follow the load better
 
 
 def run(quick: bool = False) -> dict:
     """The loop figures (see the module docstring)."""
+    sizes = SIZES[quick]
     reduce_timer_slack()
     Estimator(config_module.default()).run_cycle(0.0)  # load the compiled kernels before timing anything
-    iterations = 300 if quick else 3000
-    cpu_pct, _ = _paced(100.0, 1.0 if quick else 5.0, feed_every=1)
-    _, miss_pct = _paced(1000.0, 1.0 if quick else 5.0, feed_every=10)
-    return {"cycle_us": hot_cycle_us(iterations), "naive_cycle_us": naive_cycle_us(iterations),
-            "cpu_pct_100hz": cpu_pct, "miss_pct_1khz": miss_pct}
+    at_100hz = side_by_side(100.0, sizes.paced_s, 1, sizes.repeats)
+    at_1khz = side_by_side(1000.0, sizes.paced_s, 10, sizes.repeats)
+    cycle_us, bus_floor_us = hot_cycle_and_floor_us(sizes.iterations)
+    return {"cycle_us": cycle_us, "bus_floor_us": bus_floor_us,
+            "naive_cycle_us": naive_cycle_us(sizes.iterations),
+            "cpu_pct_100hz": statistics.median([cpu for cpu, _ in at_100hz["daemon"]]),
+            "cpu_pct_100hz_floor": statistics.median([cpu for cpu, _ in at_100hz["floor"]]),
+            "miss_pct_1khz": statistics.median([miss for _, miss in at_1khz["daemon"]]),
+            "miss_pct_1khz_floor": statistics.median([miss for _, miss in at_1khz["floor"]])}

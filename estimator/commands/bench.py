@@ -1,7 +1,9 @@
 """``estimator bench``: every speed figure of the project, measured in one run, with the ratios.
 
 Each benchmark module in ``estimator.benchmarks`` returns a dict of figures; this command runs them in
-order, prints one table (with the goal of each figure) and, with ``--json``, one JSON object. A figure whose
+order, derives the ratios and the differences against the floors measured in the same run (issue 12:
+``cycle_overhead_us`` = ``cycle_us`` - ``bus_floor_us``; ``*_excess`` = the daemon's figure - the sleep-only
+loop's), prints one table (with the goal of each figure) and, with ``--json``, one JSON object. A figure whose
 optional dependency is not installed (filterpy: the bench extra; Dask and pyarrow: the fleet extra) is skipped
 and named, with what to install, under the table (``"skipped"`` in the JSON).
 """
@@ -15,7 +17,8 @@ import sys
 # module -> what it measures
 SUITES = {
     "kernels": "numba kernels: DD1 step, cycle step, batch, compile/cache start-up, numpy and filterpy peers",
-    "loop": "daemon cycle on python-can's virtual bus: back-to-back, CPU at 100 Hz, misses at 1 kHz, naive codec",
+    "loop": "daemon cycle on python-can's virtual bus: back-to-back, CPU at 100 Hz, misses at 1 kHz, each against "
+            "python-can alone moving the same frames; naive codec",
     "replay": "replay throughput from a pre-parsed log",
     "fleet": "estimator fleet on Dask: 1 and 2 workers, overhead per log against replay, first-log overhead, summary",
 }
@@ -28,9 +31,12 @@ GOALS = {
     "batch_1h_s": ("s", "<= 2.5", lambda f: f["batch_1h_s"] <= 2.5),
     "cached_first_call_s": ("s", "<= 0.5", lambda f: f["cached_first_call_s"] <= 0.5),
     "cycle_us": ("us", "<= 70", lambda f: f["cycle_us"] <= 70.0),
+    "cycle_overhead_us": ("us", "<= 20", lambda f: f["cycle_overhead_us"] <= 20.0),
     "naive_over_hot_cycle": ("x", ">= 2", lambda f: f["naive_over_hot_cycle"] >= 2.0),
     "cpu_pct_100hz": ("%", "<= 4", lambda f: f["cpu_pct_100hz"] <= 4.0),
     "miss_pct_1khz": ("%", "<= 0.5", lambda f: f["miss_pct_1khz"] <= 0.5),
+    "cpu_pct_100hz_excess": ("pp", "<= 1", lambda f: f["cpu_pct_100hz_excess"] <= 1.0),
+    "miss_pct_1khz_excess": ("pp", "<= 0.2", lambda f: f["miss_pct_1khz_excess"] <= 0.2),
     "replay_cycles_per_s": ("1/s", ">= 35000", lambda f: f["replay_cycles_per_s"] >= 35000.0),
     "fleet_2w_over_1w": ("x", ">= 1.7", lambda f: f["fleet_2w_over_1w"] >= 1.7),
     "fleet_overhead_pct": ("%", "<= 10", lambda f: f["fleet_overhead_pct"] <= 10.0),
@@ -39,6 +45,9 @@ GOALS = {
     "ukf_filterpy_step_us": ("us", "", None),
     "cold_compile_s": ("s", "", None),
     "naive_cycle_us": ("us", "", None),
+    "bus_floor_us": ("us", "", None),
+    "cpu_pct_100hz_floor": ("%", "", None),
+    "miss_pct_1khz_floor": ("%", "", None),
 }
 
 
@@ -56,13 +65,20 @@ def add_subparser(sub: argparse._SubParsersAction, name: str) -> None:
 RATIO_INPUTS = {"dd1_numpy_over_numba": ("dd1_numpy_step_us", "dd1_step_us"),
                 "ukf_filterpy_over_dd1": ("ukf_filterpy_step_us", "dd1_step_us"),
                 "naive_over_hot_cycle": ("naive_cycle_us", "cycle_us")}
+# difference -> (figure, its floor): what the project adds to python-can and the machine, both from this run
+DIFFERENCE_INPUTS = {"cycle_overhead_us": ("cycle_us", "bus_floor_us"),
+                     "cpu_pct_100hz_excess": ("cpu_pct_100hz", "cpu_pct_100hz_floor"),
+                     "miss_pct_1khz_excess": ("miss_pct_1khz", "miss_pct_1khz_floor")}
 
 
 def add_ratios(figures: dict[str, float]) -> None:
-    """Derived ratios, computed from figures measured in this same run."""
+    """Derived ratios and differences, computed from figures measured in this same run."""
     for ratio, (slow, fast) in RATIO_INPUTS.items():
         if slow in figures and fast in figures and figures[fast] > 0:
             figures[ratio] = figures[slow] / figures[fast]
+    for difference, (figure, floor) in DIFFERENCE_INPUTS.items():
+        if figure in figures and floor in figures:
+            figures[difference] = figures[figure] - figures[floor]
 
 
 def measure(suites: list[str], quick: bool, skipped: dict[str, str] | None = None) -> dict[str, float]:
@@ -84,10 +100,10 @@ def measure(suites: list[str], quick: bool, skipped: dict[str, str] | None = Non
         skipped.update(result.pop("skipped", {}))
         figures.update(result)
     add_ratios(figures)
-    for ratio, inputs in RATIO_INPUTS.items():
+    for derived, inputs in {**RATIO_INPUTS, **DIFFERENCE_INPUTS}.items():
         for name in inputs:
-            if ratio not in figures and name in skipped:
-                skipped[ratio] = skipped[name]
+            if derived not in figures and name in skipped:
+                skipped[derived] = skipped[name]
     return figures
 
 
