@@ -16,15 +16,16 @@ from numba.core.dispatcher import Dispatcher
 
 PACKAGE = Path(__file__).resolve().parent
 # every module whose jitted functions are cached, and so every source they can inline
-JITTED_MODULES = ("estimator.codec", "estimator.core",
+JITTED_MODULES = ("estimator.codec", "estimator.ingest", "estimator.core",
                   *(f"estimator.kernels.{p.stem}" for p in sorted((PACKAGE / "kernels").glob("*.py"))))
 STAMP = "estimator-sources.sha256"  # one per cache directory
 
 
 def sources_digest() -> str:
-    """SHA-256 over the names and bytes of the codec, core and every kernel source file."""
+    """SHA-256 over the names and bytes of the codec, ingest, core and every kernel source file."""
     digest = hashlib.sha256()
-    for path in sorted([PACKAGE / "codec.py", PACKAGE / "core.py", *(PACKAGE / "kernels").glob("*.py")]):
+    for path in sorted([PACKAGE / "codec.py", PACKAGE / "ingest.py", PACKAGE / "core.py",
+                        *(PACKAGE / "kernels").glob("*.py")]):
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()

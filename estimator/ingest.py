@@ -1,0 +1,231 @@
+"""The frame checks of the cycle kernel: flags, DLC, AUTOSAR E2E Profile 2 CRC and counter, raw range, and the age
+and validity of every input message. Jitted, called from ``estimator.core.cycle_kernel``; no I/O.
+
+A queued frame carries the bits :data:`EXTENDED`, :data:`FD`, :data:`ERROR`, :data:`REMOTE` in its flags (what
+``Estimator.handle_frame`` sets and ``Estimator.queue_frames`` takes). The checks read the codec's decode tables
+and the E2E configuration from an :class:`InputLayout`, and keep their per-input bookkeeping (``TRK`` columns)
+and the event counters (``CNT``) in a :class:`Tracking`. Times are in seconds on the caller's clock.
+"""
+from __future__ import annotations
+
+from collections import namedtuple
+from enum import IntEnum, unique
+
+import numpy as np
+from numba import njit
+
+from estimator.codec import MSG, NO_SLOT, SIG, Codec, decode_values, e2e_crc
+from estimator.config import Config
+from estimator.kernels.slots import FIRST_OK_SLOT, INPUT_MESSAGES
+
+CAN_ERR_BUSOFF = 0x40  # SocketCAN error class bit in the error frame's ID (linux/can/error.h)
+COUNTER_MODULO = 16
+
+
+@unique
+class FLAG(IntEnum):
+    """Bits of a queued frame's flags."""
+
+    EXTENDED = 1
+    FD = 2
+    ERROR = 4
+    REMOTE = 8
+
+
+# the flag bits as plain ints, for callers that build the flags array themselves (the native SocketCAN link)
+EXTENDED, FD, ERROR, REMOTE = int(FLAG.EXTENDED), int(FLAG.FD), int(FLAG.ERROR), int(FLAG.REMOTE)
+
+
+@unique
+class CNT(IntEnum):
+    """Event counters since start (int64 array shared by the kernel and the shell)."""
+
+    E2E_ERRORS = 0  # frames on an input ID rejected (CRC, counter, DLC, FD, raw range) or kept minus a value
+    CRC_ERRORS = 1
+    COUNTER_ERRORS = 2  # stuck (repeated) or jumping counter
+    DLC_ERRORS = 3
+    FD_FRAMES = 4  # CAN FD frames on an input ID (the contract is classic CAN)
+    RANGE_ERRORS = 5  # raw values outside the DBC range
+    UNKNOWN_FRAMES = 6  # IDs not in vehicle.dbc, extended IDs, remote frames (ignored)
+    ERROR_FRAMES = 7  # CAN error frames received
+    BUS_OFF = 8  # error frames reporting bus-off
+    LINK_ERRORS = 9  # interface errors reported by the bus layer (counted as bus errors)
+    OVERRUNS = 10  # missed deadlines (set by the loop)
+    BUS_FAULT = 11  # 1 while an interface fault has not yet been reported in a sent status frame
+    DROPPED_FRAMES = 12  # frames beyond the queue capacity in one cycle
+    CYCLES = 13
+    ACCEPTED_FRAMES = 14
+    CLOCK_JUMPS = 15  # cycles whose time went backwards
+    LOST_FRAMES = 16  # frames never received, inferred from counter steps within MaxDeltaCounter (accepted)
+
+
+N_COUNTERS = len(CNT)
+
+
+@unique
+class TRK(IntEnum):
+    """Columns of the per-input-message tracking array (float64[n_inputs, len(TRK)])."""
+
+    LAST_GOOD_T = 0  # [s] time of the last accepted frame (-inf: none yet)
+    LAST_RX_T = 1  # [s] time of the last frame with a valid CRC (counter resync after silence)
+    LAST_COUNTER = 2  # [-] last counter seen with a valid CRC (-1: resync)
+    BAD_RUN = 3  # [-] consecutive rejected frames (saturates at the invalid limit)
+    SKIPPED = 4  # [-] frames rejected before the counter check (FD, DLC, CRC) since the last counter seen
+
+
+# The received frames of one cycle or one log: t [s] float64[n], ids, dlcs [byte], flags (FLAG bits) int64[n],
+# data uint8[n, 8].
+Frames = namedtuple("Frames", "t ids dlcs flags data")
+# What the checks read: the codec's decode tables (id_to_input, dec_msg, dec_sig, dec_scale, crc_table), the
+# E2E Profile 2 DataIDList data_ids int64[n_inputs, 16] and max_delta_counter [-], the timeouts [s] per input,
+# and bad_limit [-] (consecutive rejected frames that mark an input invalid).
+InputLayout = namedtuple("InputLayout", "id_to_input dec_msg dec_sig dec_scale crc_table data_ids max_delta_counter "
+                                        "timeouts bad_limit")
+# What the checks write besides the IN array: track float64[n_inputs, len(TRK)], counters int64[N_COUNTERS], and
+# the decode scratch values [SI] / in_range [0/1] float64[MAX_SIGNALS].
+Tracking = namedtuple("Tracking", "track counters values in_range")
+
+
+def new_track(n_inputs: int) -> np.ndarray:
+    """float64[n_inputs, len(TRK)] before any frame: never received, counters to resync."""
+    track = np.zeros((n_inputs, len(TRK)))
+    track[:, TRK.LAST_GOOD_T] = -np.inf
+    track[:, TRK.LAST_RX_T] = -np.inf
+    track[:, TRK.LAST_COUNTER] = -1.0
+    return track
+
+
+def e2e_data_ids(config: Config, codec: Codec) -> np.ndarray:
+    """int64[n_inputs, 16]: the E2E Profile 2 DataIDList of each input message, indexed by counter value.
+
+    [can] e2e_data_id_lists gives it per message name; a message not listed uses frame_id & 0xFF for every
+    counter value (what the shipped ECUs, firmware_sim and the logs use).
+    """
+    table = np.zeros((len(INPUT_MESSAGES), COUNTER_MODULO), dtype=np.int64)
+    lists = dict(config.can.e2e_data_id_lists)
+    for m, (name, frame_id) in enumerate(zip(INPUT_MESSAGES, codec.input_ids)):
+        table[m] = lists.get(name, (frame_id & 0xFF,) * COUNTER_MODULO)
+    return table
+
+
+@njit(cache=True)
+def _reject(m, reason, track, counters, bad_limit):
+    counters[CNT.E2E_ERRORS] += 1
+    counters[reason] += 1
+    track[m, TRK.BAD_RUN] = min(track[m, TRK.BAD_RUN] + 1.0, bad_limit)
+
+
+@njit(cache=True)
+def _reject_unread(m, reason, track, counters, bad_limit):
+    """Reject a frame whose counter cannot be trusted: it still used up one counter value of the sender."""
+    _reject(m, reason, track, counters, bad_limit)
+    track[m, TRK.SKIPPED] += 1.0
+
+
+@njit(cache=True)
+def check_frames(t, frames, first, end, layout, tracking, inputs):
+    """Check and decode the queued frames first .. end-1 into inputs at cycle time t [s] (values of rejected
+    frames are never written; a frame stamped after t counts as received at t).
+
+    E2E Profile 2: the CRC's Data ID is data_ids[m, counter] (the DataIDList, one per counter value). The
+    counter may advance by 1 .. max_delta_counter beyond the unreadable frames seen since the last one
+    (AUTOSAR MaxDeltaCounter: the steps above 1 are frames lost, counted in LOST_FRAMES); a repeat or a bigger
+    jump is rejected, and the next frame resyncs from it.
+    """
+    id_to_input, dec_msg, dec_sig, dec_scale = layout.id_to_input, layout.dec_msg, layout.dec_sig, layout.dec_scale
+    timeouts, bad_limit, max_delta_counter = layout.timeouts, layout.bad_limit, layout.max_delta_counter
+    track, counters, values, in_range = tracking.track, tracking.counters, tracking.values, tracking.in_range
+    for i in range(first, end):
+        flags = frames.flags[i]
+        ident = frames.ids[i]
+        if flags & FLAG.ERROR:
+            counters[CNT.ERROR_FRAMES] += 1
+            if ident & CAN_ERR_BUSOFF:
+                counters[CNT.BUS_OFF] += 1
+            continue
+        if (flags & (FLAG.EXTENDED | FLAG.REMOTE)) or ident < 0 or ident >= id_to_input.shape[0] \
+                or id_to_input[ident] < 0:
+            counters[CNT.UNKNOWN_FRAMES] += 1
+            continue
+        m = id_to_input[ident]
+        tf = min(frames.t[i], t)
+        data = frames.data[i]
+        if flags & FLAG.FD:
+            _reject_unread(m, CNT.FD_FRAMES, track, counters, bad_limit)
+            continue
+        if frames.dlcs[i] != dec_msg[m, MSG.DLC]:
+            _reject_unread(m, CNT.DLC_ERRORS, track, counters, bad_limit)
+            continue
+        counter = data[1] & 0xF
+        if e2e_crc(data, layout.data_ids[m, counter], layout.crc_table) != data[0]:
+            _reject_unread(m, CNT.CRC_ERRORS, track, counters, bad_limit)
+            continue
+        # counter: +1 per frame, counting the unreadable frames since the last one, plus up to
+        # max_delta_counter - 1 frames lost; a repeat (stuck) or a bigger step (jump) is rejected. Resync on the
+        # first frame after a silence longer than the timeout.
+        expected_ok = True
+        lost = 0
+        if track[m, TRK.LAST_COUNTER] >= 0.0 and tf - track[m, TRK.LAST_RX_T] <= timeouts[m]:
+            delta = (counter - int(track[m, TRK.LAST_COUNTER])) % COUNTER_MODULO
+            unexplained = (delta - int(track[m, TRK.SKIPPED])) % COUNTER_MODULO  # 1: the very next frame
+            expected_ok = delta != 0 and 1 <= unexplained <= max_delta_counter
+            lost = unexplained - 1
+        track[m, TRK.LAST_COUNTER] = counter
+        track[m, TRK.LAST_RX_T] = tf
+        track[m, TRK.SKIPPED] = 0.0
+        if not expected_ok:
+            _reject(m, CNT.COUNTER_ERRORS, track, counters, bad_limit)
+            continue
+        counters[CNT.LOST_FRAMES] += lost
+        out_of_range = decode_values(data, m, dec_msg, dec_sig, dec_scale, values, in_range)
+        rejected = False
+        for s in range(dec_msg[m, MSG.N_SIGNALS]):
+            if in_range[s] == 0.0 and dec_sig[m, s, SIG.OK_SLOT] == NO_SLOT:
+                rejected = True
+        if rejected:
+            _reject(m, CNT.RANGE_ERRORS, track, counters, bad_limit)
+            continue
+        if out_of_range:  # only values with a fallback are out of range: the frame is kept, they are not
+            counters[CNT.E2E_ERRORS] += 1
+            counters[CNT.RANGE_ERRORS] += 1
+        for s in range(dec_msg[m, MSG.N_SIGNALS]):
+            ok_slot = dec_sig[m, s, SIG.OK_SLOT]
+            if ok_slot != NO_SLOT:
+                inputs[ok_slot] = in_range[s]
+            if in_range[s] != 0.0:
+                inputs[dec_sig[m, s, SIG.SLOT]] = values[s]
+        track[m, TRK.LAST_GOOD_T] = tf
+        track[m, TRK.BAD_RUN] = 0.0
+        counters[CNT.ACCEPTED_FRAMES] += 1
+
+
+@njit(cache=True)
+def restart_ages(t, last_t, layout, tracking):
+    """The clock stepped back from last_t to t [s]: a message fresh at last_t counts as received at t, any other
+    as never received, and every counter resyncs on its next frame."""
+    track = tracking.track
+    for m in range(track.shape[0]):
+        if last_t - track[m, TRK.LAST_GOOD_T] <= layout.timeouts[m]:
+            track[m, TRK.LAST_GOOD_T] = t
+        else:
+            track[m, TRK.LAST_GOOD_T] = -np.inf
+        track[m, TRK.LAST_RX_T] = -np.inf
+
+
+@njit(cache=True)
+def input_validity(t, layout, tracking, inputs):
+    """Each input's availability slot at cycle time t [s]: 1 while fresh (an accepted frame within its timeout)
+    and not invalid (fewer than bad_limit rejected frames in a row). Returns (timeout_mask, invalid_mask), bit m
+    for input m."""
+    track = tracking.track
+    timeout_mask = 0
+    invalid_mask = 0
+    for m in range(track.shape[0]):
+        fresh = t - track[m, TRK.LAST_GOOD_T] <= layout.timeouts[m]
+        invalid = track[m, TRK.BAD_RUN] >= layout.bad_limit
+        if not fresh:
+            timeout_mask |= 1 << m
+        if invalid:
+            invalid_mask |= 1 << m
+        inputs[FIRST_OK_SLOT + m] = 1.0 if fresh and not invalid else 0.0
+    return timeout_mask, invalid_mask
