@@ -114,8 +114,8 @@ def test_the_loop_suite_reports_its_floors(monkeypatch, capsys):
     assert report["cycle_overhead_us"] == report["cycle_us"] - report["bus_floor_us"]
     assert report["cpu_pct_100hz_excess"] == report["cpu_pct_100hz"] - report["cpu_pct_100hz_floor"]
     assert report["miss_pct_1khz_excess"] == report["miss_pct_1khz"] - report["miss_pct_1khz_floor"]
-    for name in ("miss_pct_1khz", "miss_pct_1khz_floor"):
-        assert 0.0 <= report[name] <= 100.0
+    for name in ("miss_pct_1khz", "miss_pct_1khz_floor"):  # missed deadlines per 100 cycles: a late cycle
+        assert report[name] >= 0.0  # may miss several, so no upper bound
 
 
 def test_the_sleep_only_loop_keeps_the_daemons_schedule():

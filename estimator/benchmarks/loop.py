@@ -1,5 +1,8 @@
 """Daemon-cycle benchmark on python-can's virtual bus, in one process: 15 frames in, 4 frames out per cycle.
 
+The 15 frames of a cycle are the 10 input messages at their DBC rate and 5 frames of other ECUs (IDs the daemon
+does not read: the link receives and drops them, as the kernel filters would on SocketCAN).
+
 An absolute figure here mostly measures python-can and the machine, so each comes with a floor measured in the
 same run, side by side: python-can alone moving the same frames (a plain virtual bus on a channel of its own,
 with its own car; issue 12). ``estimator bench`` derives the differences (``cycle_overhead_us``, ``*_excess``).
@@ -41,15 +44,20 @@ from estimator.kernels import step
 from estimator.kernels.slots import FIRST_OK_SLOT, IN, INPUT_MESSAGES, N_INPUTS, N_OUTPUTS, P
 from estimator.sdnotify import Notifier
 
-FRAMES_PER_CYCLE = 15  # the 10 input messages, 5 of them twice (e.g. motors and steering at 200 Hz)
+# per 10 ms cycle: the 10 input messages at their DBC rate (every one 10 ms: one more of an ID would be a second
+# sender, flagged by the intrusion checks of issue 12) and 5 frames of other ECUs that the link receives and drops
+# (on SocketCAN the kernel filters drop them; the virtual bus delivers them)
+FOREIGN_IDS = (0x400, 0x401, 0x402, 0x403, 0x404)  # in neither DBC
+FRAMES_PER_CYCLE = len(INPUT_MESSAGES) + len(FOREIGN_IDS)  # 15
 FRAMES_OUT = len(OUTPUT_CONTRACT)  # EST_STIFFNESS, EST_SIDESLIP, EST_STATUS, EST_DIAG
-DOUBLED = ("MOTOR_FL", "MOTOR_FR", "MOTOR_RL", "MOTOR_RR", "STEERING")
 _channels = itertools.count()
 
 
 def _input_batches(codec, n_batches: int = 16) -> list[list[can.Message]]:
-    """Valid E2E-protected frames of steady cornering, FRAMES_PER_CYCLE per batch, counters consecutive."""
+    """Valid E2E-protected frames of steady cornering, one per input message and batch, counters consecutive,
+    then the foreign frames: FRAMES_PER_CYCLE per batch."""
     db = codec.vehicle_db
+    assert not set(FOREIGN_IDS) & (set(codec.input_ids) | set(codec.output_ids))
     values = {f"MOTOR_{w}": {"MOTOR_TORQUE": 40.0, "MOTOR_CURRENT": 26.0, "WHEEL_SPEED": 83.3}
               for w in ("FL", "FR", "RL", "RR")}
     values.update({f"TIRE_{w}": {"FY": 1500.0, "FZ": 2800.0} for w in ("FL", "FR", "RL", "RR")})
@@ -59,12 +67,14 @@ def _input_batches(codec, n_batches: int = 16) -> list[list[can.Message]]:
     batches = []
     for _ in range(n_batches):  # 16 batches: every counter sequence wraps back to where it started
         batch = []
-        for name in INPUT_MESSAGES + DOUBLED:
+        for name in INPUT_MESSAGES:
             message = db.get_message_by_name(name)
             data = bytearray(message.encode({"CHECKSUM": 0, "COUNTER": counters[name], **values[name]}))
             data[0] = compute_profile2_crc(bytes(data), message.frame_id & 0xFF)
             counters[name] = (counters[name] + 1) % 16
             batch.append(can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False))
+        batch.extend(can.Message(arbitration_id=frame_id, data=bytes(8), is_extended_id=False)
+                     for frame_id in FOREIGN_IDS)
         batches.append(batch)
     assert all(len(b) == FRAMES_PER_CYCLE for b in batches)
     return batches
@@ -91,13 +101,19 @@ class _Car:
 
 
 class _Bench(_Car):
-    """A car bus and the daemon's link on one virtual channel."""
+    """A car bus and the daemon's link on one virtual channel.
 
-    def __init__(self, rate_hz: float = 100.0):
+    ``simulated``: the link's clock is ``self.now`` (set by the caller to each cycle's time), so the back-to-back
+    benches stamp their frames at the cycle times they pass (k x 10 ms), not at the real time they run at.
+    """
+
+    def __init__(self, rate_hz: float = 100.0, *, simulated: bool = False):
         self.cfg = config_module.default().with_values("estimator", rate_hz=rate_hz)
         self.codec = load_codec()
         super().__init__(self.codec)
-        self.link = CanLink("virtual", self.channel, self.codec.input_ids)
+        self.now = 0.0
+        clock = {"clock": lambda: self.now} if simulated else {}
+        self.link = CanLink("virtual", self.channel, self.codec.input_ids, **clock)
         self.link.open(required=True)
         self.estimator = Estimator(self.cfg, self.codec)
         self.daemon = Daemon(self.cfg, self.estimator, self.link, Notifier({}))
@@ -178,7 +194,7 @@ def _median_us(samples: list[int]) -> float:
 
 def hot_cycle_and_floor_us(iterations: int) -> tuple[float, float]:
     """Medians of Daemon.cycle (drain 15, one jitted call, send 4) and of the bus floor, timed interleaved."""
-    bench = _Bench()
+    bench = _Bench(simulated=True)
     floor = _Floor(bench.codec)
     try:
         cycle, bare = [], []
@@ -188,8 +204,9 @@ def hot_cycle_and_floor_us(iterations: int) -> tuple[float, float]:
             floor.feed()
             for daemon_first in ((True, False) if k % 2 == 0 else (False, True)):
                 if daemon_first:
+                    bench.now = k * 0.01
                     start = clock()
-                    bench.daemon.cycle(k * 0.01)
+                    bench.daemon.cycle(bench.now)
                     cycle.append(clock() - start)
                 else:
                     start = clock()
@@ -271,14 +288,15 @@ class _NaiveCycle:
 
 
 def naive_cycle_us(iterations: int) -> float:
-    bench = _Bench()
+    bench = _Bench(simulated=True)
     naive = _NaiveCycle(bench)
     try:
         samples = []
         for k in range(iterations + 50):
             bench.feed()
+            bench.now = k * 0.01
             start = time.perf_counter_ns()
-            naive.cycle(k * 0.01)
+            naive.cycle(bench.now)
             samples.append(time.perf_counter_ns() - start)
             if bench.drain_car() != FRAMES_OUT:
                 raise RuntimeError(f"the naive cycle did not send its {FRAMES_OUT} frames")
