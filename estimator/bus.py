@@ -1,27 +1,38 @@
-"""The CAN link: python-can open with kernel filters, drain, send, and reconnect with backoff. Nothing numeric.
+"""The CAN link: kernel filters, drain, send, and reconnect with backoff. Nothing numeric.
 
-Only the input IDs of ``vehicle.dbc`` pass: on SocketCAN through kernel filters (CAN_RAW_FILTER), so unrelated
-traffic never wakes the process; error frames arrive separately (python-can enables CAN_RAW_ERR_FILTER). On
-other interfaces (the virtual test bus) the link applies the same rule itself: input IDs and error frames. When
-the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports the
-fault once, closes the bus and reopens it with exponential backoff until the interface is back. On SocketCAN the
-link reads the raw socket itself (MSG_DONTWAIT): each frame with its kernel receive timestamp and the socket's
-drop count (SO_RXQ_OVFL), shown as ``rx_drops``.
+Two transports behind one ``CanLink``:
+
+- **SocketCAN** (interface ``socketcan``): a raw AF_CAN socket of its own (``open_raw_can``) with kernel filters
+  for the input IDs and any monitored IDs (CAN_RAW_FILTER), so unrelated traffic never wakes the process; every
+  error frame (CAN_RAW_ERR_FILTER); CAN FD frames allowed (CAN_RAW_FD_FRAMES), so an FD frame on an input ID
+  arrives and is counted as the wrong frame type; each frame with the kernel's receive time (SO_TIMESTAMPNS)
+  and the socket's drop count (SO_RXQ_OVFL, shown as ``rx_drops``). ``drain_frames`` reads non-blocking
+  batches with one recvmmsg(2) into preallocated buffers and parses them in one jitted call
+  (``kernels/canframes.py``): no Python object per frame. A cycle's frames go out packed into preallocated
+  ``struct can_frame`` slots with one sendmmsg(2) (inside the emulated VM every syscall costs ~0.5 ms).
+- **python-can** (virtual, pcan, kvaser, ...): ``drain`` hands one ``can.Message`` per frame to a sink; the
+  link applies the kernel filters' rule itself (input and monitored IDs, and error frames).
+
+When the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports
+the fault once, closes the socket or bus and reopens it with exponential backoff until the interface is back.
 """
 from __future__ import annotations
 
+import ctypes
 import errno
 import logging
 import math
+import os
 import socket
 import struct
 import time
 from collections.abc import Callable, Sequence
 
 import can
-from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_frame
+import numpy as np
 
 from estimator.errors import BusError
+from estimator.kernels import canframes
 
 log = logging.getLogger(__name__)
 
@@ -29,15 +40,18 @@ STANDARD_ID_MASK = 0x7FF
 HEALTHY_S = 1.0  # [s] a link that failed sooner after opening keeps backing off (an interface that is down)
 # send errors that mean "try again next cycle", not "the interface is gone": the transmit queue is full
 TRANSIENT_SEND_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK})
+# receive errors that mean "nothing queued"
+EMPTY_RECEIVE_ERRNOS = frozenset({errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR})
 
 
-SO_TIMESTAMPNS = 35  # asm-generic/socket.h (python-can enables it on every SocketCAN socket)
-SO_RXQ_OVFL = 40  # asm-generic/socket.h: ancillary uint32, frames the kernel dropped on this socket so far
-CANFD_MTU = 72  # sizeof(struct canfd_frame)
-CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
-_ANCILLARY_SIZE = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)  # struct timespec + uint32
-_TIMESPEC = struct.Struct("@ll")
-_DROPS = struct.Struct("@I")
+SO_TIMESTAMPNS = canframes.SCM_TIMESTAMPNS  # asm-generic/socket.h
+SO_RXQ_OVFL = canframes.SO_RXQ_OVFL  # asm-generic/socket.h: ancillary uint32, frames dropped on this socket so far
+CAN_RAW_ERR_FILTER = 2  # linux/can/raw.h (absent from Python's socket module)
+BATCH_FRAMES = 256  # frames per recvmmsg(2) call (a drain makes as many calls as it needs, up to its limit)
+_CONTROL_BYTES = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)  # struct timespec + uint32, per frame
+_CAN_FILTER = struct.Struct("=II")  # struct can_filter: can_id, can_mask
+_CAN_HEADER = struct.Struct("=IB3x")  # struct can_frame: can_id, len, pad, res0, len8_dlc (then data[8])
+TX_FRAMES = 8  # frames per sendmmsg(2) call
 
 
 def enable_drop_count(sock: socket.socket) -> bool:
@@ -50,34 +64,138 @@ def enable_drop_count(sock: socket.socket) -> bool:
         return False
 
 
-def receive_frame(sock: socket.socket) -> tuple[can.Message | None, int | None]:
-    """One frame from a raw CAN socket without blocking: (message or None, the kernel's drop count or None).
-
-    The message's timestamp is the kernel's receive time (SO_TIMESTAMPNS, CLOCK_REALTIME like time.time());
-    the drop count (SO_RXQ_OVFL) is cumulative since the socket was opened. This replaces python-can's recv on
-    SocketCAN, whose parser accepts exactly one control message (the timestamp) and so cannot take both.
-    """
+def open_raw_can(channel: str, can_ids: Sequence[int]) -> socket.socket:
+    """A raw CAN socket bound to channel: only the standard IDs can_ids pass (any RTR bit, as python-can's
+    filters), every error class, CAN FD frames allowed. Raises OSError (errno 97 without AF_CAN, 19 without
+    the interface)."""
+    sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
     try:
-        frame, ancillary, _flags, _address = sock.recvmsg(CANFD_MTU, _ANCILLARY_SIZE, socket.MSG_DONTWAIT)
-    except (BlockingIOError, InterruptedError):
-        return None, None
-    except OSError as error:
-        raise can.CanOperationError(f"Error receiving: {error.strerror}", error.errno) from error
-    timestamp, drops = None, None
-    for level, kind, data in ancillary:
-        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
-            seconds, nanoseconds = _TIMESPEC.unpack_from(data)
-            timestamp = seconds + nanoseconds * 1e-9
-        elif level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(data) >= _DROPS.size:
-            drops = _DROPS.unpack_from(data)[0]
-    can_id, length, fd_flags, payload = dissect_can_frame(frame)
-    extended = bool(can_id & CAN_EFF_FLAG)
-    message = can.Message(timestamp=time.time() if timestamp is None else timestamp,
-                          arbitration_id=can_id & (0x1FFFFFFF if extended else STANDARD_ID_MASK),
-                          is_extended_id=extended, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
-                          is_error_frame=bool(can_id & CAN_ERR_FLAG), is_fd=len(frame) == CANFD_MTU,
-                          dlc=length, data=payload, check=False)
-    return message, drops
+        filters = b"".join(_CAN_FILTER.pack(can_id, STANDARD_ID_MASK | canframes.CAN_EFF_FLAG) for can_id in can_ids)
+        sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, filters)
+        sock.setsockopt(socket.SOL_CAN_RAW, CAN_RAW_ERR_FILTER, struct.pack("=I", socket.CAN_ERR_MASK))
+        sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FD_FRAMES, 1)
+        sock.bind((channel,))
+    except BaseException:
+        sock.close()
+        raise
+    return sock
+
+
+class _IoVec(ctypes.Structure):
+    _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
+
+
+class _MsgHdr(ctypes.Structure):
+    _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32), ("msg_iov", ctypes.c_void_p),
+                ("msg_iovlen", ctypes.c_size_t), ("msg_control", ctypes.c_void_p),
+                ("msg_controllen", ctypes.c_size_t), ("msg_flags", ctypes.c_int)]
+
+
+class _MMsgHdr(ctypes.Structure):
+    _fields_ = [("msg_hdr", _MsgHdr), ("msg_len", ctypes.c_uint)]
+
+
+def _message_headers(buffer, size: int, slots: int, control=None, control_size: int = 0):
+    """(iovecs, mmsghdrs) for `slots` messages of `size` bytes in buffer (and control_size bytes of ancillary
+    data each in control), message k at offset k * size."""
+    iov, headers = (_IoVec * slots)(), (_MMsgHdr * slots)()
+    for k in range(slots):
+        iov[k].iov_base = ctypes.addressof(buffer) + k * size
+        iov[k].iov_len = size
+        header = headers[k].msg_hdr
+        header.msg_iov = ctypes.addressof(iov[k])
+        header.msg_iovlen = 1
+        if control is not None:
+            header.msg_control = ctypes.addressof(control) + k * control_size
+            header.msg_controllen = control_size
+    return iov, headers
+
+
+def _libc_call(name: str, *last_argtypes):
+    """recvmmsg(2) / sendmmsg(2) from the C library: (fd, struct mmsghdr *, vlen, flags, ...) -> int."""
+    function = getattr(ctypes.CDLL(None, use_errno=True), name)
+    function.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int, *last_argtypes]
+    function.restype = ctypes.c_int
+    return function
+
+
+class RxBatch:
+    """Preallocated recvmmsg(2) buffers for ``slots`` frames and the parsed arrays handed to the sink.
+
+    ``receive(sock, n)`` reads up to n frames without blocking (0 when none is queued); ``parse(n, now, offset,
+    oldest)`` fills ``t`` [s], ``ids``, ``dlcs`` [byte], ``flags`` (the queue's FLAG bits) and ``data``
+    (uint8[slots, 8]) from slot 0 and returns (frames written, the last drop count or -1).
+    """
+
+    def __init__(self, slots: int = BATCH_FRAMES):
+        self.slots = slots
+        self._frames = (ctypes.c_uint8 * (slots * canframes.CANFD_MTU))()
+        self._control = (ctypes.c_uint8 * (slots * _CONTROL_BYTES))()
+        self._iov, self._headers = _message_headers(self._frames, canframes.CANFD_MTU, slots, self._control,
+                                                    _CONTROL_BYTES)
+        self.frames = np.frombuffer(self._frames, dtype=np.uint8).reshape(slots, canframes.CANFD_MTU)
+        self._frame_words = self.frames.view(np.uint32)
+        self.control = np.frombuffer(self._control, dtype=np.uint8).reshape(slots, _CONTROL_BYTES)
+        self._control_words, self._control_longs = self.control.view(np.int32), self.control.view(np.int64)
+        headers = np.frombuffer(self._headers, dtype=np.uint8).reshape(slots, ctypes.sizeof(_MMsgHdr))
+        self.header_words, self.header_longs = headers.view(np.uint32), headers.view(np.int64)
+        self.size_column = _MMsgHdr.msg_len.offset // 4
+        self.control_length_column = (_MMsgHdr.msg_hdr.offset + _MsgHdr.msg_controllen.offset) // 8
+        self.t = np.zeros(slots)
+        self.ids = np.zeros(slots, dtype=np.int64)
+        self.dlcs = np.zeros(slots, dtype=np.int64)
+        self.flags = np.zeros(slots, dtype=np.int64)
+        self.data = np.zeros((slots, canframes.QUEUE_PAYLOAD), dtype=np.uint8)
+        self._recvmmsg = _libc_call("recvmmsg", ctypes.c_void_p)
+        self.parse(0, 0.0, 0.0, 0.0)  # load the compiled parser now, not in the loop's first cycle
+
+    def receive(self, sock: socket.socket, n: int) -> int:
+        """Up to n frames from sock into slots 0 .. n-1 without blocking; raises can.CanOperationError."""
+        got = self._recvmmsg(sock.fileno(), self._headers, n, socket.MSG_DONTWAIT, None)
+        if got >= 0:
+            return got
+        code = ctypes.get_errno()
+        if code in EMPTY_RECEIVE_ERRNOS:
+            return 0
+        raise can.CanOperationError(f"Error receiving: {os.strerror(code)}", code)
+
+    def parse(self, n: int, now: float, offset: float, oldest: float) -> tuple[int, int]:
+        return canframes.parse_frames(n, self.frames, self._frame_words, self.header_words, self.size_column,
+                                      self.header_longs, self.control_length_column, self._control_words,
+                                      self._control_longs, now, offset, oldest, self.t, self.ids, self.dlcs,
+                                      self.flags, self.data)
+
+
+class TxBatch:
+    """Preallocated ``struct can_frame`` slots sent with one sendmmsg(2) per TX_FRAMES frames."""
+
+    def __init__(self, slots: int = TX_FRAMES):
+        self.slots = slots
+        self._frames = (ctypes.c_uint8 * (slots * canframes.CAN_MTU))()
+        self._view = memoryview(self._frames).cast("B")
+        self._iov, self._headers = _message_headers(self._frames, canframes.CAN_MTU, slots)
+        self._header_size = ctypes.sizeof(_MMsgHdr)
+        self._sendmmsg = _libc_call("sendmmsg")
+
+    def send(self, sock: socket.socket, frames: Sequence[tuple[int, bytes]]) -> None:
+        """Send (frame_id, data) classic frames (at most 8 data bytes each) without blocking; raises OSError
+        with the errno of the first frame not sent."""
+        view, start = self._view, 0
+        while start < len(frames):
+            chunk = frames[start:start + self.slots]
+            for k, (frame_id, data) in enumerate(chunk):
+                offset = k * canframes.CAN_MTU
+                _CAN_HEADER.pack_into(view, offset, frame_id, len(data))
+                view[offset + canframes.CAN_HEADER:offset + canframes.CAN_HEADER + len(data)] = data
+            sent = 0
+            while sent < len(chunk):
+                got = self._sendmmsg(sock.fileno(), ctypes.addressof(self._headers) + sent * self._header_size,
+                                     len(chunk) - sent, socket.MSG_DONTWAIT)
+                if got < 0:
+                    code = ctypes.get_errno()
+                    raise OSError(code, os.strerror(code))
+                sent += got
+            start += len(chunk)
 
 
 def error_errno(exc: BaseException) -> int | None:
@@ -91,60 +209,67 @@ def error_errno(exc: BaseException) -> int | None:
 
 
 class CanLink:
-    """One python-can bus that survives the interface going away.
+    """One CAN link that survives the interface going away: a native raw socket on SocketCAN, python-can else.
 
-    ``drain(sink)`` hands every queued message to ``sink(message)``; ``send(frames)`` writes
-    (frame_id, data) pairs; ``faults`` counts interface faults (each reported once to the caller through
-    ``take_new_faults``).
+    ``native`` is True on SocketCAN, where ``drain_frames(sink, limit)`` hands batches of parsed arrays to
+    ``sink(t, ids, dlcs, flags, data, n)``; elsewhere ``drain(sink, limit)`` hands every queued message to
+    ``sink(message)``. ``send(frames)`` writes (frame_id, data) pairs; ``faults`` counts interface faults (each
+    reported once to the caller through ``take_new_faults``). ``monitor_ids`` pass the filters beside the
+    input IDs (the outputs, so that a frame another sender puts on one is seen). ``open_socket(channel,
+    can_ids)`` opens the native link's bound socket (``open_raw_can``; tests give a loopback stand-in).
     """
 
     def __init__(self, interface: str, channel: str, input_ids: Sequence[int], *, bitrate: int | None = None,
-                 backoff_min_s: float = 0.05, backoff_max_s: float = 2.0,
-                 clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] | None = None):
+                 monitor_ids: Sequence[int] = (), backoff_min_s: float = 0.05, backoff_max_s: float = 2.0,
+                 clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] | None = None,
+                 open_socket: Callable[[str, Sequence[int]], socket.socket] = open_raw_can):
         self.interface = interface
         self.channel = channel
-        self.filters = [{"can_id": frame_id, "can_mask": STANDARD_ID_MASK, "extended": False}
-                        for frame_id in input_ids]
-        self._kernel_filters = interface == "socketcan"
-        self._input_ids = frozenset(input_ids)
+        self.passed_ids = tuple(dict.fromkeys([*input_ids, *monitor_ids]))  # what the filters let through
+        self.native = interface == "socketcan"
+        self._passed = frozenset(self.passed_ids)
         self.bitrate = bitrate
         self._backoff_min = backoff_min_s
         self._backoff_max = backoff_max_s
         self._backoff = backoff_min_s
         self._clock = clock
-        # the clock of the bus's receive timestamps (python-can: time.time, which runs at the monotonic clock's
-        # rate); an injected (simulated) link clock without a matching wall clock stamps frames at the drain
+        # the clock of the receive timestamps (the kernel's and python-can's: time.time, which runs at the
+        # monotonic clock's rate); an injected (simulated) link clock without a matching wall clock stamps
+        # frames at the drain
         if wall_clock is None and clock is time.monotonic:
             wall_clock = time.time
         self._wall_clock = wall_clock
+        self._open_socket = open_socket
         self._bus: can.BusABC | None = None
+        self._sock: socket.socket | None = None
+        self._rx = RxBatch() if self.native else None
+        self._tx = TxBatch() if self.native else None
+        self._messages: dict[int, can.Message] = {}  # python-can: one Message per output ID, reused
         self._retry_at = 0.0
         self._opened_at = -math.inf
         self._drained_at = -math.inf
-        self._messages: dict[int, can.Message] = {}
         self.faults = 0
         self._new_faults = 0
         self.send_drops = 0
         self.rx_drops = 0  # frames the kernel dropped from a full receive queue (SocketCAN, SO_RXQ_OVFL)
         self._rx_drops_base = 0
-        self._raw: socket.socket | None = None
-        self.down_reason: str | None = "not opened yet"  # why the bus is not open (None while it is)
+        self.down_reason: str | None = "not opened yet"  # why the link is not open (None while it is)
         self._last_reason: str | None = None
 
     @property
     def is_up(self) -> bool:
-        return self._bus is not None
+        return self._bus is not None or self._sock is not None
 
     def open(self, *, required: bool = False) -> bool:
-        """Open the bus; with required=True a failure raises BusError, else it is retried later."""
-        kwargs = {"interface": self.interface, "channel": self.channel}
-        if self._kernel_filters:
-            kwargs["can_filters"] = self.filters
-            kwargs["fd"] = True  # receive CAN FD frames too, so a wrong frame type is seen and counted
-        elif self.bitrate and self.interface not in ("virtual",):
-            kwargs["bitrate"] = self.bitrate
+        """Open the link; with required=True a failure raises BusError, else it is retried later."""
         try:
-            self._bus = can.Bus(**kwargs)
+            if self.native:
+                self._sock = self._open_native()
+            else:
+                kwargs = {"interface": self.interface, "channel": self.channel}
+                if self.bitrate and self.interface != "virtual":
+                    kwargs["bitrate"] = self.bitrate
+                self._bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             reason = describe_open_error(self.interface, self.channel, exc)
             self.down_reason = reason
@@ -154,27 +279,77 @@ class CanLink:
             return False
         self.down_reason = None
         self._opened_at = self._clock()
-        raw = getattr(self._bus, "socket", None) if self._kernel_filters else None
-        self._raw = raw if isinstance(raw, socket.socket) and enable_drop_count(raw) else None
         self._rx_drops_base = self.rx_drops  # a new socket counts its drops from 0
-        log.info("CAN %s:%s open, filters for %d input IDs", self.interface, self.channel, len(self.filters))
+        log.info("CAN %s:%s open, filters for %d IDs", self.interface, self.channel, len(self.passed_ids))
         return True
 
+    def _open_native(self) -> socket.socket:
+        sock = self._open_socket(self.channel, self.passed_ids)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            enable_drop_count(sock)
+            sock.setblocking(False)
+        except BaseException:
+            sock.close()
+            raise
+        return sock
+
     def poll(self) -> None:
-        """Reopen the bus if it is down and its backoff has elapsed (call once per cycle)."""
-        if self._bus is None and self._clock() >= self._retry_at:
+        """Reopen the link if it is down and its backoff has elapsed (call once per cycle)."""
+        if not self.is_up and self._clock() >= self._retry_at:
             self.open()
+
+    def _stamp_window(self) -> tuple[float, float, float]:
+        """(now, offset, oldest) [s] for this drain: receive stamps + offset are on the link's clock, clamped to
+        [oldest, now] (the previous drain, or the opening of the link: a frame drained now arrived in that
+        interval, so only a wall-clock step, NTP or settimeofday, could put it outside). A link on an injected
+        clock without a wall_clock (a simulation whose clock does not run in real time) stamps at now."""
+        now = self._clock()
+        wall = self._wall_clock
+        offset = 0.0 if wall is None else now - wall()
+        oldest = now if wall is None else min(max(self._drained_at, self._opened_at), now)
+        self._drained_at = now
+        return now, offset, oldest
+
+    def drain_frames(self, sink: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int], None],
+                     limit: int) -> int:
+        """Native link: hand every queued frame (at most limit) to sink(t, ids, dlcs, flags, data, n) in
+        batches of at most BATCH_FRAMES; returns the count read.
+
+        t [s] float64 (the kernel's receive time moved onto the link's clock, see ``_stamp_window``), ids,
+        dlcs [byte], flags (the frame queue's FLAG bits) int64, data uint8[:, 8]; only the first n entries are
+        this batch's, and the arrays are reused by the next batch (the sink copies them).
+        """
+        sock, rx = self._sock, self._rx
+        if sock is None:
+            return 0
+        now, offset, oldest = self._stamp_window()
+        count = 0
+        try:
+            while count < limit:
+                wanted = min(limit - count, rx.slots)
+                got = rx.receive(sock, wanted)
+                if got == 0:
+                    break
+                count += got
+                n, drops = rx.parse(got, now, offset, oldest)
+                if drops >= 0:
+                    self._note_rx_drops(drops)
+                sink(rx.t, rx.ids, rx.dlcs, rx.flags, rx.data, n)
+                if got < wanted:
+                    break
+        except (can.CanError, OSError) as exc:
+            self._fault("receive", exc)
+        return count
 
     def drain(self, sink: Callable[[can.Message], None], limit: int,
               on_error: Callable[[can.Message], None] | None = None) -> int:
-        """Hand every queued message (at most limit) to sink; returns the count.
+        """python-can link: hand every queued message (at most limit) to sink; returns the count.
 
-        Each message's timestamp is its receive time (python-can's ``msg.timestamp``: the kernel's SO_TIMESTAMPNS
-        on SocketCAN, the send time on the virtual bus), moved from the bus's wall clock onto the link's clock
-        (the loop's monotonic clock), so live frames are stamped as a replay stamps them from the log. A stamp
-        is clamped to [the previous drain (or the opening of the bus), now]: a frame drained now arrived in that
-        interval, so only a wall-clock step (NTP, settimeofday) could put it outside. A link on an injected clock
-        without a wall_clock (a simulation whose clock does not run in real time) stamps at the drain time.
+        Each message's timestamp is its receive time (python-can's ``msg.timestamp``, the send time on the
+        virtual bus) moved onto the link's clock and clamped, as in ``drain_frames``, so live frames are
+        stamped as a replay stamps them from the log. Frames the kernel filters would drop (other IDs,
+        extended IDs; error frames pass) are read and counted but not handed on.
 
         An exception raised by sink for one message goes to on_error(message) (called inside the except
         block, so it can log the traceback) and the drain goes on; without on_error it propagates.
@@ -183,26 +358,15 @@ class CanLink:
         if bus is None:
             return 0
         count = 0
-        input_ids = None if self._kernel_filters else self._input_ids
-        raw = self._raw
-        now = self._clock()
-        wall = self._wall_clock
-        offset = 0.0 if wall is None else now - wall()
-        oldest = now if wall is None else min(max(self._drained_at, self._opened_at), now)
-        self._drained_at = now
+        passed = self._passed
+        now, offset, oldest = self._stamp_window()
         try:
             while count < limit:
-                if raw is not None:
-                    message, drops = receive_frame(raw)
-                    if drops is not None:
-                        self._note_rx_drops(drops)
-                else:
-                    message = bus.recv(0.0)
+                message = bus.recv(0.0)
                 if message is None:
                     break
                 count += 1
-                if input_ids is not None and not message.is_error_frame and (
-                        message.is_extended_id or message.arbitration_id not in input_ids):
+                if not message.is_error_frame and (message.is_extended_id or message.arbitration_id not in passed):
                     continue  # what the kernel filter would have dropped
                 message.timestamp = min(max(message.timestamp + offset, oldest), now)
                 try:
@@ -216,29 +380,20 @@ class CanLink:
         return count
 
     def send(self, frames: Sequence[tuple[int, bytes]]) -> bool:
-        """Send (frame_id, data) classic frames; False if any was not sent.
+        """Send (frame_id, data) classic frames (at most 8 data bytes); False if any was not sent.
 
         Errors are classified by errno: a full transmit queue (ENOBUFS, EAGAIN) drops this cycle's frames and
         is counted in ``send_drops``; any other error is an interface fault (close, reconnect with backoff).
         On SocketCAN the frame is written to the raw socket with MSG_DONTWAIT, so a full queue is the
         kernel's errno (python-can's own send reports it as the text "Transmit buffer full", without errno).
         """
-        bus = self._bus
-        if bus is None:
+        if not self.is_up:
             return False
-        raw_socket = getattr(bus, "socket", None) if self._kernel_filters else None
         try:
-            for frame_id, data in frames:
-                message = self._messages.get(frame_id)
-                if message is None:
-                    message = self._messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False,
-                                                                     data=data)
-                else:
-                    message.data = bytearray(data)
-                if raw_socket is not None:
-                    raw_socket.send(build_can_frame(message), socket.MSG_DONTWAIT)
-                else:
-                    bus.send(message, timeout=0.0)
+            if self._sock is not None:
+                self._tx.send(self._sock, frames)
+            else:
+                self._send_python_can(self._bus, frames)
         except (can.CanError, OSError) as exc:
             if error_errno(exc) in TRANSIENT_SEND_ERRNOS:
                 self.send_drops += 1
@@ -249,6 +404,16 @@ class CanLink:
             self._fault("send", exc)
             return False
         return True
+
+    def _send_python_can(self, bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
+        for frame_id, data in frames:
+            message = self._messages.get(frame_id)
+            if message is None:
+                message = self._messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False,
+                                                                 data=data)
+            else:
+                message.data = bytearray(data)
+            bus.send(message, timeout=0.0)
 
     def _note_rx_drops(self, drops: int) -> None:
         total = self._rx_drops_base + drops
@@ -265,7 +430,9 @@ class CanLink:
         return new
 
     def close(self) -> None:
-        self._raw = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
         if self._bus is not None:
             try:
                 self._bus.shutdown()

@@ -174,7 +174,10 @@ class Daemon:
         except Exception:  # noqa: BLE001 - a driver raising something unexpected on open must not stop the loop
             self._failed(f"reopening the interface in cycle {self.cycles}", None)
         try:
-            link.drain(self._queue_frame, QUEUE_CAPACITY, self._frame_failed)
+            if link.native:  # parsed arrays, one batch at a time, no Message per frame
+                link.drain_frames(estimator.queue_frames, QUEUE_CAPACITY)
+            else:
+                link.drain(self._queue_frame, QUEUE_CAPACITY, self._frame_failed)
             frames = estimator.run_cycle(now)
         except Exception:  # noqa: BLE001 - nothing may stop the loop
             self._failed(f"cycle {self.cycles}", None)

@@ -26,6 +26,7 @@ from estimator.daemon import Daemon
 from estimator.sdnotify import Notifier
 from framekit import ESTIMATOR, InputFrames, cornering_values, output_crc_ok, straight_values
 from loopkit import VirtualCar, assert_healthy_outputs, messages, run_simulation, status_of
+from test_bus_native import NativeLinkCar, vanish
 from test_faults import _estimator, _prior, notify_socket, wait_for
 
 CODEC = load_codec()
@@ -181,11 +182,9 @@ def test_watchdog_only_while_deadlines_are_kept(tmp_path, cost, pings):
     assert car.estimator.status["overruns"] == car.daemon.overruns
 
 
-def test_interface_vanishing_flags_bus_fault_and_the_loop_reconnects():
-    def vanish(car):
-        car.link._bus.shutdown()  # the interface goes away under the open socket: recv/send now fail
-
-    car = VirtualCar(events={150: vanish})
+@pytest.mark.parametrize("car_kind", [VirtualCar, NativeLinkCar], ids=["python-can", "native"])
+def test_interface_vanishing_flags_bus_fault_and_the_loop_reconnects(car_kind):
+    car = car_kind(events={150: vanish})  # the interface goes away under the open socket: recv/send now fail
     records = car.run(200)
     down = [k for k, r in enumerate(records) if not r.frames]
     assert down and down[0] >= 150 and len(down) <= 10, down  # reopened after the backoff (50 ms)
@@ -426,60 +425,19 @@ def test_a_kernel_without_can_is_explained_and_ready_is_never_claimed(tmp_path):
     assert notes[-1].startswith("STOPPING=1")
 
 
-def test_ready_only_after_a_cycle_reached_an_open_bus(tmp_path):
+@pytest.mark.parametrize("car_kind", [VirtualCar, NativeLinkCar], ids=["python-can", "native"])
+def test_ready_only_after_a_cycle_reached_an_open_bus(tmp_path, car_kind):
     """The bus is gone at start (the first drain fails); READY=1 comes after the reconnect, not before."""
     sock, address = notify_socket(tmp_path)
-    car = VirtualCar(environ={"NOTIFY_SOCKET": address},
-                     events={0: lambda car: car.link._bus.shutdown()})
+    car = car_kind(environ={"NOTIFY_SOCKET": address}, events={0: vanish})
     records = car.run(40)
     notes = _datagrams(sock)
     first_sent = next(k for k, r in enumerate(records) if r.frames)
     assert first_sent > 1  # cycles ran with the bus down (the kernel stepped) before the reconnect
     ready = [n for n in notes if n.startswith("READY=1")]
     assert len(ready) == 1 and f" cycles={first_sent + 1} " in ready[0], (first_sent, ready)
-    assert notes[0].startswith("STATUS=not ready: receive on virtual:virtualcar-")
-
-
-# ------------------------------------------------------------------ the native SocketCAN receive path (items 3, 4)
-
-def test_native_receive_reads_kernel_timestamps_and_counts_kernel_drops():
-    """receive_frame on a real kernel socket (UDP on loopback: this kernel has no CAN; the ancillary data,
-    SO_TIMESTAMPNS and SO_RXQ_OVFL, are the same socket-layer code): a receive queue too small for the burst
-    drops frames, and the drop count the kernel reports equals the frames that never arrived."""
-    from can.interfaces.socketcan.socketcan import build_can_frame
-    from estimator.bus import SO_TIMESTAMPNS, enable_drop_count, receive_frame
-    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    receiver.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    receiver.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-    assert enable_drop_count(receiver)
-    receiver.bind(("127.0.0.1", 0))
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sent = 300
-    before = time.time()
-    for k in range(sent):
-        frame = can.Message(arbitration_id=0x100 + k % 16, data=bytes([k % 256] * 8), is_extended_id=False)
-        sender.sendto(build_can_frame(frame), receiver.getsockname())
-    after = time.time()
-    got, drops = [], 0
-    while True:
-        message, count = receive_frame(receiver)
-        if message is None:
-            break
-        got.append(message)
-        drops = count if count is not None else drops
-    assert drops == 0  # the frames that got in were queued before the drops: their count was 0
-    sender.sendto(build_can_frame(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False)),
-                  receiver.getsockname())
-    last, count = receive_frame(receiver)  # a frame queued after the drops carries the cumulative count
-    sender.close()
-    receiver.close()
-    assert 0 < len(got) < sent  # the queue overflowed
-    assert count == sent - len(got)
-    assert last.arbitration_id == 0x7FF and last.dlc == 0
-    # the kernel's receive time (1 ms of slack: the kernel and time.time() read the realtime clock apart)
-    assert all(before - 1e-3 <= m.timestamp <= after + 1e-3 for m in got), (before, after, got[0].timestamp)
-    assert [m.arbitration_id for m in got[:1]] == [0x100] and not got[0].is_extended_id
-    assert bytes(got[0].data) == bytes(8) and got[0].dlc == 8
+    where = "socketcan:loopback" if car.link.native else "virtual:virtualcar-"
+    assert notes[0].startswith(f"STATUS=not ready: receive on {where}")
 
 
 # ------------------------------------------------------------------ live = replay (issue 14 item 3)

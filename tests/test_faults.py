@@ -22,10 +22,22 @@ from estimator import config
 from estimator.core import Estimator
 from estimator.kernels.slots import IN, OUT
 from framekit import ID, INPUT_NAMES, InputFrames, cornering_values, with_crc
+import loopkit
 from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, run_simulation, status_of
+from test_bus_native import NativeLinkCar
 
 PAPER = config.default().with_mode("paper")  # validity logic of the paper mode: all three valid on this traffic
 WARM = 150  # cycles of clean cornering before a fault (all outputs valid by then in both modes)
+
+
+@pytest.fixture(params=["python-can", "native"])
+def link(request, monkeypatch):
+    """The fault catalogue runs on both links: python-can's virtual bus, and the native SocketCAN link on a
+    loopback stand-in for the interface (tests/test_bus_native.py; on a real vcan0 in tests/vcan)."""
+    if request.param == "native":
+        monkeypatch.setattr(sys.modules[__name__], "VirtualCar", NativeLinkCar)
+        monkeypatch.setattr(loopkit, "VirtualCar", NativeLinkCar)
+    return request.param
 
 
 @pytest.fixture(params=["paper", "robust"])
@@ -81,7 +93,7 @@ def _valid_flags(record):
     return d["EST_STIFFNESS"]["CF_VALID"], d["EST_STIFFNESS"]["CR_VALID"], d["EST_SIDESLIP"]["BETA_VALID"]
 
 
-def test_clean_traffic_has_no_status_bits(cfg):
+def test_clean_traffic_has_no_status_bits(link, cfg):
     records = _car_with(lambda car, cycle, frames: _clean(car, frames), cfg=cfg).run(WARM + 50)
     assert_healthy_outputs(records)
     status = status_of(records[-1])
@@ -91,7 +103,7 @@ def test_clean_traffic_has_no_status_bits(cfg):
     assert status_of(records[0])["TIMEOUT_MASK"] == 0  # the first cycle already had every message
 
 
-def test_wrong_dlc_is_rejected_and_five_in_a_row_make_the_input_invalid(cfg):
+def test_wrong_dlc_is_rejected_and_five_in_a_row_make_the_input_invalid(link, cfg):
     def short(car, values):
         _, data = car.kit.frame("IMU", values)
         return can.Message(arbitration_id=ID["IMU"], data=data[:6], is_extended_id=False)
@@ -108,7 +120,7 @@ def test_wrong_dlc_is_rejected_and_five_in_a_row_make_the_input_invalid(cfg):
     assert records[-1].status["dlc_errors"] == 8
 
 
-def test_unknown_and_extended_ids_are_filtered_out(cfg):
+def test_unknown_and_extended_ids_are_filtered_out(link, cfg):
     def fault(car, cycle, frames):
         extra = [can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False),
                  can.Message(arbitration_id=ID["IMU"], data=bytes(8), is_extended_id=True),
@@ -136,7 +148,7 @@ def test_unknown_ids_reaching_the_core_are_counted_and_ignored(cfg):
     assert estimator.status["e2e_errors"] == 0 and estimator.status["timeout_mask"] == 0
 
 
-def test_can_fd_frame_on_an_input_id_is_rejected(cfg):
+def test_can_fd_frame_on_an_input_id_is_rejected(link, cfg):
     def fd(car, values):
         _, data = car.kit.frame("STEERING", values)
         return can.Message(arbitration_id=ID["STEERING"], data=data, is_extended_id=False, is_fd=True)
@@ -152,7 +164,7 @@ def test_can_fd_frame_on_an_input_id_is_rejected(cfg):
     assert status_of(records[-1])["TIMEOUT_MASK"] == 0
 
 
-def test_error_frames_and_bus_off_are_counted_as_bus_errors(cfg):
+def test_error_frames_and_bus_off_are_counted_as_bus_errors(link, cfg):
     def fault(car, cycle, frames):
         extra = []
         if cycle in (WARM, WARM + 1, WARM + 2):
@@ -169,7 +181,7 @@ def test_error_frames_and_bus_off_are_counted_as_bus_errors(cfg):
     assert (status_of(records[-1])["E2E_ERRORS"], status_of(records[-1])["TIMEOUT_MASK"]) == (0, 0)
 
 
-def test_bad_crc_is_rejected_counted_and_invalidates_after_five(cfg):
+def test_bad_crc_is_rejected_counted_and_invalidates_after_five(link, cfg):
     def bad_crc(car, values):
         _, data = car.kit.frame("TIRE_FR", values)
         return can.Message(arbitration_id=ID["TIRE_FR"], data=bytes([data[0] ^ 0x5A]) + data[1:],
@@ -187,7 +199,7 @@ def test_bad_crc_is_rejected_counted_and_invalidates_after_five(cfg):
     assert records[-1].status["crc_errors"] == 8
 
 
-def test_stuck_counter_is_rejected_and_invalidates_after_five(cfg):
+def test_stuck_counter_is_rejected_and_invalidates_after_five(link, cfg):
     def stuck(car, values):
         last = (car.kit.counters["IMU"] - 1) % 16  # repeat the last counter sent
         return messages([car.kit.frame("IMU", values, counter=last)])[0]
@@ -201,7 +213,7 @@ def test_stuck_counter_is_rejected_and_invalidates_after_five(cfg):
     assert records[-1].status["counter_errors"] == 10
 
 
-def test_counter_jump_rejects_one_frame_then_resyncs(cfg):
+def test_counter_jump_rejects_one_frame_then_resyncs(link, cfg):
     def jump(car, values):
         car.kit.counters["STEERING"] = (car.kit.counters["STEERING"] + 4) % 16
         return messages([car.kit.frame("STEERING", values)])[0]
@@ -213,7 +225,7 @@ def test_counter_jump_rejects_one_frame_then_resyncs(cfg):
     assert records[-1].status["counter_errors"] == 1
 
 
-def test_out_of_range_lateral_force_rejects_the_frame(cfg):
+def test_out_of_range_lateral_force_rejects_the_frame(link, cfg):
     def too_big(car, values):
         values = dict(values, FY=16383.5)  # raw 0x7FFF: outside the DBC range [-16000, 16000] N
         return messages([car.kit.frame("TIRE_RL", values)])[0]
@@ -225,7 +237,7 @@ def test_out_of_range_lateral_force_rejects_the_frame(cfg):
     assert records[-1].status["range_errors"] == 6
 
 
-def test_out_of_range_torque_falls_back_to_current_and_keeps_the_frame(cfg):
+def test_out_of_range_torque_falls_back_to_current_and_keeps_the_frame(link, cfg):
     def no_torque(car, values):
         return messages([car.kit.frame("MOTOR_FL", dict(values, MOTOR_TORQUE=-3276.8))])[0]  # raw 0x8000
     records = _car_with(_replace("MOTOR_FL", no_torque)(range(WARM, WARM + 20)), cfg=cfg).run(WARM + 25)
@@ -240,7 +252,7 @@ def test_out_of_range_torque_falls_back_to_current_and_keeps_the_frame(cfg):
 
 
 @pytest.mark.parametrize("name", INPUT_NAMES)
-def test_each_input_silent_times_out_then_comes_back(name, cfg):
+def test_each_input_silent_times_out_then_comes_back(link, name, cfg):
     records = _car_with(_replace(name, lambda car, values: None)(range(WARM, WARM + 10)), cfg=cfg).run(WARM + 20)
     assert_healthy_outputs(records)
     assert status_of(records[WARM + 1])["TIMEOUT_MASK"] == 0  # 20 ms old: still fresh
@@ -260,7 +272,7 @@ def test_each_input_silent_times_out_then_comes_back(name, cfg):
                 assert len(held) == 1, f"{signal} of an invalid input must hold its value"
 
 
-def test_default_mode_without_any_wheel_speed_flags_invalid_and_holds():
+def test_default_mode_without_any_wheel_speed_flags_invalid_and_holds(link):
     """All four MOTOR_* silent: v_x is unknown, so the robust filter must neither publish nor learn."""
     motors = {name for name in INPUT_NAMES if name.startswith("MOTOR")}
     silent = range(WARM, WARM + 100)
@@ -277,7 +289,7 @@ def test_default_mode_without_any_wheel_speed_flags_invalid_and_holds():
     assert len(published) == 1, "estimates must hold while v_x is unknown"
 
 
-def test_frozen_sensor_value_passes_e2e_and_stays_finite(cfg):
+def test_frozen_sensor_value_passes_e2e_and_stays_finite(link, cfg):
     frozen = {}
 
     def freeze(car, values):
@@ -296,7 +308,7 @@ def test_frozen_sensor_value_passes_e2e_and_stays_finite(cfg):
     assert max(abs(frozen_rad - v) for v in live_rad) > 0.5  # while the live steering swept +-0.7 rad
 
 
-def test_ten_times_flood_keeps_one_output_per_cycle(cfg):
+def test_ten_times_flood_keeps_one_output_per_cycle(link, cfg):
     def flood(car, cycle, frames):
         out = []
         for _ in range(10):  # every message 10x per cycle, counters consecutive: a 1 kHz sender
@@ -311,7 +323,7 @@ def test_ten_times_flood_keeps_one_output_per_cycle(cfg):
     assert records[-1].status["dropped_frames"] == 0
 
 
-def test_clock_jump_forward_reanchors_the_schedule(cfg):
+def test_clock_jump_forward_reanchors_the_schedule(link, cfg):
     def jump(car):
         car.t += 5.0  # e.g. a suspend: the monotonic clock is far ahead of the schedule
     car = _car_with(lambda car, cycle, frames: _clean(car, frames), events={WARM: jump}, cfg=cfg)
@@ -346,7 +358,7 @@ def test_clock_stepping_back_restarts_the_ages_and_a_silent_input_still_times_ou
     assert estimator.status["clock_jumps"] == 1 and estimator.status["e2e_errors"] == 0
 
 
-def test_standstill_and_reversing_hold_and_flag_invalid(cfg):
+def test_standstill_and_reversing_hold_and_flag_invalid(link, cfg):
     def slow(car, cycle, frames):
         if cycle >= WARM:
             speed = 0.0 if cycle < WARM + 100 else -5.0
@@ -364,7 +376,7 @@ def test_standstill_and_reversing_hold_and_flag_invalid(cfg):
     assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
 
 
-def test_firmware_sim_scripted_faults_show_in_the_status_bits():
+def test_firmware_sim_scripted_faults_show_in_the_status_bits(link):
     """firmware_sim's faulty_lane_change (an independent E2E sender) through the loop: each scripted fault
     (see firmware_sim.scenarios.FAULT_SCRIPT) flags its input while it lasts and clears afterwards."""
     firmware_sim = pytest.importorskip("firmware_sim")
@@ -435,12 +447,13 @@ def _fuzz_message(fid, data, ext, fd, err, remote):
     return can.Message(arbitration_id=fid, data=data, is_extended_id=ext, is_fd=fd, is_error_frame=err)
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                                                  HealthCheck.function_scoped_fixture])
 @given(junk=st.lists(st.tuples(st.integers(0, 999), st.lists(_random_frame, min_size=1, max_size=20)),
                      min_size=1, max_size=60),
        crc_valid_junk=st.lists(st.tuples(st.integers(0, 999), st.sampled_from(INPUT_NAMES),
                                          st.binary(min_size=8, max_size=8)), max_size=30))
-def test_fuzz_random_frames_among_valid_traffic_never_crash_or_emit_nan(junk, crc_valid_junk):
+def test_fuzz_random_frames_among_valid_traffic_never_crash_or_emit_nan(link, junk, crc_valid_junk):
     """1000 cycles per example x 10 examples: random IDs/DLCs/payloads/flags, plus random payloads with a
     valid CRC on input IDs (so they get past the CRC into the counter and range checks)."""
     by_cycle: dict[int, list[can.Message]] = {}
