@@ -3,11 +3,12 @@
 State x = [beta, gamma, alpha_f_lag, alpha_r_lag, ln C_f0, ln C_r0, gyro_bias, s, q, b_y]: the kinematics of
 (1)/(4) drive beta with the IMU a_y less b_y, a random walk that takes the road bank, the body-roll tilt and
 the accelerometer offset; (2)/(5) drive gamma with the yaw moment of the tire model's axle forces; the slips follow (23);
-the axle force is the tire curve F = 2 C alpha (1 - s w^2) of the lagged slip.
+the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged slip.
 Measurements, one scalar DD1 update each (46)-(50): the gyro (gamma + bias); per axle either the summed
 hub forces (ForceSource.HUBS) or, hub-free (ForceSource.MODEL), the IMU a_y predicted from both axles'
 tire forces. The IMU a_y noise is measured online from its own first differences. A windowed normalised
-innovation squared (NIS) against its chi-square bound scales beta's process noise and its published std.
+innovation squared (NIS) against its chi-square bound scales beta's process noise and its published std;
+the tire model's noise inflation near the friction limit is matched online to its rows' innovations.
 """
 import math
 
@@ -24,7 +25,7 @@ X_ALPHA_R = 3  # [rad] lagged rear slip angle (23)
 X_LN_CF = 4  # [-] ln(C_f,0 / (1 N/rad)), the stiffness at equal left/right loads
 X_LN_CR = 5  # [-] ln(C_r,0 / (1 N/rad))
 X_GYRO_BIAS = 6  # [rad/s] yaw-rate sensor bias
-X_CURVATURE = 7  # [-] s of the tire curve F = 2 C alpha (1 - s (2 C alpha / F_z,axle)^2), both axles
+X_CURVATURE = 7  # [-] s: the tire curve's peak is F_z,axle sqrt(4 / (27 s)) (see _tire_curve), both axles
 X_LOAD_SENSITIVITY = 8  # [-] q of C = C_0 (1 - q r^2), r = (F_z,l - F_z,r) / F_z,axle, both axles
 X_LAT_BIAS = 9  # [m/s^2] b_y: IMU a_y minus the lateral acceleration the kinematics need (bank, roll, offset)
 # scalar measurements
@@ -46,7 +47,12 @@ NIS_QUANTILE = 2.326  # [-] 99 % one-sided normal quantile: chi2_N / N bound = 1
 NIS_SCALE_MAX = 100.0  # [-] the NIS never scales beta's variance by more than this
 PLANAR_ACCEL_WINDOW = 0.2  # [s] low-pass of the horizontal acceleration (the IMU's vibration out)
 GRIP_MEMORY = 20.0  # [s] time constant with which the shown friction is forgotten (the road may change)
-CUBIC_PEAK_SHARE = 4.0 / 27.0  # [-] the cubic 2 C alpha (1 - s w^2) peaks at F_z sqrt(4 / (27 s))
+LIMIT_NIS_WINDOW = 2.0  # [s] time constant of the near-limit NIS and of lambda's matching
+LIMIT_SCALE_MIN = 0.1  # [-] lambda's range: the near-limit model error is matched within 1/10 .. 10x the configured
+LIMIT_SCALE_MAX = 10.0
+TIRE_SHAPE = 1.3  # [-] the magic formula's lateral shape factor (Pacejka's typical C_y for car tires)
+TIRE_CURVATURE = -0.6  # [-] its curvature factor E
+CUBIC_PEAK_SHARE = 4.0 / 27.0  # [-] the peak share is sqrt(CUBIC_PEAK_SHARE / s) (the cubic's, kept as s's meaning)
 
 # --- layout of the robust state region (relative to ROBUST_STATE_OFFSET) ---
 _ST_X = 0  # [N_X] state estimate
@@ -73,7 +79,10 @@ _ST_FRONT_NOISE_VAR = _ST_NIS + 1  # [N^2] online noise variance of the summed f
 _ST_REAR_NOISE_VAR = _ST_FRONT_NOISE_VAR + 1  # [N^2]
 _ST_PLANAR_ACCEL = _ST_REAR_NOISE_VAR + 1  # [m/s^2] low-passed horizontal acceleration sqrt(a_x^2 + a_y^2)
 _ST_GRIP_USED = _ST_PLANAR_ACCEL + 1  # [-] the friction the car has shown it has: decaying max of that / g
-_ST_END = _ST_GRIP_USED + 1
+_ST_LIMIT_NIS = _ST_GRIP_USED + 1  # [-] windowed (nu^2 - H P H^T) / R of the rows mostly inflated near the limit
+_ST_LIMIT_SCALE = _ST_LIMIT_NIS + 1  # [-] lambda of the inflation 1 + lambda (u / u_0)^4, matched to that ratio
+_ST_LAST_EXCESS = _ST_LIMIT_SCALE + 1  # [-] the last scalar row's (nu^2 - H P H^T) / R: > 1 if R is too small
+_ST_END = _ST_LAST_EXCESS + 1
 # scratch (contents do not matter between cycles)
 _W_A = _ST_END  # [N_X * (N_X + 1)] matrix to triangularise
 _W_SYX = _W_A + N_X * (N_X + 1)  # [N_X] divided differences of one scalar g (48)
@@ -140,21 +149,45 @@ def _axle_stiffness(log_stiffness, load_sensitivity, load_transfer2):
 
 
 @njit(cache=True)
-def _tire_curve(stiffness, slip, curvature, axle_load):
-    """Axle lateral force [N]: the linear (6)/(7), 2 C alpha, bent by the cubic term of a smooth tire curve.
+def _magic_shape(x):
+    """F / F_peak of the magic formula at x = 2 C alpha / F_peak >= 0, slope 1 at 0 [-]."""
+    z = x / TIRE_SHAPE
+    return math.sin(TIRE_SHAPE * math.atan(z - TIRE_CURVATURE * (z - math.atan(z))))
 
-    F = 2 C alpha (1 - s w^2), w = 2 C alpha / F_z,axle: the first two Taylor terms of any odd saturating
-    curve (the magic formula gives s ~ 0.22 / mu^2 for every shape factor); C stays the slope at alpha = 0.
-    Past the cubic's peak (w^2 = 1 / (3 s)) the force stays at the peak: the cubic must not turn over, or a
-    slip beyond the limit would predict a falling force.
+
+def _magic_peak_x():
+    """x of the magic formula's peak (B atan(...) = pi / 2), by bisection [-]."""
+    low, high = 0.0, 100.0
+    for _ in range(100):
+        mid = 0.5 * (low + high)
+        z = mid / TIRE_SHAPE
+        if TIRE_SHAPE * math.atan(z - TIRE_CURVATURE * (z - math.atan(z))) < 0.5 * math.pi:
+            low = mid
+        else:
+            high = mid
+    return low
+
+
+TIRE_SHAPE_PEAK_X = _magic_peak_x()
+
+
+@njit(cache=True)
+def _tire_curve(stiffness, slip, curvature, axle_load):
+    """Axle lateral force [N]: the linear (6)/(7), 2 C alpha, saturating on the magic formula's shape.
+
+    F = F_peak sin(B atan(x / B)), x = 2 C alpha / F_peak, shape factor B = TIRE_SHAPE: C stays the slope at
+    alpha = 0 and the peak share F_peak / F_z,axle = sqrt(4 / (27 s)) is the state s (the peak of the cubic
+    2 C alpha (1 - s w^2) it replaced). Past the peak (x = B tan(pi / (2 B))) the force stays at the peak: a
+    slip beyond the limit must not predict a falling force. (Measured: the cubic reaches its peak at half the
+    slip the magic formula does, so near the limit it saw too little slip: C_f -5.2 % at firmware_sim's
+    a_y 8 once the near-limit inflation was matched; the real run's F_y(alpha) follows B = 1.3 to ~5 %.)
     """
     linear = 2.0 * stiffness * slip
-    w = linear / axle_load
-    if curvature > 0.0:
-        w_peak = math.sqrt(1.0 / (3.0 * curvature))
-        if abs(w) > w_peak:
-            return math.copysign(axle_load * w_peak * (1.0 - curvature * w_peak * w_peak), w)
-    return linear * (1.0 - curvature * w * w)
+    if curvature <= 0.0:
+        return linear
+    peak = axle_load * math.sqrt(CUBIC_PEAK_SHARE / curvature)
+    x = min(abs(linear) / peak, TIRE_SHAPE_PEAK_X)
+    return math.copysign(peak * _magic_shape(x), linear)
 
 
 @njit(cache=True)
@@ -252,6 +285,8 @@ def robust_reset(params, state):
     state[r0 + _ST_FZ_REAR] = AXLE_LOAD_FLOOR
     state[r0 + _ST_LAT_NOISE_VAR] = params[P.ROBUST_R_LAT_ACCEL] ** 2
     state[r0 + _ST_NIS] = 1.0
+    state[r0 + _ST_LIMIT_NIS] = 1.0
+    state[r0 + _ST_LIMIT_SCALE] = 1.0
 
 
 @njit(cache=True)
@@ -517,7 +552,7 @@ def _add_process_noises(params, state, u, dt):
     beta_rate_noise = _lat_accel_noise(params, state) / vx  # the IMU a_y integrated by (1)
     beta_std = math.sqrt(params[P.ROBUST_Q_BETA] ** 2 * dt * _nis_scale(params, state) + (dt * beta_rate_noise) ** 2)
     # the tire model's yaw moment is as good as the model: worse near the friction limit (25)
-    yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt * _utilisation_inflation(params, _model_utilisation(params, state,
+    yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt * _utilisation_inflation(params, state, _model_utilisation(params, state,
                                                                                                       u[5], u[6]))
     lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
     stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
@@ -568,13 +603,33 @@ def _add_process_noise(state, index, std):
 
 
 @njit(cache=True)
-def _utilisation_inflation(params, utilisation):
-    """Noise inflation (1 + (u / u_0)^4) of a force measurement at friction utilisation u (25) [-]."""
-    return 1.0 + (utilisation / params[P.ROBUST_FRICTION_UTILISATION]) ** 4
+def _utilisation_inflation(params, state, utilisation):
+    """Noise inflation 1 + lambda (u / u_0)^4 of the tire model at friction utilisation u (25) [-].
+
+    lambda is matched online to the innovations of the rows it dominates (_match_limit_inflation).
+    """
+    return 1.0 + state[ROBUST_STATE_OFFSET + _ST_LIMIT_SCALE] * (utilisation / params[P.ROBUST_FRICTION_UTILISATION]) ** 4
 
 
 @njit(cache=True)
-def _axle_force_std(params, inputs, outputs, predicted, fl, fr, zl, zr, xl, xr, measured_noise_var):
+def _match_limit_inflation(state, inflation, dt):
+    """Covariance matching of the tire model's error near the friction limit (lambda of the inflation).
+
+    A row whose variance R is mostly the inflation (std inflated > 2x) feeds its (nu^2 - H P H^T) / R, 1 when R
+    is right, into a windowed mean; lambda moves by that mean's log, so the near-limit rows come out consistent
+    instead of as the configured exponent guessed (measured: both firmware_sim and the real run gave ~0.15).
+    """
+    if inflation <= 2.0:
+        return
+    r0 = ROBUST_STATE_OFFSET
+    share = min(dt / LIMIT_NIS_WINDOW, 1.0)
+    state[r0 + _ST_LIMIT_NIS] += share * (state[r0 + _ST_LAST_EXCESS] - state[r0 + _ST_LIMIT_NIS])
+    scale = state[r0 + _ST_LIMIT_SCALE] * math.exp(share * math.log(max(state[r0 + _ST_LIMIT_NIS], 1.0e-3)))
+    state[r0 + _ST_LIMIT_SCALE] = min(max(scale, LIMIT_SCALE_MIN), LIMIT_SCALE_MAX)
+
+
+@njit(cache=True)
+def _axle_force_std(params, inputs, outputs, state, predicted, fl, fr, zl, zr, xl, xr, measured_noise_var):
     """Measurement std of one axle's summed hub force [N], inflated near the friction limit (25).
 
     The utilisation is the friction circle's, sqrt(F_x^2 + F_y^2) / (mu F_z), per tire (F_x from the observer
@@ -587,7 +642,7 @@ def _axle_force_std(params, inputs, outputs, predicted, fl, fr, zl, zr, xl, xr, 
     use_l = math.hypot(inputs[fl], outputs[xl]) / (mu * max(inputs[zl], TIRE_LOAD_FLOOR))
     use_r = math.hypot(inputs[fr], outputs[xr]) / (mu * max(inputs[zr], TIRE_LOAD_FLOOR))
     std = math.sqrt(max(2.0 * tire_std * tire_std, measured_noise_var))
-    return std * _utilisation_inflation(params, max(use_l, use_r))
+    return std, _utilisation_inflation(params, state, max(use_l, use_r))
 
 
 @njit(cache=True)
@@ -601,7 +656,7 @@ def _lat_accel_std(params, inputs, outputs, state, predicted):
                              outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
     model = params[P.ROBUST_R_FORCE_REL] * abs(predicted)
     noise = _lat_accel_noise(params, state)
-    return math.sqrt(noise * noise + model * model) * _utilisation_inflation(params, use)
+    return math.sqrt(noise * noise + model * model), _utilisation_inflation(params, state, use)
 
 
 @njit(cache=True)
@@ -626,18 +681,27 @@ def _measurements(params, inputs, outputs, state, gyro, fy_front, fy_rear, front
     nis = 0.0
     rows = 0
     if front_source == _HUBS:
-        std = _axle_force_std(params, inputs, outputs, _observation(params, state, x0, Y_FRONT), IN.FY_FL, IN.FY_FR,
-                              IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR, state[r0 + _ST_FRONT_NOISE_VAR])
-        nis += _scalar_update(params, state, Y_FRONT, fy_front, std, learn_front, learn_rear)
+        std, inflation = _axle_force_std(params, inputs, outputs, state, _observation(params, state, x0, Y_FRONT),
+                                         IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR,
+                                         state[r0 + _ST_FRONT_NOISE_VAR])
+        row = _scalar_update(params, state, Y_FRONT, fy_front, std * inflation, learn_front, learn_rear)
+        _match_limit_inflation(state, inflation, dt)
+        nis += row
         rows += 1
     if rear_source == _HUBS:
-        std = _axle_force_std(params, inputs, outputs, _observation(params, state, x0, Y_REAR), IN.FY_RL, IN.FY_RR,
-                              IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR, state[r0 + _ST_REAR_NOISE_VAR])
-        nis += _scalar_update(params, state, Y_REAR, fy_rear, std, learn_front, learn_rear)
+        std, inflation = _axle_force_std(params, inputs, outputs, state, _observation(params, state, x0, Y_REAR),
+                                         IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR,
+                                         state[r0 + _ST_REAR_NOISE_VAR])
+        row = _scalar_update(params, state, Y_REAR, fy_rear, std * inflation, learn_front, learn_rear)
+        _match_limit_inflation(state, inflation, dt)
+        nis += row
         rows += 1
     if front_source == _MODEL or rear_source == _MODEL:
-        std = _lat_accel_std(params, inputs, outputs, state, _observation(params, state, x0, Y_LAT_ACCEL))
-        nis += _scalar_update(params, state, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, learn_front, learn_rear)
+        std, inflation = _lat_accel_std(params, inputs, outputs, state, _observation(params, state, x0, Y_LAT_ACCEL))
+        row = _scalar_update(params, state, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std * inflation, learn_front,
+                             learn_rear)
+        _match_limit_inflation(state, inflation, dt)
+        nis += row
         rows += 1
     if rows > 0:
         state[r0 + _ST_NIS] += min(dt / NIS_WINDOW, 1.0) * (nis / rows - state[r0 + _ST_NIS])
@@ -706,6 +770,7 @@ def _scalar_update(params, state, which, measured, std, update_front_stiffness, 
     for i in range(N_X):
         for j in range(N_X):
             state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
+    state[r0 + _ST_LAST_EXCESS] = (innovation * innovation - (innovation_var - std * std)) / (std * std)
     return innovation * innovation / innovation_var
 
 

@@ -12,6 +12,8 @@ hubs (ForceSource.HUBS), from the tire model checked against the IMU a_y (MODEL,
 differences (the hub ones only between two cycles that both used the hubs); a windowed NIS against its
 99 % chi-square bound scales beta's process noise and its published std. The tire curve's s is capped at
 4 / (27 grip^2), grip the friction the car has shown (decaying max of the low-passed sqrt(a_x^2 + a_y^2) / g).
+The friction-limit inflation is 1 + lambda (u / u_0)^4; lambda moves by the log of a windowed mean of the
+(nu^2 - H P H^T) / R of the force and a_y rows whose std it inflates more than 2x (covariance matching).
 """
 from __future__ import annotations
 
@@ -35,7 +37,28 @@ NIS_QUANTILE = 2.326  # 99 % one-sided normal quantile
 NIS_SCALE_MAX = 100.0
 PLANAR_ACCEL_WINDOW = 0.2  # [s] low-pass of the horizontal acceleration
 GRIP_MEMORY = 20.0  # [s] time constant of the decaying max of the shown friction
-CUBIC_PEAK_SHARE = 4.0 / 27.0  # the cubic 2 C alpha (1 - s w^2) peaks at F_z sqrt(4 / (27 s))
+LIMIT_NIS_WINDOW = 2.0  # [s] windowed near-limit excess ratio and lambda's matching
+LIMIT_SCALE_MIN, LIMIT_SCALE_MAX = 0.1, 10.0  # [-] range of lambda
+CUBIC_PEAK_SHARE = 4.0 / 27.0  # the curve's peak share is sqrt(CUBIC_PEAK_SHARE / s)
+TIRE_SHAPE = 1.3  # the magic formula's lateral shape factor B
+TIRE_CURVATURE = -0.6  # and its curvature factor E
+
+
+def _magic_angle(x: float) -> float:
+    z = x / TIRE_SHAPE
+    return TIRE_SHAPE * math.atan(z - TIRE_CURVATURE * (z - math.atan(z)))
+
+
+def _peak_x() -> float:
+    """x where the magic formula peaks (its angle reaches pi / 2), by bisection on [0, 100]."""
+    low, high = 0.0, 100.0
+    while high - low > 1e-13:
+        low, high = ((low + high) / 2, high) if _magic_angle((low + high) / 2) < math.pi / 2 else (low, (low + high) / 2)
+    return low
+
+
+TIRE_SHAPE_PEAK_X = _peak_x()
+
 GRIP_FLOOR = 1.0e-3  # [-] the shown friction used in the curvature cap never goes below this
 HUBS, MODEL, HELD = ForceSource.HUBS, ForceSource.MODEL, ForceSource.HELD
 
@@ -49,11 +72,13 @@ def tria(a: np.ndarray) -> np.ndarray:
 
 
 def tire_curve(stiffness: float, slip: float, curvature: float, axle_load: float) -> float:
-    """F = 2 C alpha (1 - s w^2), w = 2 C alpha / F_z, held at the cubic's peak w^2 = 1 / (3 s) beyond it."""
-    w = 2.0 * stiffness * slip / axle_load
-    if curvature > 0.0:
-        w = float(np.clip(w, -math.sqrt(1.0 / (3.0 * curvature)), math.sqrt(1.0 / (3.0 * curvature))))
-    return axle_load * w * (1.0 - curvature * w * w)
+    """Axle force [N]: peak F_z sqrt(4 / (27 s)) on the magic formula's shape B, slope 2 C, held past the peak."""
+    linear = 2.0 * stiffness * slip
+    if curvature <= 0.0:
+        return linear
+    peak = axle_load * math.sqrt(CUBIC_PEAK_SHARE / curvature)
+    x = min(abs(linear) / peak, TIRE_SHAPE_PEAK_X)
+    return math.copysign(peak * math.sin(_magic_angle(x)), linear)
 
 
 class RobustReference:
@@ -82,6 +107,9 @@ class RobustReference:
         self.planar_accel = 0.0  # [m/s^2] low-passed sqrt(a_x^2 + a_y^2)
         self.grip = 0.0  # [-] the friction the car has shown: decaying max of planar_accel / g
         self.prev_hubs = [None, None]  # summed hub forces of the previous cycle per axle, None if not used
+        self.limit_nis = 1.0  # [-] windowed (nu^2 - H P H^T) / R of the rows mostly inflated near the limit
+        self.limit_scale = 1.0  # [-] lambda of the inflation 1 + lambda (u / u_0)^4, matched to that ratio
+        self.last_excess = 0.0  # [-] the last scalar row's (nu^2 - H P H^T) / R
 
     # ---- model
     def axle_forces(self, x) -> np.ndarray:
@@ -233,10 +261,19 @@ class RobustReference:
         self.s = tria(np.hstack([sxx, np.diag(q)]))  # (43), (45)
 
     def _utilisation_inflation(self, use):
-        return 1.0 + (use / self.p[P.ROBUST_FRICTION_UTILISATION]) ** 4  # (25)
+        return 1.0 + self.limit_scale * (use / self.p[P.ROBUST_FRICTION_UTILISATION]) ** 4  # (25), lambda'd
+
+    def _match_limit_inflation(self, inflation, dt):
+        """Move lambda by the log of the windowed excess ratio of the rows whose std is inflated > 2x."""
+        if inflation <= 2.0:
+            return
+        share = min(dt / LIMIT_NIS_WINDOW, 1.0)
+        self.limit_nis += share * (self.last_excess - self.limit_nis)
+        scale = self.limit_scale * math.exp(share * math.log(max(self.limit_nis, 1.0e-3)))
+        self.limit_scale = min(max(scale, LIMIT_SCALE_MIN), LIMIT_SCALE_MAX)
 
     def _force_std(self, inputs, outputs, axle, predicted):
-        """Summed hub force std [N]: max(two tires' model noise, the online estimate), inflated near mu."""
+        """Summed hub force std [N], max(two tires' model noise, the online estimate), and its inflation near mu."""
         p = self.p
         fl, fr, zl, zr, xl, xr = ((IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR) if axle == FRONT
                                   else (IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR))
@@ -244,18 +281,18 @@ class RobustReference:
         mu = p[P.FRICTION_COEFFICIENT]
         use = max(math.hypot(inputs[fl], outputs[xl]) / (mu * max(inputs[zl], TIRE_LOAD_FLOOR)),
                   math.hypot(inputs[fr], outputs[xr]) / (mu * max(inputs[zr], TIRE_LOAD_FLOOR)))
-        return math.sqrt(max(2.0 * tire ** 2, self.force_noise_var[axle])) * self._utilisation_inflation(use)
+        return math.sqrt(max(2.0 * tire ** 2, self.force_noise_var[axle])), self._utilisation_inflation(use)
 
     def model_utilisation(self, fx) -> float:
         """Friction utilisation (25) of the tire model's axle forces at x with F_x per axle, the larger axle."""
         return float(np.max(np.hypot(self.axle_forces(self.x), fx) / (self.p[P.FRICTION_COEFFICIENT] * self.axle_load)))
 
     def _lat_accel_std(self, outputs, predicted):
-        """IMU a_y std [m/s^2] against the tire model: sensor noise (+) relative model error, inflated near mu."""
+        """IMU a_y std [m/s^2] against the tire model, sensor noise (+) relative model error, and its inflation."""
         p = self.p
         use = self.model_utilisation(np.array([outputs[OUT.FX_FL] + outputs[OUT.FX_FR],
                                                outputs[OUT.FX_RL] + outputs[OUT.FX_RR]]))
-        return math.hypot(self.lat_noise(), p[P.ROBUST_R_FORCE_REL] * abs(predicted)) * self._utilisation_inflation(use)
+        return math.hypot(self.lat_noise(), p[P.ROBUST_R_FORCE_REL] * abs(predicted)), self._utilisation_inflation(use)
 
     def _scalar_update(self, row, measured, std, gate_front, gate_rear):
         """(46)-(50), (34), (35), (40) for one row of g, gated gain; returns nu^2 / P_y."""
@@ -273,6 +310,7 @@ class RobustReference:
             k[LOAD_SENS] = 0.0
         self.x = self.x + k * nu  # (34)
         self.s = tria(np.hstack([self.s - np.outer(k, syx), std * k[:, np.newaxis]]))  # (40), Joseph form
+        self.last_excess = (nu ** 2 - (py - std ** 2)) / std ** 2  # > 1 if R = std^2 is too small
         return nu ** 2 / py
 
     def _correct(self, inputs, outputs, gyro, fy, sources, gate_front, gate_rear, dt):
@@ -281,11 +319,13 @@ class RobustReference:
         nis = []
         for axle in (FRONT, REAR):
             if sources[axle] == HUBS:
-                std = self._force_std(inputs, outputs, axle, self.g(self.x)[1 + axle])
-                nis.append(self._scalar_update(1 + axle, fy[axle], std, gate_front, gate_rear))
+                std, inflation = self._force_std(inputs, outputs, axle, self.g(self.x)[1 + axle])
+                nis.append(self._scalar_update(1 + axle, fy[axle], std * inflation, gate_front, gate_rear))
+                self._match_limit_inflation(inflation, dt)
         if MODEL in sources:
-            std = self._lat_accel_std(outputs, self.g(self.x)[3])
-            nis.append(self._scalar_update(3, inputs[IN.LAT_ACCEL], std, gate_front, gate_rear))
+            std, inflation = self._lat_accel_std(outputs, self.g(self.x)[3])
+            nis.append(self._scalar_update(3, inputs[IN.LAT_ACCEL], std * inflation, gate_front, gate_rear))
+            self._match_limit_inflation(inflation, dt)
         if nis:
             self.nis += min(dt / NIS_WINDOW, 1.0) * (np.mean(nis) - self.nis)
         self.x[LN_CF] = min(max(self.x[LN_CF], math.log(p[P.STIFFNESS_MIN])), math.log(p[P.STIFFNESS_MAX]))
