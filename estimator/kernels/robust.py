@@ -684,28 +684,30 @@ def _measurements(params, inputs, outputs, state, gyro, fy_front, fy_rear, front
         std, inflation = _axle_force_std(params, inputs, outputs, state, _observation(params, state, x0, Y_FRONT),
                                          IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR,
                                          state[r0 + _ST_FRONT_NOISE_VAR])
-        row = _scalar_update(params, state, Y_FRONT, fy_front, std * inflation, learn_front, learn_rear)
-        _match_limit_inflation(state, inflation, dt)
-        nis += row
+        nis += _inflated_update(params, state, Y_FRONT, fy_front, std, inflation, learn_front, learn_rear, dt)
         rows += 1
     if rear_source == _HUBS:
         std, inflation = _axle_force_std(params, inputs, outputs, state, _observation(params, state, x0, Y_REAR),
                                          IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR,
                                          state[r0 + _ST_REAR_NOISE_VAR])
-        row = _scalar_update(params, state, Y_REAR, fy_rear, std * inflation, learn_front, learn_rear)
-        _match_limit_inflation(state, inflation, dt)
-        nis += row
+        nis += _inflated_update(params, state, Y_REAR, fy_rear, std, inflation, learn_front, learn_rear, dt)
         rows += 1
     if front_source == _MODEL or rear_source == _MODEL:
         std, inflation = _lat_accel_std(params, inputs, outputs, state, _observation(params, state, x0, Y_LAT_ACCEL))
-        row = _scalar_update(params, state, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std * inflation, learn_front,
-                             learn_rear)
-        _match_limit_inflation(state, inflation, dt)
-        nis += row
+        nis += _inflated_update(params, state, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, inflation, learn_front,
+                                learn_rear, dt)
         rows += 1
     if rows > 0:
         state[r0 + _ST_NIS] += min(dt / NIS_WINDOW, 1.0) * (nis / rows - state[r0 + _ST_NIS])
     _clamp_state(params, state)
+
+
+@njit(cache=True)
+def _inflated_update(params, state, which, measured, std, inflation, learn_front, learn_rear, dt):
+    """One force / a_y row with its std x the near-limit inflation, then lambda's matching; returns its NIS."""
+    nis = _scalar_update(params, state, which, measured, std * inflation, learn_front, learn_rear)
+    _match_limit_inflation(state, inflation, dt)
+    return nis
 
 
 @njit(cache=True)
