@@ -95,6 +95,8 @@ class STATUS(IntEnum):
     HUB_FAULT_FR = 8  # [-] bit 1
     HUB_FAULT_RL = 9  # [-] bit 2
     HUB_FAULT_RR = 10  # [-] bit 3
+    INTRUSION_MASK = 11  # [-] bit i: input message i flagged by the rate or the counter-interleave check
+    INTRUSION_OUTPUT_MASK = 12  # [-] bit k: a frame on output message k's ID was received (not ours)
 
 
 N_STATUS = len(STATUS)
@@ -120,7 +122,9 @@ OUTPUT_CONTRACT: dict[str, tuple[tuple[str, int, str], ...]] = {
                    ("OVERRUNS", _status(STATUS.OVERRUNS), ""),
                    ("BUS_ERRORS", _status(STATUS.BUS_ERRORS), "")),
     "EST_DIAG": (("FRONT_FORCE_SOURCE", OUT.FRONT_SOURCE, ""), ("REAR_FORCE_SOURCE", OUT.REAR_SOURCE, ""),
-                 *((f"HUB_FAULT_{w}", _status(STATUS[f"HUB_FAULT_{w}"]), "") for w in WHEELS)),
+                 *((f"HUB_FAULT_{w}", _status(STATUS[f"HUB_FAULT_{w}"]), "") for w in WHEELS),
+                 ("INTRUSION_MASK", _status(STATUS.INTRUSION_MASK), ""),
+                 ("INTRUSION_OUTPUT_MASK", _status(STATUS.INTRUSION_OUTPUT_MASK), "")),
 }
 OUTPUT_MESSAGES = tuple(OUTPUT_CONTRACT)
 E2E_SIGNALS = ("CHECKSUM", "COUNTER")

@@ -62,6 +62,14 @@ class EstimatorConfig:
     save_interval_s: float = 60.0
     prior_variance_inflation: float = 4.0  # the filters start from the restored variance x this (never saved so)
     hub_force_sensors: str = "auto"  # auto | required | none: the lateral-force source (kernels/robust.py)
+    # input-intrusion checks (estimator/ingest.py); a flagged input's frames are not used while the flag stands
+    # an input ID arriving at >= this x its DBC rate (1.5: a second sender at the same rate) is flagged; 0 = off,
+    # the default: a babbling ECU or a flood of valid frames on an input ID is then handled as before
+    intrusion_rate_factor: float = 0.0
+    intrusion_window_s: float = 1.0  # [s] window of the rate and interleave measures (>= 10 cycle times)
+    # interleaved counters (a second sender) among an input's last window / cycle-time frames that flag it; 0 = off
+    intrusion_interleaved_counters: int = 10
+    intrusion_hold_s: float = 1.0  # [s] a flag clears after this long without a detection
 
 
 @dataclass(frozen=True)
@@ -269,8 +277,10 @@ def _check_section(name: str, cls: type, values: Any) -> Any:
 
 
 def _zero_means_off(key: str) -> bool:
-    """Keys where 0 switches a mechanism off: random-walk densities, excitation gates, the (51) low-pass."""
-    return key.endswith("_per_sqrt_s") or key.startswith("gate_") or key == "beta_lpf_time_constant_s"
+    """Keys where 0 switches a mechanism off: random-walk densities, excitation gates, the (51) low-pass, the
+    intrusion rate check."""
+    return (key.endswith("_per_sqrt_s") or key.startswith("gate_")
+            or key in ("beta_lpf_time_constant_s", "intrusion_rate_factor"))
 
 
 def _check_data_id_lists(where: str, value: Any) -> tuple[tuple[str, tuple[int, ...]], ...]:
@@ -322,6 +332,12 @@ def _check_ranges(cfg: Config) -> None:
         raise ConfigError(f"[tuning] hub_check_time_constant_s: expected > 0 s, got {tun.hub_check_time_constant_s!r}")
     if veh.steering_ratio < 1.0:
         raise ConfigError(f"[vehicle] steering_ratio: expected >= 1, got {veh.steering_ratio!r}")
+    if est.intrusion_rate_factor != 0.0 and est.intrusion_rate_factor <= 1.0:
+        raise ConfigError("[estimator] intrusion_rate_factor: expected 0 (off) or > 1, got "
+                          f"{est.intrusion_rate_factor!r}")
+    if est.intrusion_interleaved_counters < 0:
+        raise ConfigError("[estimator] intrusion_interleaved_counters: expected >= 0 (0 = off), got "
+                          f"{est.intrusion_interleaved_counters!r}")
     if est.bad_frames_to_invalid > 100:
         raise ConfigError(f"[estimator] bad_frames_to_invalid: expected <= 100, got {est.bad_frames_to_invalid!r}")
 

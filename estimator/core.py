@@ -3,11 +3,12 @@
 :class:`Estimator` queues received frames (:meth:`~Estimator.handle_frame`, or a batch with
 :meth:`~Estimator.queue_frames`) and runs one cycle at a time (:meth:`~Estimator.run_cycle`). The whole cycle is
 one numba call, :func:`cycle_kernel`: :mod:`estimator.ingest` checks the queued frames (DLC, E2E CRC, counter, raw
-range), tracks the age of every input message (timeout = timeout_factor x its DBC cycle time) and its run of
-consecutive bad frames (``bad_frames_to_invalid`` of them mark the input invalid, as opendbc does) and assembles
-the IN array; the kernel then calls :func:`estimator.kernels.step.cycle_step` and encodes EST_STIFFNESS,
-EST_SIDESLIP, EST_STATUS and EST_DIAG with COUNTER (+1 mod 16) and CHECKSUM. The kernel takes its arrays in
-named tuples (:class:`~estimator.ingest.Frames`, :class:`~estimator.ingest.InputLayout`, :class:`OutputLayout`,
+range, and the input-intrusion checks published in EST_DIAG INTRUSION_MASK / INTRUSION_OUTPUT_MASK), tracks the
+age of every input message (timeout = timeout_factor x its DBC cycle time) and its run of consecutive bad frames
+(``bad_frames_to_invalid`` of them mark the input invalid, as opendbc does) and assembles the IN array; the
+kernel then calls :func:`estimator.kernels.step.cycle_step` and encodes EST_STIFFNESS, EST_SIDESLIP, EST_STATUS
+and EST_DIAG with COUNTER (+1 mod 16) and CHECKSUM. The kernel takes its arrays in named tuples
+(:class:`~estimator.ingest.Frames`, :class:`~estimator.ingest.InputLayout`, :class:`OutputLayout`,
 :class:`~estimator.ingest.Tracking`, :class:`Model`, :class:`CycleState`).
 :meth:`~Estimator.run_log` replays a whole pre-parsed log through the same kernel on the log's own clock.
 """
@@ -80,6 +81,7 @@ def cycle_kernel(t, frames, first, end, input_layout, output_layout, tracking, m
 
     ingest.check_frames(t, frames, first, end, input_layout, tracking, inputs)
     timeout_mask, invalid_mask = ingest.input_validity(t, input_layout, tracking, inputs)
+    intrusion_mask, intrusion_output_mask = ingest.intrusion_masks(t, tracking)
     inputs[IN.DT] = dt
 
     step.cycle_step(params, inputs, model.state, outputs)
@@ -94,13 +96,15 @@ def cycle_kernel(t, frames, first, end, input_layout, output_layout, tracking, m
     sources[N_OUTPUTS + STATUS.E2E_ERRORS] = counters[CNT.E2E_ERRORS]
     sources[N_OUTPUTS + STATUS.OVERRUNS] = counters[CNT.OVERRUNS]
     sources[N_OUTPUTS + STATUS.BUS_ERRORS] = counters[CNT.ERROR_FRAMES] + counters[CNT.LINK_ERRORS]
+    sources[N_OUTPUTS + STATUS.INTRUSION_MASK] = intrusion_mask
+    sources[N_OUTPUTS + STATUS.INTRUSION_OUTPUT_MASK] = intrusion_output_mask
     fill_derived_sources(outputs, sources)  # EST_DIAG's per-tire bits of OUT.HUB_FAULTS
     out_counters = cycle_state.out_counters
     for k in range(out_data.shape[0]):
         encode_frame(sources, k, output_layout.enc_msg, output_layout.enc_sig, output_layout.enc_scale,
                      out_counters[k], cycle_state.held_raw, output_layout.crc_table, out_data[k])
         out_counters[k] = (out_counters[k] + 1) % COUNTER_MODULO
-    return timeout_mask, invalid_mask
+    return timeout_mask, invalid_mask, intrusion_mask, intrusion_output_mask
 
 
 @njit(cache=True)
@@ -112,20 +116,20 @@ def log_kernel(period, frames, input_layout, output_layout, tracking, model, cyc
     n_out = out_data.shape[1]
     t0 = timestamps[0]
     start = 0
-    timeout_mask, invalid_mask = 0, 0
+    masks = (0, 0, 0, 0)
     for k in range(outputs_matrix.shape[0]):
         t = t0 + k * period
         stop = start
         while stop < n and timestamps[stop] <= t + 1e-9:
             stop += 1
-        timeout_mask, invalid_mask = cycle_kernel(t, frames, start, stop, input_layout, output_layout, tracking,
-                                                  model, cycle_state, out_data[k])
+        masks = cycle_kernel(t, frames, start, stop, input_layout, output_layout, tracking, model, cycle_state,
+                             out_data[k])
         for j in range(n_out):
             out_t[k * n_out + j] = t
             out_ids[k * n_out + j] = output_layout.enc_msg[j, MSG.FRAME_ID]
         outputs_matrix[k] = model.outputs
         start = stop
-    return timeout_mask, invalid_mask
+    return masks
 
 
 kernelcache.refresh_estimator_caches()  # numba tracks only each function's own file
@@ -146,6 +150,13 @@ def _hub_fault_words(mask: float) -> str:
     return "+".join(flagged) if flagged else "none"
 
 
+def _intrusion_words(input_mask: int, output_mask: int) -> str:
+    """The flagged inputs and spoofed outputs joined by '+' (STEERING+EST_STATUS), or none."""
+    flagged = [name for i, name in enumerate(INPUT_MESSAGES) if input_mask >> i & 1]
+    flagged += [name for k, name in enumerate(OUTPUT_MESSAGES) if output_mask >> k & 1]
+    return "+".join(flagged) if flagged else "none"
+
+
 class Estimator:
     """Frames in, EST_* frames out, one jitted call per cycle (see the module docstring).
 
@@ -161,15 +172,9 @@ class Estimator:
         self.outputs = np.zeros(N_OUTPUTS)
         n_in, n_out = len(INPUT_MESSAGES), len(self.codec.output_ids)
         c = self.codec
-        self._input_layout = ingest.InputLayout(
-            id_to_input=c.id_to_input, dec_msg=c.dec_msg, dec_sig=c.dec_sig, dec_scale=c.dec_scale,
-            crc_table=c.crc_table, data_ids=ingest.e2e_data_ids(config, c),
-            max_delta_counter=int(config.can.e2e_max_delta_counter),
-            timeouts=c.timeouts_s(config.estimator.timeout_factor),
-            bad_limit=float(config.estimator.bad_frames_to_invalid))
+        self._input_layout = ingest.input_layout(config, c)
         self._output_layout = OutputLayout(c.enc_msg, c.enc_sig, c.enc_scale, c.crc_table)
-        self._tracking = ingest.Tracking(track=ingest.new_track(n_in), counters=np.zeros(N_COUNTERS, dtype=np.int64),
-                                         values=np.zeros(MAX_SIGNALS), in_range=np.zeros(MAX_SIGNALS))
+        self._tracking = ingest.new_tracking(n_in, n_out)
         self._model = Model(self.params, self.inputs, self.state, self.outputs)
         self._cycle_state = CycleState(clock=np.zeros(len(CLK)), out_counters=np.zeros(n_out, dtype=np.int64),
                                        held_raw=np.zeros((n_out, MAX_SIGNALS), dtype=np.int64),
@@ -184,13 +189,16 @@ class Estimator:
         self._a_dlc = array("q", bytes(8 * QUEUE_CAPACITY))
         self._a_flags = array("q", bytes(8 * QUEUE_CAPACITY))
         self._q_bytes = bytearray(QUEUE_CAPACITY * FRAME_LENGTH)
-        self._queue = Frames(t=np.frombuffer(self._a_t, dtype=np.float64), ids=np.frombuffer(self._a_id, dtype=np.int64),
+        self._queue = Frames(t=np.frombuffer(self._a_t, dtype=np.float64),
+                             ids=np.frombuffer(self._a_id, dtype=np.int64),
                              dlcs=np.frombuffer(self._a_dlc, dtype=np.int64),
                              flags=np.frombuffer(self._a_flags, dtype=np.int64),
                              data=np.frombuffer(self._q_bytes, dtype=np.uint8).reshape(QUEUE_CAPACITY, FRAME_LENGTH))
         self._queued = 0
         self._timeout_mask = (1 << n_in) - 1
         self._invalid_mask = 0
+        self._intrusion_mask = 0
+        self._intrusion_output_mask = 0
         self._last_valid = {"front": None, "rear": None}  # (C [N/rad], variance [(N/rad)^2]) when last valid
         self._prior: tuple[float, float, float, float] | None = None
         self._check_kernel_boundary()
@@ -230,6 +238,10 @@ class Estimator:
             ("codec crc_table", layout.crc_table, np.uint8, (256,)),
             ("timeouts", layout.timeouts, np.float64, (n_in,)),
             ("e2e data_ids", layout.data_ids, np.int64, (n_in, COUNTER_MODULO)),
+            ("intrusion output_ids", layout.output_ids, np.int64, (n_out,)),
+            ("intrusion rate_limits", layout.rate_limits, np.float64, (n_in,)),
+            ("intrusion windows", layout.windows, np.float64, (n_in,)),
+            ("intrusion window_frames", layout.window_frames, np.float64, (n_in,)),
             ("params", model.params, np.float64, (N_PARAMS,)),
             ("inputs", model.inputs, np.float64, (N_INPUTS,)),
             ("state", model.state, np.float64, (N_STATE,)),
@@ -238,6 +250,7 @@ class Estimator:
             ("counters", tracking.counters, np.int64, (N_COUNTERS,)),
             ("values", tracking.values, np.float64, (MAX_SIGNALS,)),
             ("in_range", tracking.in_range, np.float64, (MAX_SIGNALS,)),
+            ("output_flagged_until", tracking.output_flagged_until, np.float64, (n_out,)),
             ("clock", cycle.clock, np.float64, (len(CLK),)),
             ("out_counters", cycle.out_counters, np.int64, (n_out,)),
             ("held_raw", cycle.held_raw, np.int64, (n_out, MAX_SIGNALS)),
@@ -264,6 +277,8 @@ class Estimator:
             raise KernelArrayError("e2e data_ids: Data IDs must be 0 .. 255")
         if not 1 <= layout.max_delta_counter < COUNTER_MODULO:
             raise KernelArrayError(f"e2e max_delta_counter: expected 1 .. 15, got {layout.max_delta_counter}")
+        if not layout.windows.min() > 0.0 or not layout.window_frames.min() >= 1.0:
+            raise KernelArrayError("intrusion windows: expected > 0 s and >= 1 frame (the measures divide by them)")
         if c.id_to_input.min() < -1 or c.id_to_input.max() >= n_in:
             raise KernelArrayError(f"codec id_to_input: values must be -1 or 0 .. {n_in - 1}")
         for name, msg, sig, slots in (("dec", c.dec_msg, c.dec_sig, N_INPUTS), ("enc", c.enc_msg, c.enc_sig,
@@ -350,7 +365,7 @@ class Estimator:
         """One cycle at time t [s]; returns the EST_* frames as (frame_id, 8 data bytes)."""
         n = self._queued
         self._queued = 0
-        self._timeout_mask, self._invalid_mask = self._cycle_entry(*self._cycle_arguments(t, n))
+        self._remember_masks(self._cycle_entry(*self._cycle_arguments(t, n)))
         self._remember_valid()
         data = self._out_data
         ids = self.codec.output_ids
@@ -386,11 +401,15 @@ class Estimator:
         out_ids = np.zeros(cycles * n_out, dtype=np.int64)
         out_data = np.zeros((cycles, n_out, FRAME_LENGTH), dtype=np.uint8)
         outputs_matrix = np.zeros((cycles, N_OUTPUTS))
-        self._timeout_mask, self._invalid_mask = log_kernel(
+        self._remember_masks(log_kernel(
             period, Frames(timestamps, ids, dlcs, flags, data), self._input_layout, self._output_layout,
-            self._tracking, self._model, self._cycle_state, out_t, out_ids, out_data, outputs_matrix)
+            self._tracking, self._model, self._cycle_state, out_t, out_ids, out_data, outputs_matrix))
         self._remember_valid()
         return out_t, out_ids, out_data.reshape(cycles * n_out, FRAME_LENGTH), outputs_matrix
+
+    def _remember_masks(self, masks: tuple[int, int, int, int]) -> None:
+        """The last cycle's (timeout, invalid, intrusion, intrusion output) masks, for status and summary."""
+        self._timeout_mask, self._invalid_mask, self._intrusion_mask, self._intrusion_output_mask = masks
 
     # ---------------------------------------------------------------- status, set by the loop
     def note_overruns(self, count: int = 1) -> None:
@@ -418,6 +437,8 @@ class Estimator:
         status["bus_errors"] = int(self._counters[CNT.ERROR_FRAMES] + self._counters[CNT.LINK_ERRORS])
         status["timeout_mask"] = int(self._timeout_mask)
         status["invalid_mask"] = int(self._invalid_mask)
+        status["intrusion_mask"] = int(self._intrusion_mask)
+        status["intrusion_output_mask"] = int(self._intrusion_output_mask)
         return status
 
     def summary(self) -> str:
@@ -430,7 +451,9 @@ class Estimator:
                 f"rear={_source_word(o[OUT.REAR_SOURCE])} hub_faults={_hub_fault_words(o[OUT.HUB_FAULTS])} "
                 f"timeout=0x{s['timeout_mask']:03x} "
                 f"invalid=0x{s['invalid_mask']:03x} e2e={s['e2e_errors']} overruns={s['overruns']} "
-                f"bus_errors={s['bus_errors']}{' BUS_FAULT' if s['bus_fault'] else ''}")
+                f"bus_errors={s['bus_errors']} "
+                f"intrusion={_intrusion_words(s['intrusion_mask'], s['intrusion_output_mask'])}"
+                f"{' BUS_FAULT' if s['bus_fault'] else ''}")
 
     # ---------------------------------------------------------------- persistence
     def _remember_valid(self) -> None:

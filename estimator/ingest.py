@@ -1,5 +1,27 @@
-"""The frame checks of the cycle kernel: flags, DLC, AUTOSAR E2E Profile 2 CRC and counter, raw range, and the age
-and validity of every input message. Jitted, called from ``estimator.core.cycle_kernel``; no I/O.
+"""The frame checks of the cycle kernel: flags, DLC, AUTOSAR E2E Profile 2 CRC and counter, raw range, the
+input-intrusion checks, and the age and validity of every input message. Jitted, called from
+``estimator.core.cycle_kernel``; no I/O.
+
+Intrusion checks (the timing and counter rules of CAN intrusion detection), each raising a flag that clears
+``hold`` seconds after its last detection:
+
+- **rate**: every frame on an input ID (valid or not) adds to an exponentially weighted count of that ID's frames
+  with the time constant ``window`` (``[estimator] intrusion_window_s``, at least 10 DBC cycle times): a frame
+  rate in frames/s, 1/cycle_time plus a ripple of 1/(2 window) for a sender on its DBC schedule. It is flagged at
+  ``intrusion_rate_factor`` x 1/cycle_time (a second sender at the same rate takes about window x ln 2 to reach
+  1.5x from 1x).
+- **counter interleave**: a CRC-valid frame whose counter is no plausible step from the previous readable
+  frame's (0 or more than MaxDeltaCounter ahead: the E2E check rejects it) but advances the counter two frames
+  back (by 1 .. MaxDeltaCounter) is what two live senders on one ID produce, on a quarter to a half of the ID's
+  frames (a copied counter: +1/0, a sender one step behind: -1/+2, two interleaved sequences). Counted over the
+  ID's last frames (exponentially weighted per frame, over the frames of one window at the DBC rate: 100), the
+  input is flagged at ``intrusion_interleaved_counters`` of them. A stuck counter and a jump are none, a
+  repeated frame is one, and a babbling ECU repeating each of its frames tens of times (firmware_sim's
+  4 kHz flood: 40) shows one per run of repeats.
+- **foreign output**: a frame on an output ID (EST_*): this process never receives its own frames.
+
+While an input's rate or interleave flag stands, its frames are checked (counted, their counters tracked) but not
+used (INTRUSION_FRAMES), so the input times out and the outputs that need it hold with VALID = 0.
 
 A queued frame carries the bits :data:`EXTENDED`, :data:`FD`, :data:`ERROR`, :data:`REMOTE` in its flags (what
 ``Estimator.handle_frame`` sets and ``Estimator.queue_frames`` takes). The checks read the codec's decode tables
@@ -8,13 +30,14 @@ and the event counters (``CNT``) in a :class:`Tracking`. Times are in seconds on
 """
 from __future__ import annotations
 
+import math
 from collections import namedtuple
 from enum import IntEnum, unique
 
 import numpy as np
 from numba import njit
 
-from estimator.codec import MSG, NO_SLOT, SIG, Codec, decode_values, e2e_crc
+from estimator.codec import MAX_SIGNALS, MSG, NO_SLOT, SIG, Codec, decode_values, e2e_crc
 from estimator.config import Config
 from estimator.kernels.slots import FIRST_OK_SLOT, INPUT_MESSAGES
 
@@ -57,6 +80,10 @@ class CNT(IntEnum):
     ACCEPTED_FRAMES = 14
     CLOCK_JUMPS = 15  # cycles whose time went backwards
     LOST_FRAMES = 16  # frames never received, inferred from counter steps within MaxDeltaCounter (accepted)
+    INTRUSION_FRAMES = 17  # frames on a flagged input ID, not used (rate or counter-interleave flag)
+    FOREIGN_OUTPUT_FRAMES = 18  # frames received on an output ID (another sender on the estimator's IDs)
+    RATE_DETECTIONS = 19  # frames at which an input's rate was at or above its limit (raising or holding the flag)
+    INTERLEAVE_DETECTIONS = 20  # frames at which an input's interleaved counters reached their limit
 
 
 N_COUNTERS = len(CNT)
@@ -71,6 +98,11 @@ class TRK(IntEnum):
     LAST_COUNTER = 2  # [-] last counter seen with a valid CRC (-1: resync)
     BAD_RUN = 3  # [-] consecutive rejected frames (saturates at the invalid limit)
     SKIPPED = 4  # [-] frames rejected before the counter check (FD, DLC, CRC) since the last counter seen
+    PREVIOUS_COUNTER = 5  # [-] the counter seen before LAST_COUNTER (-1: none since the last resync)
+    RATE = 6  # [1/s] exponentially weighted frame rate of the ID (every frame on it)
+    RATE_T = 7  # [s] time of the last frame counted in RATE
+    INTERLEAVES = 8  # [-] interleaved counters among the ID's last frames (exponentially weighted per frame)
+    FLAGGED_UNTIL = 9  # [s] the intrusion flag (rate or interleave) stands until then
 
 
 # The received frames of one cycle or one log: t [s] float64[n], ids, dlcs [byte], flags (FLAG bits) int64[n],
@@ -78,21 +110,44 @@ class TRK(IntEnum):
 Frames = namedtuple("Frames", "t ids dlcs flags data")
 # What the checks read: the codec's decode tables (id_to_input, dec_msg, dec_sig, dec_scale, crc_table), the
 # E2E Profile 2 DataIDList data_ids int64[n_inputs, 16] and max_delta_counter [-], the timeouts [s] per input,
-# and bad_limit [-] (consecutive rejected frames that mark an input invalid).
+# bad_limit [-] (consecutive rejected frames that mark an input invalid), and the intrusion checks' output_ids
+# int64[n_out], rate_limits [1/s] (inf: off), windows [s] and window_frames [-] (the frames of a window at the
+# DBC rate) float64[n_inputs], interleave_limit [-] (inf: off) and hold [s].
 InputLayout = namedtuple("InputLayout", "id_to_input dec_msg dec_sig dec_scale crc_table data_ids max_delta_counter "
-                                        "timeouts bad_limit")
-# What the checks write besides the IN array: track float64[n_inputs, len(TRK)], counters int64[N_COUNTERS], and
-# the decode scratch values [SI] / in_range [0/1] float64[MAX_SIGNALS].
-Tracking = namedtuple("Tracking", "track counters values in_range")
+                                        "timeouts bad_limit output_ids rate_limits windows window_frames "
+                                        "interleave_limit hold")
+# What the checks write besides the IN array: track float64[n_inputs, len(TRK)], counters int64[N_COUNTERS], the
+# decode scratch values [SI] / in_range [0/1] float64[MAX_SIGNALS], and output_flagged_until [s] float64[n_out]
+# (the foreign-output flag of each output ID stands until then).
+Tracking = namedtuple("Tracking", "track counters values in_range output_flagged_until")
 
 
-def new_track(n_inputs: int) -> np.ndarray:
-    """float64[n_inputs, len(TRK)] before any frame: never received, counters to resync."""
+def new_tracking(n_inputs: int, n_outputs: int) -> Tracking:
+    """The Tracking before any frame: inputs never received, counters to resync, no intrusion flag."""
     track = np.zeros((n_inputs, len(TRK)))
-    track[:, TRK.LAST_GOOD_T] = -np.inf
-    track[:, TRK.LAST_RX_T] = -np.inf
+    for column in (TRK.LAST_GOOD_T, TRK.LAST_RX_T, TRK.RATE_T, TRK.FLAGGED_UNTIL):
+        track[:, column] = -np.inf
     track[:, TRK.LAST_COUNTER] = -1.0
-    return track
+    track[:, TRK.PREVIOUS_COUNTER] = -1.0
+    return Tracking(track=track, counters=np.zeros(N_COUNTERS, dtype=np.int64), values=np.zeros(MAX_SIGNALS),
+                    in_range=np.zeros(MAX_SIGNALS), output_flagged_until=np.full(n_outputs, -np.inf))
+
+
+def input_layout(config: Config, codec: Codec) -> InputLayout:
+    """The InputLayout of a configuration and codec. The intrusion windows are [estimator] intrusion_window_s but
+    at least 10 DBC cycle times of the message; a check switched off (0) gets an infinite limit."""
+    est = config.estimator
+    cycle_s = codec.input_cycle_s
+    rate_limits = est.intrusion_rate_factor / cycle_s if est.intrusion_rate_factor else np.full(len(cycle_s), np.inf)
+    windows = np.maximum(est.intrusion_window_s, 10.0 * cycle_s)
+    return InputLayout(
+        id_to_input=codec.id_to_input, dec_msg=codec.dec_msg, dec_sig=codec.dec_sig, dec_scale=codec.dec_scale,
+        crc_table=codec.crc_table, data_ids=e2e_data_ids(config, codec),
+        max_delta_counter=int(config.can.e2e_max_delta_counter), timeouts=codec.timeouts_s(est.timeout_factor),
+        bad_limit=float(est.bad_frames_to_invalid), output_ids=np.array(codec.output_ids, dtype=np.int64),
+        rate_limits=rate_limits, windows=windows, window_frames=windows / cycle_s,
+        interleave_limit=float(est.intrusion_interleaved_counters) if est.intrusion_interleaved_counters else np.inf,
+        hold=float(est.intrusion_hold_s))
 
 
 def e2e_data_ids(config: Config, codec: Codec) -> np.ndarray:
@@ -123,6 +178,40 @@ def _reject_unread(m, reason, track, counters, bad_limit):
 
 
 @njit(cache=True)
+def _count_rate(m, tf, layout, track, counters):
+    """One frame on input m's ID at tf [s] into its rate [1/s]; flags the input at the rate limit."""
+    window = layout.windows[m]
+    since = max(tf - track[m, TRK.RATE_T], 0.0)  # a frame stamped before the last one (clock step): no decay
+    rate = track[m, TRK.RATE] * math.exp(-since / window) + 1.0 / window
+    track[m, TRK.RATE] = rate
+    track[m, TRK.RATE_T] = tf
+    if rate >= layout.rate_limits[m]:
+        track[m, TRK.FLAGGED_UNTIL] = tf + layout.hold
+        counters[CNT.RATE_DETECTIONS] += 1
+
+
+@njit(cache=True)
+def _count_interleave(m, tf, interleaved, layout, track, counters):
+    """One CRC-valid frame on input m at tf [s] into its count of interleaved counters (interleaved: 1 or 0),
+    weighted over its last window_frames frames; flags the input at the limit."""
+    interleaves = track[m, TRK.INTERLEAVES] * (1.0 - 1.0 / layout.window_frames[m]) + interleaved
+    track[m, TRK.INTERLEAVES] = interleaves
+    if interleaved and interleaves >= layout.interleave_limit:
+        track[m, TRK.FLAGGED_UNTIL] = tf + layout.hold
+        counters[CNT.INTERLEAVE_DETECTIONS] += 1
+
+
+@njit(cache=True)
+def _flag_foreign_output(ident, tf, layout, tracking):
+    """True (and that output's flag raised until tf + hold [s]) when ident is one of the output IDs."""
+    for k in range(layout.output_ids.shape[0]):
+        if layout.output_ids[k] == ident:
+            tracking.output_flagged_until[k] = tf + layout.hold
+            return True
+    return False
+
+
+@njit(cache=True)
 def check_frames(t, frames, first, end, layout, tracking, inputs):
     """Check and decode the queued frames first .. end-1 into inputs at cycle time t [s] (values of rejected
     frames are never written; a frame stamped after t counts as received at t).
@@ -145,11 +234,16 @@ def check_frames(t, frames, first, end, layout, tracking, inputs):
             continue
         if (flags & (FLAG.EXTENDED | FLAG.REMOTE)) or ident < 0 or ident >= id_to_input.shape[0] \
                 or id_to_input[ident] < 0:
-            counters[CNT.UNKNOWN_FRAMES] += 1
+            if not flags & (FLAG.EXTENDED | FLAG.REMOTE) and _flag_foreign_output(ident, min(frames.t[i], t), layout,
+                                                                                  tracking):
+                counters[CNT.FOREIGN_OUTPUT_FRAMES] += 1
+            else:
+                counters[CNT.UNKNOWN_FRAMES] += 1
             continue
         m = id_to_input[ident]
         tf = min(frames.t[i], t)
         data = frames.data[i]
+        _count_rate(m, tf, layout, track, counters)
         if flags & FLAG.FD:
             _reject_unread(m, CNT.FD_FRAMES, track, counters, bad_limit)
             continue
@@ -170,9 +264,21 @@ def check_frames(t, frames, first, end, layout, tracking, inputs):
             unexplained = (delta - int(track[m, TRK.SKIPPED])) % COUNTER_MODULO  # 1: the very next frame
             expected_ok = delta != 0 and 1 <= unexplained <= max_delta_counter
             lost = unexplained - 1
+            # interleaved: no plausible step from the previous counter (0 or beyond MaxDeltaCounter, not just
+            # unreadable frames between) but a step of 1 .. MaxDeltaCounter from the one two frames back
+            delta_two_back = (counter - int(track[m, TRK.PREVIOUS_COUNTER])) % COUNTER_MODULO
+            interleaved = (not expected_ok and not 1 <= delta <= max_delta_counter
+                           and track[m, TRK.PREVIOUS_COUNTER] >= 0.0 and 1 <= delta_two_back <= max_delta_counter)
+            _count_interleave(m, tf, 1.0 if interleaved else 0.0, layout, track, counters)
+            track[m, TRK.PREVIOUS_COUNTER] = track[m, TRK.LAST_COUNTER]
+        else:
+            track[m, TRK.PREVIOUS_COUNTER] = -1.0
         track[m, TRK.LAST_COUNTER] = counter
         track[m, TRK.LAST_RX_T] = tf
         track[m, TRK.SKIPPED] = 0.0
+        if tf < track[m, TRK.FLAGGED_UNTIL]:
+            counters[CNT.INTRUSION_FRAMES] += 1
+            continue
         if not expected_ok:
             _reject(m, CNT.COUNTER_ERRORS, track, counters, bad_limit)
             continue
@@ -202,7 +308,8 @@ def check_frames(t, frames, first, end, layout, tracking, inputs):
 @njit(cache=True)
 def restart_ages(t, last_t, layout, tracking):
     """The clock stepped back from last_t to t [s]: a message fresh at last_t counts as received at t, any other
-    as never received, and every counter resyncs on its next frame."""
+    as never received, and every counter resyncs on its next frame. The intrusion measures go on from t, and a
+    standing flag stands for at most hold [s] more."""
     track = tracking.track
     for m in range(track.shape[0]):
         if last_t - track[m, TRK.LAST_GOOD_T] <= layout.timeouts[m]:
@@ -210,6 +317,11 @@ def restart_ages(t, last_t, layout, tracking):
         else:
             track[m, TRK.LAST_GOOD_T] = -np.inf
         track[m, TRK.LAST_RX_T] = -np.inf
+        track[m, TRK.RATE_T] = min(track[m, TRK.RATE_T], t)
+        track[m, TRK.FLAGGED_UNTIL] = min(track[m, TRK.FLAGGED_UNTIL], t + layout.hold)
+    flagged_until = tracking.output_flagged_until
+    for k in range(flagged_until.shape[0]):
+        flagged_until[k] = min(flagged_until[k], t + layout.hold)
 
 
 @njit(cache=True)
@@ -229,3 +341,19 @@ def input_validity(t, layout, tracking, inputs):
             invalid_mask |= 1 << m
         inputs[FIRST_OK_SLOT + m] = 1.0 if fresh and not invalid else 0.0
     return timeout_mask, invalid_mask
+
+
+@njit(cache=True)
+def intrusion_masks(t, tracking):
+    """(input mask: bit m while input m's rate or interleave flag stands, output mask: bit k while output k's
+    foreign-frame flag stands) at cycle time t [s]."""
+    track, output_flagged_until = tracking.track, tracking.output_flagged_until
+    input_mask = 0
+    for m in range(track.shape[0]):
+        if t < track[m, TRK.FLAGGED_UNTIL]:
+            input_mask |= 1 << m
+    output_mask = 0
+    for k in range(output_flagged_until.shape[0]):
+        if t < output_flagged_until[k]:
+            output_mask |= 1 << k
+    return input_mask, output_mask

@@ -91,7 +91,8 @@ def test_diag_from_the_kernel_outputs_equals_cantools_encode(front, rear):
         outputs[OUT.FRONT_SOURCE], outputs[OUT.REAR_SOURCE], outputs[OUT.HUB_FAULTS] = front, rear, mask
         ours = _encode_from_outputs("EST_DIAG", outputs, counter)
         values = {"CHECKSUM": 0, "COUNTER": counter, "FRONT_FORCE_SOURCE": int(front), "REAR_FORCE_SOURCE": int(rear),
-                  **{f"HUB_FAULT_{w}": mask >> i & 1 for i, w in enumerate(WHEELS)}}
+                  **{f"HUB_FAULT_{w}": mask >> i & 1 for i, w in enumerate(WHEELS)},
+                  "INTRUSION_MASK": 0, "INTRUSION_OUTPUT_MASK": 0}
         expected = bytearray(message.encode(values))
         expected[0] = compute_profile2_crc(bytes(expected), message.frame_id & 0xFF)
         assert ours == bytes(expected), (mask, ours.hex(), expected.hex())
@@ -108,8 +109,27 @@ def test_diag_signals_have_units_ranges_comments_and_choices():
     assert message.comment
     for signal in message.signals:  # unit "" (cantools reads it as None), as EST_STATUS's flags and enums
         assert not signal.unit and signal.comment and signal.minimum == 0, signal.name
-        if signal.name not in ("CHECKSUM", "COUNTER"):
+        if signal.name.endswith("_MASK"):  # a bit per input or output: the choice names the clean value
+            assert signal.choices == {0: "none"} and signal.maximum == 2 ** signal.length - 1, signal.name
+        elif signal.name not in ("CHECKSUM", "COUNTER"):
             assert signal.choices and set(signal.choices) == set(range(int(signal.maximum) + 1)), signal.name
+
+
+def test_diag_intrusion_masks_from_the_kernel_sources_equal_cantools_encode():
+    """EST_DIAG's INTRUSION_MASK (bit i = input i) and INTRUSION_OUTPUT_MASK (bit k = output k) carry the
+    kernel's masks bit for bit."""
+    from estimator.codec import STATUS
+    message = CODEC.estimator_db.get_message_by_name("EST_DIAG")
+    for input_mask, output_mask in ((0, 0), (1, 0), (0x200, 8), (0x3FF, 15), (0x155, 5)):
+        sources = np.zeros(N_SOURCES)
+        sources[N_OUTPUTS + STATUS.INTRUSION_MASK] = input_mask
+        sources[N_OUTPUTS + STATUS.INTRUSION_OUTPUT_MASK] = output_mask
+        out = np.zeros(8, dtype=np.uint8)
+        held = np.zeros((len(OUTPUT_MESSAGES), MAX_SIGNALS), dtype=np.int64)
+        encode_frame(sources, OUTPUT_MESSAGES.index("EST_DIAG"), CODEC.enc_msg, CODEC.enc_sig, CODEC.enc_scale, 7,
+                     held, CODEC.crc_table, out)
+        decoded = message.decode(out.tobytes(), decode_choices=False)
+        assert (decoded["INTRUSION_MASK"], decoded["INTRUSION_OUTPUT_MASK"]) == (input_mask, output_mask)
 
 
 def test_encode_clamps_to_the_dbc_range_and_never_emits_nan():

@@ -155,3 +155,20 @@ def test_zero_switches_off_where_it_means_off(key):
     out = np.zeros((50, N_OUTPUTS))
     run_batch(params, rows, new_state(params), out)
     assert np.isfinite(out).all()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[estimator]\nintrusion_rate_factor = 1.0\n", "[estimator] intrusion_rate_factor: expected 0 (off) or > 1, got 1.0"),
+    ("[estimator]\nintrusion_rate_factor = -2.0\n", "[estimator] intrusion_rate_factor: expected a number >= 0"),
+    ("[estimator]\nintrusion_window_s = 0.0\n", "[estimator] intrusion_window_s: expected a number > 0, got 0.0"),
+    ("[estimator]\nintrusion_hold_s = -1.0\n", "[estimator] intrusion_hold_s: expected a number > 0, got -1.0"),
+    ("[estimator]\nintrusion_interleaved_counters = -1\n",
+     "[estimator] intrusion_interleaved_counters: expected >= 0 (0 = off), got -1"),
+    ("[estimator]\nintrusion_interleaved_counters = 2.5\n",
+     "[estimator] intrusion_interleaved_counters: expected an integer, got 2.5"),
+])
+def test_intrusion_keys_are_validated(tmp_path, text, message):
+    with pytest.raises(ConfigError) as info:
+        config.load(_write(tmp_path, _vehicle_table() + text))
+    assert message in str(info.value)
+
