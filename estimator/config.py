@@ -79,7 +79,7 @@ class TuningConfig:
     motor_torque_constant_nm_per_a: float = 1.5
     friction_coefficient: float = 1.0
     gravity_mps2: float = 9.81
-    relaxation_length_m: float = 0.4
+    relaxation_length_per_wheel_radius: float = 1.3333333333333333  # sigma_y / r: the lag scales with the tire
     min_speed_mps: float = 3.0
     force_observer_cutoff_rad_s: float = 60.0
     beta_lpf_time_constant_s: float = 0.005
@@ -129,7 +129,6 @@ _TUNING_SLOTS: dict[str, P] = {
     "motor_torque_constant_nm_per_a": P.MOTOR_TORQUE_CONSTANT,
     "friction_coefficient": P.FRICTION_COEFFICIENT,
     "gravity_mps2": P.GRAVITY,
-    "relaxation_length_m": P.RELAXATION_LENGTH,
     "min_speed_mps": P.MIN_SPEED,
     "force_observer_cutoff_rad_s": P.FORCE_OBSERVER_CUTOFF,
     "beta_lpf_time_constant_s": P.BETA_LPF_TIME_CONSTANT,
@@ -230,6 +229,10 @@ class Config:
             params[slot] = getattr(self.vehicle, key)
         for key, slot in _TUNING_SLOTS.items():
             params[slot] = getattr(self.tuning, key)
+        # sigma_y of (23)/(24) scales with the tire's size (0.4 m on a 0.30 m wheel): measured on firmware_sim's
+        # heavy car (sigma_y 0.5 m, r 0.35 m), 0.4 m gave C_r +4.0 % and beta 0.089 deg at 60 km/h, 0.467 m 3.4 %
+        # and 0.063 deg
+        params[P.RELAXATION_LENGTH] = self.tuning.relaxation_length_per_wheel_radius * self.vehicle.wheel_radius_m
         return params
 
 

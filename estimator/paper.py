@@ -62,7 +62,8 @@ def vehicle_config(cfg, vehicle: str | None):
     with open(default_vehicle_path(vehicle), "rb") as handle:
         doc = tomllib.load(handle)
     cfg = cfg.with_values("vehicle", **doc["vehicle"])
-    return cfg.with_values("tuning", relaxation_length_m=doc["tire"]["relaxation_length_m"],
+    sigma_per_radius = doc["tire"]["relaxation_length_m"] / doc["vehicle"]["wheel_radius_m"]
+    return cfg.with_values("tuning", relaxation_length_per_wheel_radius=sigma_per_radius,
                            motor_torque_constant_nm_per_a=doc["chassis"]["motor_torque_constant_nm_per_a"])
 
 
