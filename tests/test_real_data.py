@@ -38,18 +38,24 @@ def _assert_beats_beta_zero(report):
         assert not report[axle]["touches_clamp"], (axle, report[axle])
 
 
+NO_HUBS_TARGETS = {"all": 0.60, "<4": 0.20, ">8": 1.0}  # [deg] issue 11's beta RMSE targets on the real run
+
+
 @pytest.mark.parametrize("map_name", ["stanford_map.toml", "stanford_map_nohubs.toml"],
                          ids=["virtual-hub-forces", "no-hub-sensors"])
 def test_real_run(car, map_name):
     """The issue targets met on this half, with the virtual hub forces (issue 10) and without hubs (issue 11):
-    max |e| <= 3 deg, valid >= 80 %, C off its clamps, and without hubs |a_y| < 4 <= 0.20 deg (the virtual
-    hubs, built from the INS's yaw acceleration, disagree with the gyro's often enough to be flagged)."""
+    |a_y| < 4 <= 0.20 deg, max |e| <= 3 deg, valid >= 80 %, C off its clamps; without hubs every beta target
+    of issue 11 (0.60 overall, 1.0 at |a_y| > 8)."""
     report = replay(map_name, car)
     _assert_beats_beta_zero(report)
-    beta = report["beta"]
+    beta, bands = report["beta"], report["beta_bands_lat_accel_mps2"]
     assert beta["rmse_deg"] < AUTHORS_KF_RMSE, beta
-    if map_name == "stanford_map_nohubs.toml":  # with virtual hubs the hub check flags ~8 % of the cycles
-        assert report["beta_bands_lat_accel_mps2"]["<4"]["rmse_deg"] <= 0.20, report["beta_bands_lat_accel_mps2"]
+    assert bands["<4"]["rmse_deg"] <= 0.20, bands
+    if map_name == "stanford_map_nohubs.toml":
+        for band, limit in NO_HUBS_TARGETS.items():
+            got = beta if band == "all" else bands[band]
+            assert got["rmse_deg"] <= limit, (band, got)
     assert beta["max_abs_deg"] <= 3.0, beta
     assert beta["valid_fraction"] >= 0.80, beta
 
