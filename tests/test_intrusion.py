@@ -129,3 +129,10 @@ def test_a_frame_on_an_output_id_is_flagged_and_cleared(output):
     assert records[-1].status["foreign_output_frames"] == len(range(WARM, ATTACK.stop, 10))
     assert f"intrusion={output}" in summaries[WARM + 150].split()
     assert "intrusion=none" in summaries[CYCLES - 1].split()
+
+
+def test_the_daemons_link_lets_the_output_ids_through():
+    """`estimator run` builds its link with the EST_* IDs beside the inputs, so check (c) sees foreign frames."""
+    from estimator.commands.run import build_link
+    link = build_link(config.Config().with_values("can", interface="virtual", channel="intrusion-run"), CODEC)
+    assert set(link.passed_ids) == set(CODEC.input_ids) | set(CODEC.output_ids)

@@ -50,6 +50,13 @@ def vehicle_line(cfg: config_module.Config, source: str | None) -> str:
             f"{v.wheel_radius_m:g}, wheel_inertia_kgm2 {v.wheel_inertia_kgm2:g}, steering_ratio {v.steering_ratio:g}")
 
 
+def build_link(cfg, codec) -> CanLink:
+    """The daemon's link: the input IDs, and the EST_* IDs too (a frame on them that this process did not send
+    is an intrusion, issue 12)."""
+    return CanLink(cfg.can.interface, cfg.can.channel, codec.input_ids, monitor_ids=codec.output_ids,
+                   bitrate=cfg.can.bitrate)
+
+
 def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     install_stop_handlers(stop)  # before the slow start-up, so an early SIGTERM still exits cleanly
@@ -66,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
                               learned.rear_variance, inflation=cfg.estimator.prior_variance_inflation)
     else:
         log.info("no state_file and no $STATE_DIRECTORY: learned stiffness is not persisted")
-    link = CanLink(cfg.can.interface, cfg.can.channel, codec.input_ids, bitrate=cfg.can.bitrate)
+    link = build_link(cfg, codec)
     try:
         link.open(required=True)
     except BusError as exc:
