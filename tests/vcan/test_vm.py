@@ -14,7 +14,7 @@ import pytest
 
 import vmkit
 
-VM_TIMEOUT_S = 1500  # boot ~30 s + the vcan tests under TCG emulation (~10x slower than the host)
+VM_TIMEOUT_S = 3600  # boot ~30 s + the vcan tests under TCG emulation (~10x slower than the host, ~30x loaded)
 VM_LOCK = Path("/tmp/estimator-vcan-vm.lock")  # one VM at a time on this machine
 WARM_UP = ("from estimator import config; from estimator.core import Estimator; "
            "Estimator(config.default()).run_cycle(0.0)")
@@ -38,6 +38,11 @@ def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
                  "PYTHONUNBUFFERED": "1", "HOME": str(tmp_path)}
     if os.environ.get("PYTHONPATH"):
         guest_env["PYTHONPATH"] = os.environ["PYTHONPATH"]
+    shared = ["--rwdir", str(vmkit.ROOT), "--rwdir", str(tmp_path)]
+    if os.environ.get("NUMBA_CACHE_DIR"):  # the cache the warm-up just filled, writable in the guest too
+        guest_env["NUMBA_CACHE_DIR"] = os.environ["NUMBA_CACHE_DIR"]
+        Path(guest_env["NUMBA_CACHE_DIR"]).mkdir(parents=True, exist_ok=True)
+        shared += ["--rwdir", guest_env["NUMBA_CACHE_DIR"]]
     inner = " && ".join([
         "modprobe vcan",
         f"ip link add dev {vmkit.CHANNEL} type vcan",
@@ -50,7 +55,7 @@ def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
     ])
     vng_dir = str(Path(vcan_access.vng).parent)  # vng runs virtme-run from PATH
     command = [vcan_access.vng, "--disable-kvm", "--run", vcan_access.kernel, "--memory", "2G", "--cpus", "2",
-               "--rwdir", str(vmkit.ROOT), "--rwdir", str(tmp_path), "--exec", inner]
+               *shared, "--exec", inner]
     VM_LOCK.touch(exist_ok=True)
     with VM_LOCK.open() as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)

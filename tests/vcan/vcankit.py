@@ -24,7 +24,8 @@ STIFFNESS_ID, SIDESLIP_ID, STATUS_ID, DIAG_ID = OUTPUT_IDS
 LOG = ROOT / "tests" / "data" / "lane_change_90.log"
 TRUTH = ROOT / "tests" / "data" / "lane_change_90.truth.csv"
 RATE_HZ = 25.0  # headroom for the emulated VM (a 100 Hz cycle there takes longer than 10 ms)
-START_TIMEOUT_S = 300.0  # import + kernel load of the daemon, ~30 s under TCG emulation, more on a loaded host
+# import + kernel load of the daemon: ~30 s under TCG emulation, ~6 min when the host is loaded (load 5 on 2 cores)
+START_TIMEOUT_S = 900.0
 _names = itertools.count()
 _LINE = re.compile(r"^\((\d+\.\d+)\)\s+\S+\s+([0-9A-Fa-f]{3})#([0-9A-Fa-f]*)")
 
