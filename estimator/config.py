@@ -65,7 +65,7 @@ class EstimatorConfig:
     # input-intrusion checks (estimator/ingest.py); a flagged input's frames are not used while the flag stands
     # an input ID arriving at >= this x its DBC rate (1.5: a second sender at the same rate) is flagged; 0 = off,
     # the default: a babbling ECU or a flood of valid frames on an input ID is then handled as before
-    intrusion_rate_factor: float = 0.0
+    intrusion_rate_factor: float = 1.5
     intrusion_window_s: float = 1.0  # [s] window of the rate and interleave measures (>= 10 cycle times)
     # interleaved counters (a second sender) among an input's last window / cycle-time frames that flag it; 0 = off
     intrusion_interleaved_counters: int = 10

@@ -315,7 +315,9 @@ def test_ten_times_flood_keeps_one_output_per_cycle(link, cfg):
             out.extend(_clean(car, frames))
         out.extend(can.Message(arbitration_id=0x600 + i, data=bytes(8), is_extended_id=False) for i in range(50))
         return out
-    records = _car_with(flood, cfg=cfg).run(100)
+    # the rate check (on by default) flags exactly this 10x sender and stops using it (tests/test_intrusion.py);
+    # here it is off, to see the queue carry the flood
+    records = _car_with(flood, cfg=cfg.with_values("estimator", intrusion_rate_factor=0.0)).run(100)
     assert_healthy_outputs(records)
     status = status_of(records[-1])
     assert (status["E2E_ERRORS"], status["TIMEOUT_MASK"], status["INVALID_MASK"]) == (0, 0, 0)
@@ -397,9 +399,12 @@ def test_firmware_sim_scripted_faults_show_in_the_status_bits(link):
     assert masks(3.58)[1] == bit("MOTOR_RR")  # wrong DLC 3.5-3.6 s
     assert masks(3.7) == (0, 0)
     assert masks(5.03)[1] == bit("MOTOR_FL")  # babbling MOTOR_FL 5.0-5.05 s repeats its counter
-    assert masks(5.2) == (0, 0)
+    # ... at 40x its DBC rate: the rate check flags it as a second sender and leaves it unused (so it times out)
+    # until its 1 s rate window has forgotten the burst and the 1 s hold has passed, beyond this log's end
+    assert masks(5.2) == (bit("MOTOR_FL"), bit("MOTOR_FL"))
+    assert records[-1].status["rate_detections"] > 0
     assert records[-1].status["crc_errors"] == 20 and records[-1].status["dlc_errors"] == 10
-    assert masks(result.truth["t"][-1] - 0.05) == (0, 0)
+    assert masks(result.truth["t"][-1] - 0.05) == (bit("MOTOR_FL"), bit("MOTOR_FL"))  # every other input clear
 
 
 @pytest.mark.parametrize("mode", ["paper", "coupled", "robust"])

@@ -17,7 +17,7 @@ from estimator.kernels.slots import N_INPUTS
 from framekit import ID, INPUT_NAMES, InputFrames, cornering_values
 
 PAPER = config.default().with_mode("paper")
-RATE_CHECKED = PAPER.with_values("estimator", intrusion_rate_factor=1.5)  # the rate check is off by default
+RATE_CHECKED = PAPER.with_values("estimator", intrusion_rate_factor=1.5)  # the default, said explicitly
 
 
 def _traffic(cycles: int):
@@ -247,7 +247,7 @@ def test_a_frame_on_an_output_id_flags_that_output_for_the_hold():
 
 
 def test_an_intrusion_check_set_to_zero_is_off():
-    no_rate = Ingest(PAPER)  # the default: intrusion_rate_factor = 0
+    no_rate = Ingest(PAPER.with_values("estimator", intrusion_rate_factor=0.0))
     records = no_rate.run(_sender(no_rate, 300.0, 2.0), 2.0)
     assert _flagged(records, STEERING) == [] and no_rate.count("ACCEPTED_FRAMES") == 600
     no_interleave = Ingest(RATE_CHECKED.with_values("estimator", intrusion_interleaved_counters=0))

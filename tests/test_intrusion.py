@@ -16,7 +16,7 @@ from loopkit import VirtualCar, assert_healthy_outputs, bit, messages, status_of
 
 CODEC = load_codec()
 PAPER = config.default().with_mode("paper")  # every output needs the steering: a lost STEERING shows on all
-RATE_CHECKED = PAPER.with_values("estimator", intrusion_rate_factor=1.5)  # the rate check is off by default
+RATE_CHECKED = PAPER.with_values("estimator", intrusion_rate_factor=1.5)  # the default, said explicitly
 WARM = 150  # cycles of clean cornering first (all outputs valid by then)
 ATTACK = range(WARM, WARM + 200)  # 2 s of attack
 CYCLES = WARM + 200 + 250  # and 2.5 s after it
