@@ -81,8 +81,7 @@ _ST_PLANAR_ACCEL = _ST_REAR_NOISE_VAR + 1  # [m/s^2] low-passed horizontal accel
 _ST_GRIP_USED = _ST_PLANAR_ACCEL + 1  # [-] the friction the car has shown it has: decaying max of that / g
 _ST_LIMIT_NIS = _ST_GRIP_USED + 1  # [-] windowed (nu^2 - H P H^T) / R of the rows mostly inflated near the limit
 _ST_LIMIT_SCALE = _ST_LIMIT_NIS + 1  # [-] lambda of the inflation 1 + lambda (u / u_0)^4, matched to that ratio
-_ST_LAST_EXCESS = _ST_LIMIT_SCALE + 1  # [-] the last scalar row's (nu^2 - H P H^T) / R: > 1 if R is too small
-_ST_END = _ST_LAST_EXCESS + 1
+_ST_END = _ST_LIMIT_SCALE + 1
 # scratch (contents do not matter between cycles)
 _W_A = _ST_END  # [N_X * (N_X + 1)] matrix to triangularise
 _W_SYX = _W_A + N_X * (N_X + 1)  # [N_X] divided differences of one scalar g (48)
@@ -149,19 +148,19 @@ def _axle_stiffness(log_stiffness, load_sensitivity, load_transfer2):
 
 
 @njit(cache=True)
-def _magic_shape(x):
-    """F / F_peak of the magic formula at x = 2 C alpha / F_peak >= 0, slope 1 at 0 [-]."""
+def _magic_angle(x):
+    """The magic formula's angle B atan(z - E (z - atan z)), z = x / B, at x = 2 C alpha / F_peak >= 0 [rad];
+    F / F_peak is its sine (slope 1 at 0)."""
     z = x / TIRE_SHAPE
-    return math.sin(TIRE_SHAPE * math.atan(z - TIRE_CURVATURE * (z - math.atan(z))))
+    return TIRE_SHAPE * math.atan(z - TIRE_CURVATURE * (z - math.atan(z)))
 
 
 def _magic_peak_x():
-    """x of the magic formula's peak (B atan(...) = pi / 2), by bisection [-]."""
+    """x of the magic formula's peak (its angle = pi / 2), by bisection at import (plain Python) [-]."""
     low, high = 0.0, 100.0
     for _ in range(100):
         mid = 0.5 * (low + high)
-        z = mid / TIRE_SHAPE
-        if TIRE_SHAPE * math.atan(z - TIRE_CURVATURE * (z - math.atan(z))) < 0.5 * math.pi:
+        if _magic_angle.py_func(mid) < 0.5 * math.pi:
             low = mid
         else:
             high = mid
@@ -187,7 +186,7 @@ def _tire_curve(stiffness, slip, curvature, axle_load):
         return linear
     peak = axle_load * math.sqrt(CUBIC_PEAK_SHARE / curvature)
     x = min(abs(linear) / peak, TIRE_SHAPE_PEAK_X)
-    return math.copysign(peak * _magic_shape(x), linear)
+    return math.copysign(peak * math.sin(_magic_angle(x)), linear)
 
 
 @njit(cache=True)
@@ -612,18 +611,18 @@ def _utilisation_inflation(params, state, utilisation):
 
 
 @njit(cache=True)
-def _match_limit_inflation(state, inflation, dt):
+def _match_limit_inflation(state, excess, inflation, dt):
     """Covariance matching of the tire model's error near the friction limit (lambda of the inflation).
 
-    A row whose variance R is mostly the inflation (std inflated > 2x) feeds its (nu^2 - H P H^T) / R, 1 when R
-    is right, into a windowed mean; lambda moves by that mean's log, so the near-limit rows come out consistent
+    A row whose variance R is mostly the inflation (std inflated > 2x) feeds its excess (nu^2 - H P H^T) / R, 1
+    when R is right, into a windowed mean; lambda moves by that mean's log, so the near-limit rows come out consistent
     instead of as the configured exponent guessed (measured: both firmware_sim and the real run gave ~0.15).
     """
     if inflation <= 2.0:
         return
     r0 = ROBUST_STATE_OFFSET
     share = min(dt / LIMIT_NIS_WINDOW, 1.0)
-    state[r0 + _ST_LIMIT_NIS] += share * (state[r0 + _ST_LAST_EXCESS] - state[r0 + _ST_LIMIT_NIS])
+    state[r0 + _ST_LIMIT_NIS] += share * (excess - state[r0 + _ST_LIMIT_NIS])
     scale = state[r0 + _ST_LIMIT_SCALE] * math.exp(share * math.log(max(state[r0 + _ST_LIMIT_NIS], 1.0e-3)))
     state[r0 + _ST_LIMIT_SCALE] = min(max(scale, LIMIT_SCALE_MIN), LIMIT_SCALE_MAX)
 
@@ -705,8 +704,8 @@ def _measurements(params, inputs, outputs, state, gyro, fy_front, fy_rear, front
 @njit(cache=True)
 def _inflated_update(params, state, which, measured, std, inflation, learn_front, learn_rear, dt):
     """One force / a_y row with its std x the near-limit inflation, then lambda's matching; returns its NIS."""
-    nis = _scalar_update(params, state, which, measured, std * inflation, learn_front, learn_rear)
-    _match_limit_inflation(state, inflation, dt)
+    nis, excess = _scalar_update(params, state, which, measured, std * inflation, learn_front, learn_rear)
+    _match_limit_inflation(state, excess, inflation, dt)
     return nis
 
 
@@ -772,8 +771,8 @@ def _scalar_update(params, state, which, measured, std, update_front_stiffness, 
     for i in range(N_X):
         for j in range(N_X):
             state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
-    state[r0 + _ST_LAST_EXCESS] = (innovation * innovation - (innovation_var - std * std)) / (std * std)
-    return innovation * innovation / innovation_var
+    nu2 = innovation * innovation
+    return nu2 / innovation_var, (nu2 - (innovation_var - std * std)) / (std * std)
 
 
 @njit(cache=True)

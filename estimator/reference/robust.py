@@ -109,7 +109,6 @@ class RobustReference:
         self.prev_hubs = [None, None]  # summed hub forces of the previous cycle per axle, None if not used
         self.limit_nis = 1.0  # [-] windowed (nu^2 - H P H^T) / R of the rows mostly inflated near the limit
         self.limit_scale = 1.0  # [-] lambda of the inflation 1 + lambda (u / u_0)^4, matched to that ratio
-        self.last_excess = 0.0  # [-] the last scalar row's (nu^2 - H P H^T) / R
 
     # ---- model
     def axle_forces(self, x) -> np.ndarray:
@@ -263,12 +262,12 @@ class RobustReference:
     def _utilisation_inflation(self, use):
         return 1.0 + self.limit_scale * (use / self.p[P.ROBUST_FRICTION_UTILISATION]) ** 4  # (25), lambda'd
 
-    def _match_limit_inflation(self, inflation, dt):
-        """Move lambda by the log of the windowed excess ratio of the rows whose std is inflated > 2x."""
+    def _match_limit_inflation(self, excess, inflation, dt):
+        """Move lambda by the log of the windowed excess ratio (nu^2 - H P H^T) / R of the rows inflated > 2x."""
         if inflation <= 2.0:
             return
         share = min(dt / LIMIT_NIS_WINDOW, 1.0)
-        self.limit_nis += share * (self.last_excess - self.limit_nis)
+        self.limit_nis += share * (excess - self.limit_nis)
         scale = self.limit_scale * math.exp(share * math.log(max(self.limit_nis, 1.0e-3)))
         self.limit_scale = min(max(scale, LIMIT_SCALE_MIN), LIMIT_SCALE_MAX)
 
@@ -295,7 +294,7 @@ class RobustReference:
         return math.hypot(self.lat_noise(), p[P.ROBUST_R_FORCE_REL] * abs(predicted)), self._utilisation_inflation(use)
 
     def _scalar_update(self, row, measured, std, gate_front, gate_rear):
-        """(46)-(50), (34), (35), (40) for one row of g, gated gain; returns nu^2 / P_y."""
+        """(46)-(50), (34), (35), (40) for one row of g, gated gain; returns nu^2 / P_y and (nu^2 - H P H^T) / R."""
         nu = measured - self.g(self.x)[row]  # (46)
         syx = np.array([(self.g(self.x + H * self.s[:, j])[row] - self.g(self.x - H * self.s[:, j])[row]) / (2.0 * H)
                         for j in range(N)])  # (48), a row vector
@@ -310,8 +309,13 @@ class RobustReference:
             k[LOAD_SENS] = 0.0
         self.x = self.x + k * nu  # (34)
         self.s = tria(np.hstack([self.s - np.outer(k, syx), std * k[:, np.newaxis]]))  # (40), Joseph form
-        self.last_excess = (nu ** 2 - (py - std ** 2)) / std ** 2  # > 1 if R = std^2 is too small
-        return nu ** 2 / py
+        return nu ** 2 / py, (nu ** 2 - (py - std ** 2)) / std ** 2  # the second > 1 if R = std^2 is too small
+
+    def _inflated_update(self, row, measured, std, inflation, gate_front, gate_rear, dt):
+        """One force / a_y row with std x its near-limit inflation, then lambda's matching; returns its NIS."""
+        nis, excess = self._scalar_update(row, measured, std * inflation, gate_front, gate_rear)
+        self._match_limit_inflation(excess, inflation, dt)
+        return nis
 
     def _correct(self, inputs, outputs, gyro, fy, sources, gate_front, gate_rear, dt):
         p = self.p
@@ -320,12 +324,10 @@ class RobustReference:
         for axle in (FRONT, REAR):
             if sources[axle] == HUBS:
                 std, inflation = self._force_std(inputs, outputs, axle, self.g(self.x)[1 + axle])
-                nis.append(self._scalar_update(1 + axle, fy[axle], std * inflation, gate_front, gate_rear))
-                self._match_limit_inflation(inflation, dt)
+                nis.append(self._inflated_update(1 + axle, fy[axle], std, inflation, gate_front, gate_rear, dt))
         if MODEL in sources:
             std, inflation = self._lat_accel_std(outputs, self.g(self.x)[3])
-            nis.append(self._scalar_update(3, inputs[IN.LAT_ACCEL], std * inflation, gate_front, gate_rear))
-            self._match_limit_inflation(inflation, dt)
+            nis.append(self._inflated_update(3, inputs[IN.LAT_ACCEL], std, inflation, gate_front, gate_rear, dt))
         if nis:
             self.nis += min(dt / NIS_WINDOW, 1.0) * (np.mean(nis) - self.nis)
         self.x[LN_CF] = min(max(self.x[LN_CF], math.log(p[P.STIFFNESS_MIN])), math.log(p[P.STIFFNESS_MAX]))
