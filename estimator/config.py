@@ -63,8 +63,8 @@ class EstimatorConfig:
     prior_variance_inflation: float = 4.0  # the filters start from the restored variance x this (never saved so)
     hub_force_sensors: str = "auto"  # auto | required | none: the lateral-force source (kernels/robust.py)
     # input-intrusion checks (estimator/ingest.py); a flagged input's frames are not used while the flag stands
-    # an input ID arriving at >= this x its DBC rate (1.5: a second sender at the same rate) is flagged; 0 = off,
-    # the default: a babbling ECU or a flood of valid frames on an input ID is then handled as before
+    # an input ID arriving at >= this x its DBC rate (1.5: a second sender at the same rate; a babbling ECU or a
+    # flood of valid frames too) is flagged; 0 = off
     intrusion_rate_factor: float = 1.5
     intrusion_window_s: float = 1.0  # [s] window of the rate and interleave measures (>= 10 cycle times)
     # interleaved counters (a second sender) among an input's last window / cycle-time frames that flag it; 0 = off
