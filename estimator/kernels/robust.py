@@ -14,6 +14,7 @@ import math
 
 from numba import njit
 
+from estimator.kernels.dd1 import triangularise
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, ForceSource, HubSensors
 
 
@@ -88,7 +89,7 @@ _W_SYX = _W_A + N_X * (N_X + 1)  # [N_X] divided differences of one scalar g (48
 _W_K = _W_SYX + N_X  # [N_X] gain of one scalar measurement (35)
 _W_FP = _W_K + N_X  # [N_X] f at +h, then f(x_hat)
 _W_FM = _W_FP + N_X  # [N_X] f at -h
-_W_V = _W_FM + N_X  # [N_X + 1] Householder / Givens vector
+_W_V = _W_FM + N_X  # [N_X + 1] Givens vector
 _W_XP = _W_V + N_X + 1  # [N_X] perturbed state
 _W_END = _W_XP + N_X
 assert _W_END <= ROBUST_STATE_SIZE
@@ -99,42 +100,9 @@ _HELD = float(ForceSource.HELD)
 
 
 @njit(cache=True)
-def _triangularise(buf, a0, rows, cols, v0):
-    """Householder: make the rows x cols matrix buf[a0:] (row-major) lower-triangular in place.
-
-    Orthogonal column operations keep A A^T, so afterwards A[:, :rows] is a square root S with S S^T = A A^T
-    (the triangularisation of (43)/(47)); the diagonal is made non-negative. v0 is a scratch vector [cols].
-    """
-    for i in range(rows):
-        norm2 = 0.0
-        for j in range(i, cols):
-            value = buf[a0 + i * cols + j]
-            norm2 += value * value
-        norm = math.sqrt(norm2)
-        if norm == 0.0:
-            continue
-        first = buf[a0 + i * cols + i]
-        alpha = -norm if first >= 0.0 else norm
-        vnorm2 = 0.0
-        for j in range(i, cols):
-            vj = buf[a0 + i * cols + j]
-            if j == i:
-                vj -= alpha
-            buf[v0 + j] = vj
-            vnorm2 += vj * vj
-        if vnorm2 > 0.0:
-            for r in range(i, rows):
-                dot = 0.0
-                for j in range(i, cols):
-                    dot += buf[a0 + r * cols + j] * buf[v0 + j]
-                scale = 2.0 * dot / vnorm2
-                for j in range(i, cols):
-                    buf[a0 + r * cols + j] -= scale * buf[v0 + j]
-        if buf[a0 + i * cols + i] < 0.0:
-            for r in range(i, rows):
-                buf[a0 + r * cols + i] = -buf[a0 + r * cols + i]
-        for j in range(i + 1, cols):
-            buf[a0 + i * cols + j] = 0.0
+def _triangularise(state, a0, cols):
+    """(43)/(40) on the N_X x cols work matrix state[a0:] (row-major): dd1.triangularise on its 2-D view."""
+    triangularise(state[a0:a0 + N_X * cols].reshape((N_X, cols)), N_X, cols)
 
 
 @njit(cache=True)
@@ -399,6 +367,58 @@ def _set_axle_loads(params, inputs, state, front_source, rear_source, excited):
 
 
 @njit(cache=True)
+def _axle_sources(params, inputs, outputs):
+    """ForceSource of the front and rear axle this cycle.
+
+    An axle's hubs are usable while both tires' frames are valid and the force-balance check (kernels/
+    hubcheck.py, run before this in the cycle) flags neither: a flagged sensor teaches the stiffness nothing.
+    """
+    faults = int(outputs[OUT.HUB_FAULTS])
+    front = _force_source(params, inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0
+                          and (faults & 0b0011) == 0)
+    rear = _force_source(params, inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0
+                         and (faults & 0b1100) == 0)
+    return front, rear
+
+
+@njit(cache=True)
+def _track_sensor_noises(state, lat_accel, fy_front, fy_rear, front_source, rear_source, dt):
+    """The IMU a_y's and the summed hub forces' noise, from their own first differences (var(diff) = 2 sigma^2)."""
+    r0 = ROBUST_STATE_OFFSET
+    _track_noise(state, _ST_LAT_NOISE_VAR, lat_accel - state[r0 + _ST_PREV_LAT_ACCEL], dt)
+    if front_source == _HUBS and state[r0 + _ST_PREV_FRONT_HUBS] != NO_FORCE:
+        _track_noise(state, _ST_FRONT_NOISE_VAR, fy_front - state[r0 + _ST_PREV_FRONT_HUBS], dt)
+    if rear_source == _HUBS and state[r0 + _ST_PREV_REAR_HUBS] != NO_FORCE:
+        _track_noise(state, _ST_REAR_NOISE_VAR, fy_rear - state[r0 + _ST_PREV_REAR_HUBS], dt)
+
+
+@njit(cache=True)
+def _remember_inputs(state, vx, delta, lat_accel, long_accel, yaw_moment, front_hubs, rear_hubs):
+    """This cycle's inputs, for the next cycle's midpoint step and first differences (NO_FORCE: hubs unused)."""
+    r0 = ROBUST_STATE_OFFSET
+    state[r0 + _ST_HAVE_PREV] = 1.0
+    state[r0 + _ST_PREV_VX] = vx
+    state[r0 + _ST_PREV_DELTA] = delta
+    state[r0 + _ST_PREV_LAT_ACCEL] = lat_accel
+    state[r0 + _ST_PREV_LONG_ACCEL] = long_accel
+    state[r0 + _ST_PREV_FRONT_HUBS] = front_hubs
+    state[r0 + _ST_PREV_REAR_HUBS] = rear_hubs
+    state[r0 + _ST_PREV_YAW_MOMENT] = yaw_moment
+
+
+@njit(cache=True)
+def _excited(params, state, delta, lat_accel):
+    """The excitation gate (ERRATA: real excitation, not the paper's 0.001 dead zone).
+
+    Steering or gamma of the last cycle, and a lateral acceleration that makes the slip angles large against
+    the steering and timing noise.
+    """
+    turning = abs(delta) > params[P.GATE_STEER] or abs(state[ROBUST_STATE_OFFSET + _ST_X + X_YAW_RATE]) > \
+        params[P.GATE_YAW_RATE]
+    return turning and abs(lat_accel) > params[P.GATE_LAT_ACCEL]
+
+
+@njit(cache=True)
 def robust_update(params, inputs, state, outputs):
     """One cycle of the joint DD1 filter (outputs VX, STEER_ANGLE, FX_*, YAW_MOMENT already filled).
 
@@ -415,13 +435,7 @@ def robust_update(params, inputs, state, outputs):
     delta = outputs[OUT.STEER_ANGLE]
     gyro = inputs[IN.YAW_RATE]
     imu_ok = inputs[IN.IMU_OK] == 1.0 and inputs[IN.STEERING_OK] == 1.0
-    # an axle's hubs are usable while both tires' frames are valid and the force-balance check (kernels/
-    # hubcheck.py, run before this in the cycle) flags neither: a flagged sensor teaches the stiffness nothing
-    faults = int(outputs[OUT.HUB_FAULTS])
-    front_source = _force_source(params, inputs[IN.TIRE_FL_OK] == 1.0 and inputs[IN.TIRE_FR_OK] == 1.0
-                                 and (faults & 0b0011) == 0)
-    rear_source = _force_source(params, inputs[IN.TIRE_RL_OK] == 1.0 and inputs[IN.TIRE_RR_OK] == 1.0
-                                and (faults & 0b1100) == 0)
+    front_source, rear_source = _axle_sources(params, inputs, outputs)
     moving = vx >= params[P.MIN_SPEED] and imu_ok and math.isfinite(vx)
     if not moving:
         # hold: no prediction, no update, everything invalid; restart the kinematics when moving again
@@ -432,10 +446,7 @@ def robust_update(params, inputs, state, outputs):
 
     lat_accel = inputs[IN.LAT_ACCEL]
     fx_front = outputs[OUT.FX_FL] + outputs[OUT.FX_FR]
-    # excitation gate (ERRATA: real excitation, not the paper's 0.001 dead zone); gamma of the last cycle
-    # and a lateral acceleration that makes the slip angles large against the steering and timing noise
-    excited = (abs(delta) > params[P.GATE_STEER] or abs(state[r0 + _ST_X + X_YAW_RATE]) > params[P.GATE_YAW_RATE]) \
-        and abs(lat_accel) > params[P.GATE_LAT_ACCEL]
+    excited = _excited(params, state, delta, lat_accel)
     # without excitation there is no load transfer to speak of: r = 0, so the published C (= C_0) holds
     _set_axle_loads(params, inputs, state, front_source, rear_source, excited)
     state[r0 + _ST_DELTA] = delta
@@ -445,13 +456,8 @@ def robust_update(params, inputs, state, outputs):
     yaw_moment = outputs[OUT.YAW_MOMENT]
 
     if state[r0 + _ST_HAVE_PREV] == 1.0:
-        # the sensors' noise, measured from their own first differences (white noise: var(diff) = 2 sigma^2)
-        _track_noise(state, _ST_LAT_NOISE_VAR, lat_accel - state[r0 + _ST_PREV_LAT_ACCEL], dt)
+        _track_sensor_noises(state, lat_accel, fy_front, fy_rear, front_source, rear_source, dt)
         _track_grip(params, state, lat_accel, inputs[IN.LONG_ACCEL], dt)
-        if front_source == _HUBS and state[r0 + _ST_PREV_FRONT_HUBS] != NO_FORCE:
-            _track_noise(state, _ST_FRONT_NOISE_VAR, fy_front - state[r0 + _ST_PREV_FRONT_HUBS], dt)
-        if rear_source == _HUBS and state[r0 + _ST_PREV_REAR_HUBS] != NO_FORCE:
-            _track_noise(state, _ST_REAR_NOISE_VAR, fy_rear - state[r0 + _ST_PREV_REAR_HUBS], dt)
         # inputs at the midpoint of the step (mean of the previous and this cycle): second-order accurate
         mid = (0.5 * (state[r0 + _ST_PREV_VX] + vx), 0.5 * (state[r0 + _ST_PREV_DELTA] + delta),
                0.5 * (state[r0 + _ST_PREV_LAT_ACCEL] + lat_accel),
@@ -459,10 +465,7 @@ def robust_update(params, inputs, state, outputs):
                0.5 * (state[r0 + _ST_PREV_YAW_MOMENT] + yaw_moment), fx_front,
                outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
         _time_update(params, state, mid, dt)
-        if excited:
-            state[r0 + _ST_SINCE_EXCITATION] = 0.0
-        else:
-            state[r0 + _ST_SINCE_EXCITATION] += dt
+        state[r0 + _ST_SINCE_EXCITATION] = 0.0 if excited else state[r0 + _ST_SINCE_EXCITATION] + dt
         # beta is known apart from C only while the kinematics move it: in quasi-steady cornering
         # a_y / v_x - gamma is the difference of two large, slightly miscalibrated numbers, beta and C slide
         # together, so C learns only while the sideslip rate clearly exceeds the gyro noise
@@ -472,14 +475,8 @@ def robust_update(params, inputs, state, outputs):
                       learn, dt)
     else:
         state[r0 + _ST_X + X_YAW_RATE] = gyro - state[r0 + _ST_X + X_GYRO_BIAS]
-    state[r0 + _ST_HAVE_PREV] = 1.0
-    state[r0 + _ST_PREV_VX] = vx
-    state[r0 + _ST_PREV_DELTA] = delta
-    state[r0 + _ST_PREV_LAT_ACCEL] = lat_accel
-    state[r0 + _ST_PREV_LONG_ACCEL] = inputs[IN.LONG_ACCEL]
-    state[r0 + _ST_PREV_FRONT_HUBS] = fy_front if front_source == _HUBS else NO_FORCE
-    state[r0 + _ST_PREV_REAR_HUBS] = fy_rear if rear_source == _HUBS else NO_FORCE
-    state[r0 + _ST_PREV_YAW_MOMENT] = yaw_moment
+    _remember_inputs(state, vx, delta, lat_accel, inputs[IN.LONG_ACCEL], yaw_moment,
+                     fy_front if front_source == _HUBS else NO_FORCE, fy_rear if rear_source == _HUBS else NO_FORCE)
     _write_outputs(params, state, outputs, front_source, rear_source, True)
 
 
@@ -530,7 +527,7 @@ def _time_update(params, state, u, dt):
     _transition(params, state, x0, fp, u, dt)  # (42)
     for i in range(N_X):
         state[x0 + i] = state[fp + i]
-    _triangularise(state, a0, N_X, cols, r0 + _W_V)
+    _triangularise(state, a0, cols)
     for i in range(N_X):
         for j in range(N_X):
             state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
@@ -767,7 +764,7 @@ def _scalar_update(params, state, which, measured, std, update_front_stiffness, 
         for j in range(N_X):
             state[a0 + i * cols + j] = state[s0 + i * N_X + j] - state[gain + i] * state[syx + j]
         state[a0 + i * cols + N_X] = state[gain + i] * std
-    _triangularise(state, a0, N_X, cols, r0 + _W_V)
+    _triangularise(state, a0, cols)
     for i in range(N_X):
         for j in range(N_X):
             state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
