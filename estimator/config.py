@@ -118,7 +118,7 @@ class TuningConfig:
     robust_p0_lat_accel_bias_mps2: float = 1.0
     hub_check_force_tolerance_n: float = 300.0
     hub_check_relative_tolerance: float = 0.10
-    hub_check_balance_noise_n: float = 150.0
+    hub_check_balance_noise_n: float = 60.0
     hub_check_time_constant_s: float = 0.1
     hub_check_stuck_s: float = 0.2
     hub_check_hold_s: float = 1.0

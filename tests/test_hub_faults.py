@@ -22,8 +22,12 @@ C_JUMP = 0.05  # no published C moves more than this at a force-source switch
 FRONT_LEFT, FRONT_RIGHT, REAR_LEFT, REAR_RIGHT = range(4)
 
 
-def synthetic_inputs(params, *, duration_s=4.0, noisy=False, hubs=True, seed=0):
-    """inputs[n, N_INPUTS], outputs[n, N_OUTPUTS] (the preprocessing's part) of the synthetic car."""
+def synthetic_inputs(params, *, duration_s=4.0, noisy=False, hubs=True, seed=0, hub_gain=1.0, hub_lag_cycles=0):
+    """inputs[n, N_INPUTS], outputs[n, N_OUTPUTS] (the preprocessing's part) of the synthetic car.
+
+    hub_gain: a gain on all four hubs (as a mass error would look); hub_lag_cycles: the hubs sampled that many
+    cycles before the IMU (the ECUs' sampling phases differ by up to one period).
+    """
     rng = np.random.default_rng(seed)
     dt = params[P.DT]
     t = np.arange(0.0, duration_s, dt)
@@ -56,8 +60,11 @@ def synthetic_inputs(params, *, duration_s=4.0, noisy=False, hubs=True, seed=0):
             inputs[:, IN.FZ_FL + wheel] = static - transfer
             inputs[:, IN.FZ_FL + wheel + 1] = static + transfer
         inputs[:, IN.TIRE_FL_OK:IN.TIRE_RR_OK + 1] = 1.0
+    forces = inputs[:, IN.FY_FL:IN.FY_RR + 1]
+    if hub_lag_cycles:
+        forces[hub_lag_cycles:] = forces[:-hub_lag_cycles].copy()
+    forces *= hub_gain
     if noisy:
-        forces = inputs[:, IN.FY_FL:IN.FY_RR + 1]
         forces += rng.normal(size=forces.shape) * (20.0 + 0.015 * np.abs(forces))
         inputs[:, IN.YAW_RATE] += rng.normal(0.0, 0.005, t.size)
         inputs[:, IN.LAT_ACCEL] += rng.normal(0.0, 0.05, t.size)
@@ -91,6 +98,30 @@ def test_healthy_hubs_are_never_flagged(params, noisy):
     for seed in range(3 if noisy else 1):
         t, inputs, outputs = synthetic_inputs(params, noisy=noisy, seed=seed)
         assert not run_check(params, inputs, outputs).any(), seed
+
+
+@pytest.mark.parametrize("case", [{"hub_gain": 1.07}, {"hub_gain": 0.93}, {"hub_lag_cycles": 1}],
+                         ids=["all_hubs_+7%", "all_hubs_-7%", "hubs_one_cycle_late"])
+def test_errors_shared_by_all_four_hubs_are_not_flagged(params, case):
+    """A gain on all four hubs (or a mass error, a passenger: the balance cannot tell them apart) below the
+    relative tolerance, and hubs sampled a period before the IMU, are no single tire's fault. Without the
+    learned common gain the inner tire's 10 % of force (~35 % of the axle's) is crossed by the 7 %."""
+    for seed in range(3):
+        t, inputs, outputs = synthetic_inputs(params, noisy=True, seed=seed, duration_s=8.0, **case)
+        masks = run_check(params, inputs, outputs)
+        assert not masks.any(), (seed, t[np.flatnonzero(masks)[0]])
+
+
+@pytest.mark.parametrize("case", [{"hub_gain": 1.07}, {"hub_lag_cycles": 1}], ids=["all_hubs_+7%", "late"])
+@pytest.mark.parametrize("wheel", [FRONT_LEFT, REAR_RIGHT], ids=["FL", "RR"])
+def test_a_one_tire_gain_is_flagged_on_top_of_shared_errors(params, case, wheel):
+    t, inputs, outputs = synthetic_inputs(params, noisy=True, duration_s=8.0, **case)
+    inside = (t >= FAULT_START_S + 2.0) & (t < FAULT_END_S + 2.0)
+    inputs[inside, IN.FY_FL + wheel] *= 1.12
+    masks = run_check(params, inputs, outputs)
+    assert not masks[~inside].any() or np.flatnonzero(masks)[0] >= np.flatnonzero(inside)[0]
+    hit = np.flatnonzero(((masks >> wheel) & 1) & inside)
+    assert hit.size and t[hit[0]] - (FAULT_START_S + 2.0) <= DETECTION_S, hit[:1]
 
 
 def test_a_car_without_hub_frames_gets_no_fault_bits(params):
@@ -130,20 +161,8 @@ FAULTS = {"silent": _silent, "stuck": _stuck, "gain": _gain, "partner_disagrees"
           "offset": _offset}
 
 
-# A gain error on one tire is seen only by the axle balance, which is judged below the utilisation where the
-# filter down-weights forces and beyond 3 std of the sensors' noise (~320 N on the default car): with a lower
-# floor or at the limit, healthy runs were flagged and the heavy car's a_y 8 accuracy failed (C_r bias -6 %).
-GAIN_NOT_SEEN = pytest.mark.xfail(strict=True, reason="gain 1.12-1.15 on one tire: not flagged within 0.5 s "
-                                  "(not at all on these runs) since the balance's 3-std noise floor and its "
-                                  "linear-range gate (issue 11 target not met)")
-
-
-def _kinds(faults):
-    return [pytest.param(kind, marks=GAIN_NOT_SEEN) if kind == "gain" else kind for kind in faults]
-
-
 @pytest.mark.parametrize("wheel", [FRONT_LEFT, REAR_RIGHT], ids=["FL", "RR"])
-@pytest.mark.parametrize("kind", _kinds(FAULTS))
+@pytest.mark.parametrize("kind", FAULTS)
 def test_each_fault_kind_is_flagged_within_half_a_second(params, kind, wheel):
     t, inputs, outputs = _faulty(params, wheel, FAULTS[kind])
     masks = run_check(params, inputs, outputs)
@@ -207,7 +226,7 @@ def test_healthy_lane_change_has_no_fault_bits():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", _kinds(E2E_FAULTS))
+@pytest.mark.parametrize("kind", E2E_FAULTS)
 def test_hub_fault_mid_manoeuvre(kind):
     spec, wheel = E2E_FAULTS[kind]
     sim, result = lane_change_90([spec])

@@ -10,13 +10,26 @@ checks need no sensor beyond the hubs, the IMU, the steering angle and the motor
 * force balance, per axle: the rigid-body inversion of the planar dynamics (1)/(2) from the IMU,
       F_f cos(delta) + F_x,f sin(delta) + F_r = m a_y
       l_f (F_f cos(delta) + F_x,f sin(delta)) - l_r F_r + M_z = I_z d(gamma)/dt
-  gives each axle's lateral force; the residual r = (hub sum - inversion), low-passed, flags the axle when
-  |r| > max(noise, min(force tolerance, relative tolerance x min_w |F_w - r|)): F_w - r is the force tire w
-  would carry were its partner exact, so a gain error beyond the relative tolerance on either tire, and
-  an offset beyond the force tolerance at any load, both cross it; residuals below the noise floor are
-  the balance's own error (IMU noise, the differentiated gyro, mass and inertia);
+  gives each axle's lateral force. The residual r = hub sum - inversion goes through two first-order
+  low-pass stages (time constant P.HUB_CHECK_TIME_CONSTANT each: one stage keeps too much of the
+  differentiated gyro's noise), as do the hub forces it is compared with. Two errors of a healthy car are
+  learned and taken out of it, both slowly (LEARN_WINDOW) and only while no tire is flagged:
+    - a gain common to all four hubs (or a mass error, a passenger): the TOTAL balance, hub sum vs m a_y,
+      has no gyro term and is regressed on the total hub force; the coefficient kappa (within +-the
+      relative tolerance) is removed from each axle as kappa x its hub sum. A gain on ONE tire moves kappa
+      by that tire's share only, and slowly;
+    - the sampling skew: the ECUs sample up to one period apart (their phases are their own), so each axle's
+      residual carries (lag) x d(axle force)/dt; the lag is regressed per axle (within +-one period).
+  The corrected residual r' flags the axle when
+      |r'| > max(hypot(noise, SKEW_UNCERTAINTY dt |dF_axle/dt|), min(force tolerance, relative tolerance
+                 x min_w |F_w (1 - kappa) - r'|))
+  F_w (1 - kappa) - r' is the force tire w would carry were its partner exact, so a gain error beyond the
+  relative tolerance on either tire, and an offset beyond the force tolerance at any load, both cross it.
+  The noise is BALANCE_NOISE_SIGMAS stds of the two-stage residual from the sensors' own noise (measured:
+  the gyro from its second differences, the rest from the first differences of the gyro-free residual; at
+  least the configured noise), and never below P.HUB_CHECK_BALANCE_NOISE;
 * partner difference in straight driving, for that axle: while the balance gives the axle less than the
-  force tolerance, the tires carry almost no lateral force and no load transfer, so a low-passed
+  force tolerance, and its force changes too little to leave it within 2 tau, the tires carry almost no lateral force and no load transfer, so a low-passed
   |F_l - F_r| beyond the force tolerance is an offset. (The axle's force, not a_y, tells straight: as a_y
   crosses zero in a lane change the rear axle still carries the yaw moment, 1.8 kN, split 40/60 by load.)
 
@@ -33,8 +46,10 @@ from estimator.kernels.slots import IN, OUT, P
 
 _IN_FY = int(IN.FY_FL)
 _IN_TIRE_OK = int(IN.TIRE_FL_OK)
-NOISE_WINDOW = 2.0  # [s] time constant of the residual's first-difference noise estimate
-BALANCE_NOISE_SIGMAS = 3.0  # [-] a residual within this many stds of the sensors' noise is the balance's own
+NOISE_WINDOW = 2.0  # [s] time constant of the measured noise variances
+LEARN_WINDOW = 10.0  # [s] memory of the common gain and of the sampling skew
+BALANCE_NOISE_SIGMAS = 5.0  # [-] a residual within this many stds of the sensors' noise is the balance's own
+SKEW_UNCERTAINTY = 0.3  # [periods] the sampling skew left after the learned one, as a residual's lag
 
 
 @njit(cache=True)
@@ -60,20 +75,29 @@ def _axle_balance_residual(params, inputs, outputs, axle, yaw_accel):
 
 
 @njit(cache=True)
-def _balance_noise(params, dt):
-    """BALANCE_NOISE_SIGMAS x the std [N] of an axle's low-passed balance residual from the sensors' own noise.
+def _two_stage_gains(smoothing):
+    """Variance gains [-] of the two-stage low-pass (pole b = 1 - a) for white noise and for its first
+    difference: sum h_k^2 = a^4 (1 + b^2) / (1 - b^2)^3 and sum (h_k - h_k-1)^2 = 2 a^6 / (1 - b^2)^3."""
+    b2 = (1.0 - smoothing) ** 2
+    denominator = (1.0 - b2) ** 3
+    return smoothing ** 4 * (1.0 + b2) / denominator, 2.0 * smoothing ** 6 / denominator
 
-    The gyro's first difference has std sqrt(2) sigma_gyro / dt; a first-order low-pass of time constant tau
-    keeps dt / (2 tau) of a white variance, so gamma' carries sigma_gyro / sqrt(dt tau) and a_y carries
-    sigma_ay sqrt(dt / (2 tau)); through the inversion they weigh I_z / L and m l / L on the larger axle.
+
+@njit(cache=True)
+def _balance_noise(params, state, axle, dt, white_gain, difference_gain):
+    """BALANCE_NOISE_SIGMAS x the std [N] of an axle's two-stage residual from the sensors' own noise.
+
+    The gyro enters through its first difference, weighted I_z / (L dt); everything else (the hubs, a_y)
+    is white. Each variance is the measured one, at least the configured (gyro DD1_R_YAW_RATE, a_y
+    ROBUST_R_LAT_ACCEL through m l / L on the larger lever).
     """
-    tau = params[P.HUB_CHECK_TIME_CONSTANT]
     wheelbase = params[P.LF] + params[P.LR]
-    yaw_accel_std = params[P.DD1_R_YAW_RATE] / math.sqrt(dt * tau)
-    lat_accel_std = params[P.ROBUST_R_LAT_ACCEL] * math.sqrt(dt / (2.0 * tau))
+    gyro_var = max(state[L.HUB_GYRO_NOISE], params[P.DD1_R_YAW_RATE] ** 2)
     lever = max(params[P.LF], params[P.LR])
-    std = math.hypot(params[P.YAW_INERTIA] * yaw_accel_std, params[P.MASS] * lever * lat_accel_std) / wheelbase
-    return BALANCE_NOISE_SIGMAS * std
+    white_var = max(state[L.HUB_RAW_NOISE + 3 * axle + 2],
+                    (params[P.MASS] * lever / wheelbase * params[P.ROBUST_R_LAT_ACCEL]) ** 2)
+    yaw_weight = params[P.YAW_INERTIA] / (wheelbase * dt)
+    return BALANCE_NOISE_SIGMAS * math.sqrt(white_gain * white_var + difference_gain * yaw_weight ** 2 * gyro_var)
 
 
 @njit(cache=True)
@@ -81,65 +105,175 @@ def hub_check(params, inputs, state, outputs):
     """One cycle of the hub fault check (outputs VX, STEER_ANGLE, FX_*, YAW_MOMENT already filled)."""
     nominal_dt = params[P.DT]
     dt = min(max(inputs[IN.DT], 0.1 * nominal_dt), 10.0 * nominal_dt)
-    smoothing = min(dt / params[P.HUB_CHECK_TIME_CONSTANT], 1.0)  # first-order low-pass gain
+    tau = params[P.HUB_CHECK_TIME_CONSTANT]
+    smoothing = min(dt / tau, 1.0)  # gain of each first-order stage
     stuck_time = params[P.HUB_CHECK_STUCK]
     force_tolerance = params[P.HUB_CHECK_FORCE_TOLERANCE]
+    relative_tolerance = params[P.HUB_CHECK_RELATIVE_TOLERANCE]
+    noise_memory = min(dt / NOISE_WINDOW, 1.0)
+    learn_memory = min(dt / LEARN_WINDOW, 1.0)
+    # the two-stage residual's samples are correlated over ~2 tau: one sample carries dt / (2 tau) of the
+    # information a white one would
+    correlation = 2.0 * tau / dt
 
     # gamma' from the gyro's first difference (its noise is low-passed with the residual below)
     gyro = inputs[IN.YAW_RATE]
     reference_ok = inputs[IN.IMU_OK] > 0.5 and inputs[IN.STEERING_OK] > 0.5
-    balance_possible = reference_ok and state[L.HUB_HAVE_PREV_GYRO] > 0.5
+    samples = state[L.HUB_GYRO_SAMPLES]
+    balance_possible = reference_ok and samples > 0.5
     yaw_accel = (gyro - state[L.HUB_PREV_GYRO]) / dt if balance_possible else 0.0
+    if reference_ok and samples > 1.5:  # white gyro noise: var(second difference) = 6 sigma^2
+        second = gyro - 2.0 * state[L.HUB_PREV_GYRO] + state[L.HUB_PREV_GYRO2]
+        state[L.HUB_GYRO_NOISE] += noise_memory * (second * second / 6.0 - state[L.HUB_GYRO_NOISE])
+    state[L.HUB_PREV_GYRO2] = state[L.HUB_PREV_GYRO]
     state[L.HUB_PREV_GYRO] = gyro
-    state[L.HUB_HAVE_PREV_GYRO] = 1.0 if reference_ok else 0.0
+    state[L.HUB_GYRO_SAMPLES] = min(samples + 1.0, 2.0) if reference_ok else 0.0
 
+    unstuck = (False, False)  # per axle: a tire's stuck value moved again this cycle
     for w in range(L.N_WHEELS):
         force = inputs[_IN_FY + w]
         if inputs[_IN_TIRE_OK + w] > 0.5:
             if state[L.HUB_EVER_VALID + w] > 0.5 and force == state[L.HUB_PREV_FY + w]:
                 state[L.HUB_UNCHANGED_TIME + w] += dt
             else:
+                if state[L.HUB_UNCHANGED_TIME + w] >= stuck_time:
+                    unstuck = (True, unstuck[1]) if w < 2 else (unstuck[0], True)
                 state[L.HUB_UNCHANGED_TIME + w] = 0.0
             state[L.HUB_EVER_VALID + w] = 1.0
             state[L.HUB_PREV_FY + w] = force
-            state[L.HUB_FORCE + w] += smoothing * (force - state[L.HUB_FORCE + w])
         else:
             state[L.HUB_UNCHANGED_TIME + w] = 0.0
 
-    noise_floor = max(params[P.HUB_CHECK_BALANCE_NOISE], _balance_noise(params, dt))
-    # near the friction limit the inversion's own errors (load-transfer and roll lags, frame timing) grow past
-    # the tolerances: the balance is judged only below the utilisation where the filter down-weights forces
-    within_linear_range = abs(inputs[IN.LAT_ACCEL]) <= params[P.ROBUST_FRICTION_UTILISATION] * \
-        params[P.FRICTION_COEFFICIENT] * params[P.GRAVITY]
-    mask = 0
+    white_gain, difference_gain = _two_stage_gains(smoothing)
+    any_flagged = False
+    for w in range(L.N_WHEELS):
+        any_flagged = any_flagged or state[L.HUB_FLAGGED + w] > 0.5
+    all_live = True
+    for w in range(L.N_WHEELS):
+        all_live = all_live and inputs[_IN_TIRE_OK + w] > 0.5
+    cos_delta = math.cos(outputs[OUT.STEER_ANGLE])
+
+    # --- both stages of each axle's residual and of each tire's force; the force rates [N/s]
+    front_rate = 0.0
+    rear_rate = 0.0
+    front_balanced = False
+    rear_balanced = False
     for axle in range(2):
         left = 2 * axle
         right = left + 1
         axle_live = inputs[_IN_TIRE_OK + left] > 0.5 and inputs[_IN_TIRE_OK + right] > 0.5
-        balanced = axle_live and balance_possible and within_linear_range
+        # restart the residual (below) as the balance comes back or a stuck tire moves again: the memories of
+        # the frozen value, or of a time without balance, would judge the new data
+        balanced = axle_live and balance_possible and not unstuck[axle]
         noise = L.HUB_RAW_NOISE + 3 * axle
+        rate = 0.0
+        for w in (left, right):
+            if inputs[_IN_TIRE_OK + w] > 0.5:
+                first = state[L.HUB_FORCE + w] + smoothing * (inputs[_IN_FY + w] - state[L.HUB_FORCE + w])
+                second = state[L.HUB_FORCE2 + w] + smoothing * (first - state[L.HUB_FORCE2 + w])
+                rate += (second - state[L.HUB_FORCE2 + w]) / dt
+                state[L.HUB_FORCE + w] = first
+                state[L.HUB_FORCE2 + w] = second
         if balanced:
             raw = _axle_balance_residual(params, inputs, outputs, axle, yaw_accel)
-            if state[noise] > 0.5:  # the residual's own noise, from its first differences (as the robust filter)
-                step = raw - state[noise + 1]
-                state[noise + 2] += min(dt / NOISE_WINDOW, 1.0) * (0.5 * step * step - state[noise + 2])
+            # the residual without its gyro term: white sensor noise only, measured from first differences
+            gyro_free = raw + (params[P.YAW_INERTIA] * yaw_accel / (params[P.LF] + params[P.LR])
+                               * (1.0 / cos_delta if axle == 0 else -1.0))
+            if state[noise] > 0.5:
+                step = gyro_free - state[noise + 1]
+                state[noise + 2] += noise_memory * (0.5 * step * step - state[noise + 2])
             state[noise] = 1.0
-            state[noise + 1] = raw
+            state[noise + 1] = gyro_free
             state[L.HUB_RESIDUAL + axle] += smoothing * (raw - state[L.HUB_RESIDUAL + axle])
+            state[L.HUB_RESIDUAL2 + axle] += smoothing * (state[L.HUB_RESIDUAL + axle]
+                                                          - state[L.HUB_RESIDUAL2 + axle])
             state[L.HUB_PARTNER_DIFF + axle] += smoothing * (
                 inputs[_IN_FY + left] - inputs[_IN_FY + right] - state[L.HUB_PARTNER_DIFF + axle])
-        else:  # restart from zero when the balance can be formed again (stale memories would judge new data)
+        else:
             state[noise] = 0.0
             state[L.HUB_RESIDUAL + axle] = 0.0
+            state[L.HUB_RESIDUAL2 + axle] = 0.0
             state[L.HUB_PARTNER_DIFF + axle] = 0.0
-        residual = state[L.HUB_RESIDUAL + axle]
-        balance_force = state[L.HUB_FORCE + left] + state[L.HUB_FORCE + right] - residual  # the inversion's
-        straight = abs(balance_force) <= force_tolerance
-        implied = min(abs(state[L.HUB_FORCE + left] - residual), abs(state[L.HUB_FORCE + right] - residual))
-        # the measured noise of this axle's residual after the low-pass (a white variance keeps dt / (2 tau))
-        measured_floor = BALANCE_NOISE_SIGMAS * math.sqrt(state[noise + 2] * dt / (2.0 * params[P.HUB_CHECK_TIME_CONSTANT]))
-        threshold = max(noise_floor, measured_floor,
-                        min(force_tolerance, params[P.HUB_CHECK_RELATIVE_TOLERANCE] * implied))
+        if axle == 0:
+            front_rate = rate
+            front_balanced = balanced
+        else:
+            rear_rate = rate
+            rear_balanced = balanced
+
+    # --- per axle, the weighted least squares of the residual on [hub sum, its rate]: the axle's apparent gain
+    # and sampling skew, learned while every hub is live and no tire is flagged
+    learning = front_balanced and rear_balanced and all_live and not any_flagged
+    gains = (0.0, 0.0)
+    variances = (1.0, 1.0)
+    lags = (0.0, 0.0)
+    lag_stds = (0.0, 0.0)
+    floors = (0.0, 0.0)
+    for axle in range(2):
+        s = L.HUB_LEARN + 5 * axle
+        floor = max(params[P.HUB_CHECK_BALANCE_NOISE],
+                    _balance_noise(params, state, axle, dt, white_gain, difference_gain))
+        weight = (BALANCE_NOISE_SIGMAS / floor) ** 2 / correlation  # 1 / the residual's noise variance
+        hub_sum = state[L.HUB_FORCE2 + 2 * axle] + state[L.HUB_FORCE2 + 2 * axle + 1]
+        rate = front_rate if axle == 0 else rear_rate
+        if learning:
+            residual = state[L.HUB_RESIDUAL2 + axle]
+            for i, value in enumerate((hub_sum * hub_sum, hub_sum * rate, rate * rate, residual * hub_sum,
+                                       residual * rate)):
+                state[s + i] += weight * value - learn_memory * state[s + i]
+        # priors: gain 0 with std the relative tolerance, lag 0 with std half a period
+        a11 = state[s] + relative_tolerance ** -2
+        a12 = state[s + 1]
+        a22 = state[s + 2] + (0.5 * dt) ** -2
+        determinant = a11 * a22 - a12 * a12
+        gain = (a22 * state[s + 3] - a12 * state[s + 4]) / determinant
+        lag = min(max((a11 * state[s + 4] - a12 * state[s + 3]) / determinant, -dt), dt)
+        variance = a22 / determinant  # of the gain
+        lag_std = math.sqrt(a11 / determinant)
+        if axle == 0:
+            gains = (gain, gains[1])
+            variances = (variance, variances[1])
+            lags = (lag, lags[1])
+            lag_stds = (lag_std, lag_stds[1])
+            floors = (floor, floors[1])
+        else:
+            gains = (gains[0], gain)
+            variances = (variances[0], variance)
+            lags = (lags[0], lag)
+            lag_stds = (lag_stds[0], lag_std)
+            floors = (floors[0], floor)
+    # A gain common to all four hubs (or a mass error, a passenger) shows on both axles alike, a gain on one
+    # tire on its axle only. While the two axles' gains agree within 3 std they are one common gain (their
+    # weighted mean: at the first corner the rear, which follows the front's yaw, has not been seen yet);
+    # once they differ, the common part is the smaller one when they agree in sign, else none.
+    difference = gains[0] - gains[1]
+    if difference * difference <= 9.0 * (variances[0] + variances[1]):
+        kappa = (gains[0] / variances[0] + gains[1] / variances[1]) / (1.0 / variances[0] + 1.0 / variances[1])
+    elif gains[0] * gains[1] > 0.0:
+        kappa = min(abs(gains[0]), abs(gains[1])) * (1.0 if gains[0] > 0.0 else -1.0)
+    else:
+        kappa = 0.0
+    kappa = min(max(kappa, -relative_tolerance), relative_tolerance)
+
+    mask = 0
+    for axle in range(2):
+        left = 2 * axle
+        right = left + 1
+        balanced = front_balanced if axle == 0 else rear_balanced
+        rate = front_rate if axle == 0 else rear_rate
+        hub_sum = state[L.HUB_FORCE2 + left] + state[L.HUB_FORCE2 + right]
+        lag = lags[axle]
+        without_common = state[L.HUB_RESIDUAL2 + axle] - kappa * hub_sum
+        residual = without_common - lag * rate
+        balance_force = hub_sum - residual  # the inversion's
+        # straight: the axle's force is small and stays so over the partner difference's memory (as the force
+        # of a lane change's axle sweeps through zero the tires still differ by their load transfer)
+        straight = abs(balance_force) + 2.0 * tau * abs(rate) <= force_tolerance
+        implied = min(abs((1.0 - kappa) * state[L.HUB_FORCE2 + left] - residual),
+                      abs((1.0 - kappa) * state[L.HUB_FORCE2 + right] - residual))
+        skew = max(SKEW_UNCERTAINTY * dt, 3.0 * lag_stds[axle]) * rate  # what the learned lag may have missed
+        threshold = max(math.hypot(floors[axle], skew),
+                        min(force_tolerance, relative_tolerance * implied))
         # The balance sees only the axle sum: a residual r is explained as well by an offset r on either tire
         # as by a gain F_w / (F_w - r) on either, so it flags both. Nor can the partner comparison pick one:
         # load-sensitive tires at the same slip do not share F_y / F_z (the lightly loaded inner tire's is

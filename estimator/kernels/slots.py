@@ -197,6 +197,6 @@ N_OUTPUTS = len(OUT)
 
 # Size of the state array. Its internal layout belongs to the kernels (kernels/state_layout.py);
 # the last ROBUST_STATE_SIZE entries are reserved for kernels/robust.py.
-N_STATE = 808
-ROBUST_STATE_OFFSET = 296  # the kernels' blocks (incl. the hub check's) fit below it (kernels/state_layout.py)
+N_STATE = 832
+ROBUST_STATE_OFFSET = 320  # the kernels' blocks (incl. the hub check's) fit below it (kernels/state_layout.py)
 ROBUST_STATE_SIZE = 512

@@ -52,18 +52,25 @@ DD1_POINT = _block(NX)  # one sigma point x +- h s_j (scratch)
 DD1_VALUE = _block(NX)  # f or g at a sigma point (scratch)
 DD1_INNOVATION = _block(NY)  # y - y_bar (scratch)
 # --- hub fault check (kernels/hubcheck.py); per wheel FL, FR, RL, RR, per axle front, rear; zero = cold ---
-HUB_CHECK = _block(2 + 2 + 2 + 6 * N_WHEELS)
-HUB_HAVE_PREV_GYRO = HUB_CHECK  # [-] 1.0 when HUB_PREV_GYRO is last cycle's valid gyro
-HUB_PREV_GYRO = HUB_CHECK + 1  # [rad/s]
-HUB_RESIDUAL = HUB_CHECK + 2  # [N] per axle: low-passed hub-force sum minus the rigid-body inversion
-HUB_PARTNER_DIFF = HUB_CHECK + 4  # [N] per axle: low-passed F_y,left - F_y,right
-HUB_FORCE = HUB_CHECK + 6  # [N] per wheel: low-passed F_y
-HUB_EVER_VALID = HUB_FORCE + N_WHEELS  # [-] per wheel: 1.0 once a valid TIRE_* frame arrived since reset
+HUB_CHECK = _block(4 + 11 * 2 + 7 * N_WHEELS)
+HUB_GYRO_SAMPLES = HUB_CHECK  # [-] consecutive valid gyro samples before this cycle, 0, 1 or 2 (counts to 2)
+HUB_PREV_GYRO = HUB_CHECK + 1  # [rad/s] last cycle's valid gyro
+HUB_PREV_GYRO2 = HUB_CHECK + 2  # [rad/s] the one before
+HUB_GYRO_NOISE = HUB_CHECK + 3  # [(rad/s)^2] gyro noise variance from its second differences
+HUB_RESIDUAL = HUB_CHECK + 4  # [N] per axle: hub-force sum minus the rigid-body inversion, first low-pass stage
+HUB_RESIDUAL2 = HUB_RESIDUAL + 2  # [N] per axle: the second stage
+HUB_PARTNER_DIFF = HUB_RESIDUAL2 + 2  # [N] per axle: low-passed F_y,left - F_y,right
+# per axle, the weighted least squares of the residual on [hub sum F, its rate F'] (common gain, sampling skew):
+HUB_LEARN = HUB_PARTNER_DIFF + 2  # [sum F F, sum F F', sum F' F', sum r F, sum r F'] (weights 1 / N^2)
+HUB_RAW_NOISE = HUB_LEARN + 5 * 2  # per axle: [have previous 0/1, previous gyro-free residual N, its noise variance N^2]
+HUB_FORCE = HUB_RAW_NOISE + 3 * 2  # [N] per wheel: F_y, first low-pass stage
+HUB_FORCE2 = HUB_FORCE + N_WHEELS  # [N] per wheel: F_y, second stage
+HUB_EVER_VALID = HUB_FORCE2 + N_WHEELS  # [-] per wheel: 1.0 once a valid TIRE_* frame arrived since reset
 HUB_PREV_FY = HUB_EVER_VALID + N_WHEELS  # [N] per wheel: F_y of the last valid cycle
 HUB_UNCHANGED_TIME = HUB_PREV_FY + N_WHEELS  # [s] per wheel: how long F_y has been bit-identical
 HUB_FLAGGED = HUB_UNCHANGED_TIME + N_WHEELS  # [-] per wheel: 1.0 while flagged
 HUB_PASS_TIME = HUB_FLAGGED + N_WHEELS  # [s] per wheel: how long every check has passed without a break
-HUB_RAW_NOISE = _block(3 * 2)  # per axle: [have previous 0/1, previous raw residual N, its noise variance N^2]
+assert HUB_PASS_TIME + N_WHEELS == HUB_CHECK + 4 + 11 * 2 + 7 * N_WHEELS
 
 KERNEL_STATE_SIZE = _offset
 assert KERNEL_STATE_SIZE <= ROBUST_STATE_OFFSET, "kernel state overlaps the robust filter's region"
