@@ -10,8 +10,9 @@ Two transports behind one ``CanLink``:
   batches with one recvmmsg(2) into preallocated buffers and parses them in one jitted call
   (``kernels/canframes.py``): no Python object per frame. A cycle's frames go out packed into preallocated
   ``struct can_frame`` slots with one sendmmsg(2) (inside the emulated VM every syscall costs ~0.5 ms).
-- **python-can** (virtual, pcan, kvaser, ...): ``drain`` hands one ``can.Message`` per frame to a sink; the
-  link applies the kernel filters' rule itself (input and monitored IDs, and error frames).
+- **python-can** (virtual, pcan, kvaser, ...): ``drain`` hands one ``can.Message`` per frame to a sink, with
+  its receive time on the link's clock; the link applies the kernel filters' rule itself (input and monitored
+  IDs, and error frames). ``send`` reuses one ``can.Message`` per output ID.
 
 When the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports
 the fault once, closes the socket or bus and reopens it with exponential backoff until the interface is back.
@@ -213,7 +214,7 @@ class CanLink:
 
     ``native`` is True on SocketCAN, where ``drain_frames(sink, limit)`` hands batches of parsed arrays to
     ``sink(t, ids, dlcs, flags, data, n)``; elsewhere ``drain(sink, limit)`` hands every queued message to
-    ``sink(message)``. ``send(frames)`` writes (frame_id, data) pairs; ``faults`` counts interface faults (each
+    ``sink(t, message)``. ``send(frames)`` writes (frame_id, data) pairs; ``faults`` counts interface faults (each
     reported once to the caller through ``take_new_faults``). ``monitor_ids`` pass the filters beside the
     input IDs (the outputs, so that a frame another sender puts on one is seen). ``open_socket(channel,
     can_ids)`` opens the native link's bound socket (``open_raw_can``; tests give a loopback stand-in).
@@ -342,14 +343,14 @@ class CanLink:
             self._fault("receive", exc)
         return count
 
-    def drain(self, sink: Callable[[can.Message], None], limit: int,
+    def drain(self, sink: Callable[[float, can.Message], None], limit: int,
               on_error: Callable[[can.Message], None] | None = None) -> int:
-        """python-can link: hand every queued message (at most limit) to sink; returns the count.
+        """python-can link: hand every queued message (at most limit) to sink(t, message); returns the count.
 
-        Each message's timestamp is its receive time (python-can's ``msg.timestamp``, the send time on the
-        virtual bus) moved onto the link's clock and clamped, as in ``drain_frames``, so live frames are
-        stamped as a replay stamps them from the log. Frames the kernel filters would drop (other IDs,
-        extended IDs; error frames pass) are read and counted but not handed on.
+        t [s] is the message's receive time (python-can's ``msg.timestamp``, the send time on the virtual bus)
+        moved onto the link's clock and clamped, as in ``drain_frames``, so live frames are stamped as a replay
+        stamps them from the log (the message itself is handed on as received). Frames the kernel filters
+        would drop (other IDs, extended IDs; error frames pass) are read and counted but not handed on.
 
         An exception raised by sink for one message goes to on_error(message) (called inside the except
         block, so it can log the traceback) and the drain goes on; without on_error it propagates.
@@ -359,18 +360,23 @@ class CanLink:
             return 0
         count = 0
         passed = self._passed
+        recv = bus.recv
         now, offset, oldest = self._stamp_window()
         try:
             while count < limit:
-                message = bus.recv(0.0)
+                message = recv(0.0)
                 if message is None:
                     break
                 count += 1
-                if not message.is_error_frame and (message.is_extended_id or message.arbitration_id not in passed):
+                if (message.arbitration_id not in passed or message.is_extended_id) and not message.is_error_frame:
                     continue  # what the kernel filter would have dropped
-                message.timestamp = min(max(message.timestamp + offset, oldest), now)
+                t = message.timestamp + offset
+                if t < oldest:
+                    t = oldest
+                elif t > now:
+                    t = now
                 try:
-                    sink(message)
+                    sink(t, message)
                 except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
                     if on_error is None:
                         raise
@@ -406,14 +412,14 @@ class CanLink:
         return True
 
     def _send_python_can(self, bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
+        messages, send = self._messages, bus.send
         for frame_id, data in frames:
-            message = self._messages.get(frame_id)
+            message = messages.get(frame_id)
             if message is None:
-                message = self._messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False,
-                                                                 data=data)
+                message = messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
             else:
-                message.data = bytearray(data)
-            bus.send(message, timeout=0.0)
+                message.data = bytearray(data)  # a copy: the caller may rewrite data (Estimator.out_frames)
+            send(message, timeout=0.0)
 
     def _note_rx_drops(self, drops: int) -> None:
         total = self._rx_drops_base + drops

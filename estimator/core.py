@@ -1,8 +1,9 @@
 """The estimator core: frames in, one jitted call per cycle, EST_* frames out. No I/O, no clock of its own.
 
 :class:`Estimator` queues received frames (:meth:`~Estimator.handle_frame`, or a batch with
-:meth:`~Estimator.queue_frames`) and runs one cycle at a time (:meth:`~Estimator.run_cycle`). The whole cycle is
-one numba call, :func:`cycle_kernel`: :mod:`estimator.ingest` checks the queued frames (DLC, E2E CRC, counter, raw
+:meth:`~Estimator.queue_frames`) and runs one cycle at a time (:meth:`~Estimator.run_cycle`, or
+:meth:`~Estimator.cycle`, which leaves the frames in the preallocated ``out_frames``). The whole cycle is one
+numba call, :func:`cycle_kernel`: :mod:`estimator.ingest` checks the queued frames (DLC, E2E CRC, counter, raw
 range, and the input-intrusion checks published in EST_DIAG INTRUSION_MASK / INTRUSION_OUTPUT_MASK), tracks the
 age of every input message (timeout = timeout_factor x its DBC cycle time) and its run of consecutive bad frames
 (``bad_frames_to_invalid`` of them mark the input invalid, as opendbc does) and assembles the IN array; the
@@ -15,7 +16,7 @@ and EST_DIAG with COUNTER (+1 mod 16) and CHECKSUM. The kernel takes its arrays 
 from __future__ import annotations
 
 import math
-from array import array
+import struct
 from collections import namedtuple
 from enum import IntEnum, unique
 
@@ -42,6 +43,13 @@ class KernelArrayError(EstimatorError, ValueError):
 QUEUE_CAPACITY = 4096  # frames per cycle; more are dropped and counted (a CAN bus carries < 100 per 10 ms)
 # STATUS= words for an axle's ForceSource (EST_DIAG FRONT_FORCE_SOURCE / REAR_FORCE_SOURCE)
 SOURCE_WORDS = {ForceSource.HELD: "held", ForceSource.HUBS: "hubs", ForceSource.MODEL: "model"}
+# slots read by Python every cycle, as plain ints (an IntEnum member costs ~0.2 us to look up and to index with)
+_CF, _CF_STD, _CF_VALID = int(OUT.CF), int(OUT.CF_STD), int(OUT.CF_VALID)
+_CR, _CR_STD, _CR_VALID = int(OUT.CR), int(OUT.CR_STD), int(OUT.CR_VALID)
+_DROPPED_FRAMES, _BUS_FAULT = int(CNT.DROPPED_FRAMES), int(CNT.BUS_FAULT)
+_BUS_FAULT_SOURCE = N_OUTPUTS + int(STATUS.BUS_FAULT)
+# one queued frame: t [s], id, dlc [byte], flags (FLAG bits), the first 8 data bytes (shorter data zero-padded)
+_RECORD = struct.Struct(f"=dqqq{FRAME_LENGTH}s")
 
 
 @unique
@@ -181,19 +189,20 @@ class Estimator:
                                        sources=np.zeros(N_SOURCES))
         self._counters = self._tracking.counters  # the shell's view: the loop's notes and the status
         self._sources = self._cycle_state.sources
-        self._out_data = np.zeros((n_out, FRAME_LENGTH), dtype=np.uint8)
-        # the frame queue of the current cycle: stdlib arrays (cheap item writes from Python) seen by the
-        # kernel through zero-copy numpy views
-        self._a_t = array("d", bytes(8 * QUEUE_CAPACITY))
-        self._a_id = array("q", bytes(8 * QUEUE_CAPACITY))
-        self._a_dlc = array("q", bytes(8 * QUEUE_CAPACITY))
-        self._a_flags = array("q", bytes(8 * QUEUE_CAPACITY))
-        self._q_bytes = bytearray(QUEUE_CAPACITY * FRAME_LENGTH)
-        self._queue = Frames(t=np.frombuffer(self._a_t, dtype=np.float64),
-                             ids=np.frombuffer(self._a_id, dtype=np.int64),
-                             dlcs=np.frombuffer(self._a_dlc, dtype=np.int64),
-                             flags=np.frombuffer(self._a_flags, dtype=np.int64),
-                             data=np.frombuffer(self._q_bytes, dtype=np.uint8).reshape(QUEUE_CAPACITY, FRAME_LENGTH))
+        # the kernel encodes the EST_* frames into one bytearray; out_frames are (frame_id, memoryview of its
+        # 8 bytes) pairs over it, built once: the frames of the last cycle, rewritten in place by the next one
+        self._out_bytes = bytearray(n_out * FRAME_LENGTH)
+        self._out_data = np.frombuffer(self._out_bytes, dtype=np.uint8).reshape(n_out, FRAME_LENGTH)
+        out_view = memoryview(self._out_bytes)
+        self.out_frames = tuple((frame_id, out_view[k * FRAME_LENGTH:(k + 1) * FRAME_LENGTH])
+                                for k, frame_id in enumerate(self.codec.output_ids))
+        # the frame queue of the current cycle: one record per frame (t, id, dlc, flags, data: _RECORD), written
+        # from Python with one struct.pack_into per frame and seen by the kernel through strided numpy views
+        self._records = bytearray(QUEUE_CAPACITY * _RECORD.size)
+        words = np.frombuffer(self._records, dtype=np.int64).reshape(QUEUE_CAPACITY, _RECORD.size // 8)
+        self._queue = Frames(t=words[:, 0].view(np.float64), ids=words[:, 1], dlcs=words[:, 2], flags=words[:, 3],
+                             data=words[:, 4:].view(np.uint8))
+        self._pack_record = _RECORD.pack_into
         self._queued = 0
         self._timeout_mask = (1 << n_in) - 1
         self._invalid_mask = 0
@@ -206,6 +215,7 @@ class Estimator:
         # as plain arguments); these arrays never change, so the compiled cycle is looked up (or loaded from
         # the cache) once, for exactly the types just checked, and called directly
         self._cycle_entry = cycle_kernel.compile(tuple(typeof(arg) for arg in self._cycle_arguments(0.0, 0)))
+        self._arguments = list(self._cycle_arguments(0.0, 0))  # the cycle sets t and the frame count in place
 
     def _cycle_arguments(self, t: float, n: int) -> tuple:
         """cycle_kernel's arguments for one cycle at t [s] over the first n queued frames."""
@@ -258,6 +268,7 @@ class Estimator:
             ("out_data", self._out_data, np.uint8, (n_out, FRAME_LENGTH)),
         )
         checked = {id(value) for _name, value, _dtype, _shape in expected}
+        records = {id(value) for value in q}  # strided views of the record buffer, by design
         for bundle in (q, layout, out, tracking, model, cycle):
             for field, value in zip(bundle._fields, bundle):
                 if isinstance(value, np.ndarray) and id(value) not in checked:
@@ -266,10 +277,11 @@ class Estimator:
         for name, value, dtype, shape in expected:
             if not isinstance(value, np.ndarray):
                 raise KernelArrayError(f"{name}: expected a numpy array, got {type(value).__name__}")
-            if value.dtype != dtype or value.shape != shape or not value.flags.c_contiguous:
+            contiguous = value.flags.c_contiguous or id(value) in records
+            if value.dtype != dtype or value.shape != shape or not contiguous:
                 raise KernelArrayError(
                     f"{name}: expected {np.dtype(dtype).name}{list(shape)} C-contiguous, got "
-                    f"{value.dtype.name}{list(value.shape)}{'' if value.flags.c_contiguous else ' non-contiguous'}")
+                    f"{value.dtype.name}{list(value.shape)}{'' if contiguous else ' non-contiguous'}")
         if FIRST_OK_SLOT + n_in > N_INPUTS:
             raise KernelArrayError(f"inputs: {n_in} availability slots from {FIRST_OK_SLOT} exceed {N_INPUTS}")
         # the index values the kernels use to address other arrays
@@ -303,42 +315,29 @@ class Estimator:
         """Queue one received frame (checked in the next run_cycle). t [s] on the caller's clock."""
         n = self._queued
         if n >= QUEUE_CAPACITY:
-            self._counters[CNT.DROPPED_FRAMES] += 1
+            self._counters[_DROPPED_FRAMES] += 1
             return
-        self._a_t[n] = t
-        self._a_id[n] = arbitration_id
-        length = len(data)
-        self._a_dlc[n] = length
-        self._a_flags[n] = ((EXTENDED if is_extended else 0) | (FD if is_fd else 0)
-                            | (ERROR if is_error else 0) | (REMOTE if is_remote else 0))
-        offset = n * FRAME_LENGTH
-        if length >= FRAME_LENGTH:
-            self._q_bytes[offset:offset + FRAME_LENGTH] = data[:FRAME_LENGTH]
-        else:
-            self._q_bytes[offset:offset + FRAME_LENGTH] = bytes(data).ljust(FRAME_LENGTH, b"\0")
+        flags = ((EXTENDED if is_extended else 0) | (FD if is_fd else 0) | (ERROR if is_error else 0)
+                 | (REMOTE if is_remote else 0))
+        self._pack_record(self._records, n * _RECORD.size, t, arbitration_id, len(data), flags,
+                          data if isinstance(data, (bytes, bytearray)) else bytes(data))
         self._queued = n + 1
 
     def handle_message(self, t: float, message) -> None:
-        """Queue one python-can Message (duck-typed: arbitration_id, data, is_* flags); same as handle_frame."""
+        """Queue one python-can Message (duck-typed: arbitration_id, data, is_* flags) received at t [s]; same as
+        handle_frame (the python-can link's drain sink)."""
         n = self._queued
         if n >= QUEUE_CAPACITY:
-            self._counters[CNT.DROPPED_FRAMES] += 1
+            self._counters[_DROPPED_FRAMES] += 1
             return
-        data = message.data
-        self._a_t[n] = t
-        self._a_id[n] = message.arbitration_id
-        length = len(data)
-        self._a_dlc[n] = length
-        self._a_flags[n] = ((EXTENDED if message.is_extended_id else 0) | (FD if message.is_fd else 0)
-                            | (ERROR if message.is_error_frame else 0)
-                            | (REMOTE if message.is_remote_frame else 0))
-        offset = n * FRAME_LENGTH
-        if length == FRAME_LENGTH:
-            self._q_bytes[offset:offset + FRAME_LENGTH] = data
-        elif length > FRAME_LENGTH:
-            self._q_bytes[offset:offset + FRAME_LENGTH] = data[:FRAME_LENGTH]
+        if message.is_extended_id or message.is_fd or message.is_error_frame or message.is_remote_frame:
+            flags = ((EXTENDED if message.is_extended_id else 0) | (FD if message.is_fd else 0)
+                     | (ERROR if message.is_error_frame else 0) | (REMOTE if message.is_remote_frame else 0))
         else:
-            self._q_bytes[offset:offset + FRAME_LENGTH] = bytes(data).ljust(FRAME_LENGTH, b"\0")
+            flags = 0
+        data = message.data
+        self._pack_record(self._records, n * _RECORD.size, t, message.arbitration_id, len(data), flags,
+                          data if isinstance(data, (bytes, bytearray)) else bytes(data))
         self._queued = n + 1
 
     def queue_frames(self, t: np.ndarray, ids: np.ndarray, dlcs: np.ndarray, flags: np.ndarray, data: np.ndarray,
@@ -361,16 +360,21 @@ class Estimator:
         self._counters[CNT.DROPPED_FRAMES] += n - taken
         self._queued = stop
 
-    def run_cycle(self, t: float) -> list[tuple[int, bytes]]:
-        """One cycle at time t [s]; returns the EST_* frames as (frame_id, 8 data bytes)."""
-        n = self._queued
+    def cycle(self, t: float) -> None:
+        """One cycle at time t [s] over the queued frames; its EST_* frames are in ``out_frames`` (rewritten in
+        place by the next cycle: the loop sends them before it)."""
+        arguments = self._arguments
+        arguments[0] = t
+        arguments[3] = self._queued
         self._queued = 0
-        self._remember_masks(self._cycle_entry(*self._cycle_arguments(t, n)))
+        self._timeout_mask, self._invalid_mask, self._intrusion_mask, self._intrusion_output_mask = \
+            self._cycle_entry(*arguments)
         self._remember_valid()
-        data = self._out_data
-        ids = self.codec.output_ids
-        return [(ids[0], data[0].tobytes()), (ids[1], data[1].tobytes()), (ids[2], data[2].tobytes()),
-                (ids[3], data[3].tobytes())]
+
+    def run_cycle(self, t: float) -> list[tuple[int, bytes]]:
+        """One cycle at time t [s]; returns the EST_* frames as (frame_id, 8 data bytes), a copy of out_frames."""
+        self.cycle(t)
+        return [(frame_id, bytes(data)) for frame_id, data in self.out_frames]
 
     def run_log(self, timestamps, ids, dlcs, data, flags=None):
         """Replay a time-sorted log through the cycle kernel at the configured rate, on the log's clock.
@@ -426,8 +430,8 @@ class Estimator:
 
     def status_sent(self) -> None:
         """The last EST_STATUS frame reached the bus: the BUS_FAULT it carried has been reported."""
-        if self._sources[N_OUTPUTS + STATUS.BUS_FAULT]:
-            self._counters[CNT.BUS_FAULT] = 0
+        if self._sources[_BUS_FAULT_SOURCE]:
+            self._counters[_BUS_FAULT] = 0
 
     @property
     def status(self) -> dict[str, int]:
@@ -458,10 +462,14 @@ class Estimator:
     # ---------------------------------------------------------------- persistence
     def _remember_valid(self) -> None:
         o = self.outputs
-        if o[OUT.CF_VALID] and math.isfinite(o[OUT.CF]) and math.isfinite(o[OUT.CF_STD]):
-            self._last_valid["front"] = (float(o[OUT.CF]), float(o[OUT.CF_STD]) ** 2)
-        if o[OUT.CR_VALID] and math.isfinite(o[OUT.CR]) and math.isfinite(o[OUT.CR_STD]):
-            self._last_valid["rear"] = (float(o[OUT.CR]), float(o[OUT.CR_STD]) ** 2)
+        if o[_CF_VALID]:
+            cf, cf_std = float(o[_CF]), float(o[_CF_STD])
+            if math.isfinite(cf) and math.isfinite(cf_std):
+                self._last_valid["front"] = (cf, cf_std ** 2)
+        if o[_CR_VALID]:
+            cr, cr_std = float(o[_CR]), float(o[_CR_STD])
+            if math.isfinite(cr) and math.isfinite(cr_std):
+                self._last_valid["rear"] = (cr, cr_std ** 2)
 
     def learned_stiffness(self) -> tuple[float, float, float, float] | None:
         """(C_f, C_r [N/rad], var C_f, var C_r [(N/rad)^2]) as last valid, None if never.

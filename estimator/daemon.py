@@ -101,15 +101,17 @@ class Daemon:
         gc.collect()
         gc.freeze()  # start-up objects (numba, cantools: ~10^5) leave the collector: no 30 ms full passes
 
-        while not self._stop.is_set() and (max_cycles is None or self.cycles < max_cycles):
+        stopped, cycle = self._stop.is_set, self.cycle
+        jump_s = max(1.0, CLOCK_JUMP_PERIODS * period)
+        while not stopped() and (max_cycles is None or self.cycles < max_cycles):
             now = clock()
-            if now - next_deadline > max(1.0, CLOCK_JUMP_PERIODS * period):
+            if now - next_deadline > jump_s:
                 self.clock_jumps += 1
                 log.warning("clock jumped %.3f s ahead of the schedule: re-anchoring the deadlines",
                             now - next_deadline)
                 next_deadline = now
                 next_watchdog = min(next_watchdog, now)
-            self.cycle(now)
+            cycle(now)
             if not self.ready and self.bus_cycles > 0:
                 self.ready = True
                 notifier.ready(estimator.summary())
@@ -123,11 +125,8 @@ class Daemon:
                 overruns_at_ping, cycles_at_ping = self.overruns, self.cycles
                 next_watchdog = end + watchdog_interval
             if end >= next_status:
-                summary = f"{estimator.summary()} send_drops={self.link.send_drops} rx_drops={self.link.rx_drops}"
-                if not self.ready:  # READY=1 only once a cycle's frames reached an open bus: say why not yet
-                    summary = f"not ready: {self.not_ready_reason()}; {summary}"
-                notifier.status(summary)
-                log.debug("%s", summary)
+                if notifier.enabled or log.isEnabledFor(logging.DEBUG):  # the text only for someone to read it
+                    self._report_status()
                 next_status = end + STATUS_INTERVAL_S
             if self.state_file is not None and end >= next_save:
                 self._save(background=True)
@@ -145,6 +144,13 @@ class Daemon:
                 self._sleep(delay)
         return self._shutdown()
 
+    def _report_status(self) -> None:
+        """STATUS= to systemd and the debug log: the estimator's summary and the link's drops."""
+        summary = f"{self.estimator.summary()} send_drops={self.link.send_drops} rx_drops={self.link.rx_drops}"
+        if not self.ready:  # READY=1 only once a cycle's frames reached an open bus: say why not yet
+            summary = f"not ready: {self.not_ready_reason()}; {summary}"
+        self.notifier.status(summary)
+        log.debug("%s", summary)
 
     def not_ready_reason(self) -> str:
         """Why READY=1 has not been sent yet (for STATUS=)."""
@@ -159,10 +165,6 @@ class Daemon:
             log.exception("%s failed (%s); continuing [%d so far]", what, _describe(message),
                           self.cycle_exceptions)
 
-    def _queue_frame(self, message) -> None:
-        """Queue one received frame, stamped with its receive time (as replay stamps it with the log's)."""
-        self.estimator.handle_message(message.timestamp, message)
-
     def _frame_failed(self, message) -> None:
         self._failed(f"frame in cycle {self.cycles}", message)
 
@@ -176,9 +178,9 @@ class Daemon:
         try:
             if link.native:  # parsed arrays, one batch at a time, no Message per frame
                 link.drain_frames(estimator.queue_frames, QUEUE_CAPACITY)
-            else:
-                link.drain(self._queue_frame, QUEUE_CAPACITY, self._frame_failed)
-            frames = estimator.run_cycle(now)
+            else:  # each frame stamped with its receive time (as replay stamps it with the log's)
+                link.drain(estimator.handle_message, QUEUE_CAPACITY, self._frame_failed)
+            estimator.cycle(now)
         except Exception:  # noqa: BLE001 - nothing may stop the loop
             self._failed(f"cycle {self.cycles}", None)
             self.cycles += 1
@@ -186,7 +188,7 @@ class Daemon:
         self.cycles += 1
         self.full_cycles += 1  # frames drained, the kernel stepped, outputs produced
         try:
-            if link.send(frames):
+            if link.send(estimator.out_frames):
                 estimator.status_sent()
                 self.bus_cycles += 1  # a full cycle whose frames reached the open bus
         except Exception:  # noqa: BLE001 - a driver raising something unexpected must not stop the loop

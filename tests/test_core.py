@@ -180,6 +180,37 @@ def test_learned_stiffness_and_restore():
     assert (stiffness["CF"], stiffness["CR"]) == (pytest.approx(41000.0), pytest.approx(52000.0))
 
 
+def test_cycle_rewrites_out_frames_in_place_with_the_frames_run_cycle_returns():
+    """The loop's path (cycle + out_frames, sent before the next cycle) carries what run_cycle returns."""
+    copied, in_place = Estimator(config.default()), Estimator(config.default())
+    kit = InputFrames()
+    views = [data for _fid, data in in_place.out_frames]
+    previous = None
+    for k in range(30):
+        t = k * 0.01
+        for fid, data in kit.all(cornering_values(25.0, 40.0, t)):
+            copied.handle_frame(t, fid, data)
+            in_place.handle_frame(t, fid, memoryview(data))  # any bytes-like payload
+        expected = copied.run_cycle(t)
+        in_place.cycle(t)
+        sent = [(fid, bytes(data)) for fid, data in in_place.out_frames]
+        assert sent == expected, k
+        assert [data for _fid, data in in_place.out_frames] == views  # the same buffers every cycle
+        assert sent != previous  # COUNTER moves: the buffers were rewritten
+        previous = sent
+
+
+def test_short_and_long_payloads_are_queued_as_their_dlc_and_first_8_bytes():
+    """A frame's DLC is its payload's length (3: a DLC error; 12: an FD-sized payload cut to 8), as handle_frame
+    always counted it, whatever the payload type."""
+    estimator = Estimator(config.default())
+    fid, data = next(iter(InputFrames().all(cornering_values(25.0, 40.0, 0.0))))
+    for payload in (bytes(data[:3]), bytearray(data[:3]), list(data[:3]), bytes(data) + bytes(4)):
+        estimator.handle_frame(0.0, fid, payload)
+    estimator.run_cycle(0.0)
+    assert estimator.status["dlc_errors"] == 4 and estimator.status["accepted_frames"] == 0
+
+
 def test_queue_overflow_is_counted_not_fatal():
     estimator = Estimator(config.default())
     for _ in range(QUEUE_CAPACITY + 10):

@@ -263,7 +263,7 @@ class _NaiveCycle:
 
     def cycle(self, t: float) -> None:
         link = self.bench.link
-        link.drain(lambda message: self._handle(t, message), 4096)
+        link.drain(lambda _stamp, message: self._handle(t, message), 4096)
         for m, fid in enumerate(self.index):
             self.inputs[FIRST_OK_SLOT + m] = 1.0 if t - self.last_good[fid] <= self.timeouts[m] else 0.0
         self.inputs[IN.TORQUE_OK_FL:IN.TORQUE_OK_RR + 1] = 1.0
