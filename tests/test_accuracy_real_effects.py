@@ -23,14 +23,14 @@ CASES = {
     "track": ("track", {}),
 }
 
-#: (case, vehicle) the current estimator misses, with the figures measured on it at 6cdba1d (remove when it passes)
+#: (case, vehicle) the current estimator misses, with the figures measured on it at 003a105 (remove when it passes)
 FAILING: dict[tuple[str, str], str] = {
-    ("corner_brake", "default"): "measured: beta RMS 0.530 deg (raw 0.529)",
-    ("corner_brake", "heavy"): "measured: beta RMS 0.615 deg (raw 0.614)",
-    ("banked_corner", "default"): "measured: C_f bias -27.4 %, C_r -32.2 %, beta RMS 0.962 deg",
-    ("banked_corner", "heavy"): "measured: C_f bias -29.9 %, C_r -30.4 %, beta RMS 0.694 deg",
-    ("track", "default"): "measured: C_f bias +18.5 %, C_r +14.6 %, beta RMS 1.008 deg",
-    ("track", "heavy"): "measured: C_f bias +25.0 %, C_r +21.5 %, beta RMS 0.904 deg",
+    ("corner_brake", "default"): "measured: C_f bias -9.30 %, beta RMS 0.457 deg",
+    ("corner_brake", "heavy"): "measured: C_f bias -9.77 %, beta RMS 0.475 deg",
+    ("banked_corner", "default"): "measured: C_f bias -31.55 %, C_r -33.98 %, beta RMS 0.897 deg",
+    ("banked_corner", "heavy"): "measured: C_f bias -37.82 %, C_r -37.79 %, beta RMS 0.986 deg",
+    ("track", "default"): "measured: C_r bias +15.18 %, beta RMS 0.998 deg",
+    ("track", "heavy"): "measured: C_r bias +18.97 %, beta RMS 0.821 deg",
 }
 
 
