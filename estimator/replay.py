@@ -143,13 +143,15 @@ def input_names() -> dict[int, str]:
 
 
 def input_usage(result: ReplayResult) -> dict:
-    """What the estimator could use: frames on input IDs, how many it accepted, the inputs never heard."""
+    """What the estimator could use: frames on input IDs, how many it accepted (neither rejected by the frame
+    checks nor left unused by an intrusion flag), the inputs never heard."""
     frames = result.frames
     plain = (frames.flags & (logio.FLAG_EXTENDED | logio.FLAG_ERROR | logio.FLAG_REMOTE)) == 0
     counts = {name: int(np.count_nonzero(plain & (frames.ids == frame_id)))
               for frame_id, name in input_names().items()}
     on_inputs = sum(counts.values())
-    accepted = max(0, on_inputs - int(result.status.get("e2e_errors", 0)))
+    unused = int(result.status.get("e2e_errors", 0)) + int(result.status.get("intrusion_frames", 0))
+    accepted = max(0, on_inputs - unused)
     return {"frames_on_input_ids": on_inputs, "accepted": accepted,
             "silent": [name for name, count in counts.items() if count == 0]}
 
@@ -162,7 +164,8 @@ def check_inputs(result: ReplayResult) -> dict:
         what = (f"none of its {len(result.frames)} frames is on an input ID of vehicle.dbc"
                 if usage["frames_on_input_ids"] == 0 else
                 f"all {usage['frames_on_input_ids']} frames on input IDs were rejected "
-                f"(e2e errors {result.status.get('e2e_errors', 0)})")
+                f"(e2e errors {result.status.get('e2e_errors', 0)}, "
+                f"intrusion frames {result.status.get('intrusion_frames', 0)})")
         raise LogError(f"{path}: no accepted input frame, nothing to estimate: {what}")
     if usage["silent"]:
         log.warning("%s: inputs silent all through (no frame): %s", path, ", ".join(usage["silent"]))

@@ -428,3 +428,27 @@ def test_the_summary_has_no_none_and_no_unexplained_question_marks(tmp_path):
     invalid = [n for n, f in (("C_f", OUT.CF_VALID), ("C_r", OUT.CR_VALID), ("beta", OUT.BETA_VALID)) if not last[f]]
     assert "beta RMS n/a" in line, line
     assert (f"(not valid: {', '.join(invalid)})" if invalid else "(all valid)") in line, line
+
+
+def test_frames_left_unused_by_an_intrusion_flag_are_not_counted_as_accepted(tmp_path):
+    """A second sender copying every STEERING frame (the same frame again, at the same time) all through the log: the
+    intrusion checks flag STEERING within its first frames and leave its frames unused to the end, so the
+    accepted figure is the other inputs' frames plus at most the STEERING frames of the first 2 s (issue 12)."""
+    lines = (DATA / "lane_change_60.log").read_text().splitlines()
+    doubled, steering, steering_early = [], 0, 0
+    for line in lines:
+        doubled.append(line)
+        stamp, channel, frame = line.split()[:3]
+        if frame.startswith("130#"):
+            t = float(stamp.strip("()"))
+            steering += 1
+            steering_early += t < 2.0
+            doubled.append(line)
+    attacked = tmp_path / "second_steering_sender.log"
+    attacked.write_text("\n".join(doubled) + "\n")
+    result = replay(attacked, config.default())
+    usage, status = result.report["inputs"], result.report["status"]
+    others = len(lines) - steering  # every other frame of the shipped log is on an input ID and clean
+    assert usage["frames_on_input_ids"] == others + 2 * steering
+    assert status["intrusion_frames"] > steering  # the flag stood: most of both senders' frames unused
+    assert others <= usage["accepted"] <= others + steering_early, (usage, status["intrusion_frames"])
