@@ -164,8 +164,8 @@ def run_demo(*, scenario: str = "road_change", speed_kmh: float = 90.0, seed: in
     from estimator import config as config_module
     from estimator import logio, metrics
     from estimator import plot as plotting
-    from estimator.bus import CanLink
     from estimator.codec import load_codec
+    from estimator.commands.run import build_link
     from estimator.core import Estimator
     from estimator.daemon import Daemon
     from estimator.sdnotify import Notifier
@@ -192,7 +192,7 @@ def run_demo(*, scenario: str = "road_change", speed_kmh: float = 90.0, seed: in
 
     sim_bus = can.Bus(interface="virtual", channel=CHANNEL, preserve_timestamps=fast)
     recorder = _Recorder(can.Bus(interface="virtual", channel=CHANNEL), codec.output_ids)
-    link = CanLink("virtual", CHANNEL, codec.input_ids)
+    link = build_link(cfg, codec)  # as `estimator run` builds it: the inputs and the EST_* IDs (intrusion check)
     link.open(required=True)
 
     def daemon_factory(clock, sleep):

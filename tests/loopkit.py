@@ -51,7 +51,8 @@ class VirtualCar:
         self.t = 1000.0
         self.car = can.Bus(interface="virtual", channel=channel)
         self.estimator = Estimator(self.cfg)
-        self.link = CanLink("virtual", channel, load_codec().input_ids, clock=self.clock)
+        codec = load_codec()  # the inputs and the EST_* IDs, as `estimator run` builds its link (build_link)
+        self.link = CanLink("virtual", channel, codec.input_ids, monitor_ids=codec.output_ids, clock=self.clock)
         self.link.open(required=True)
         self.daemon = Daemon(self.cfg, self.estimator, self.link, Notifier(environ or {}), state_file=state_file,
                              clock=self.clock, sleep=self.sleep)

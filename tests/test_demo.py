@@ -95,3 +95,52 @@ def test_live_view_gives_every_figure_its_unit():
     console.print(demo._view(state, truth, SimpleNamespace(cycles=0, overruns=0), estimator))
     (row,) = [line for line in console.export_text().splitlines() if "beta raw" in line]
     assert "std 0.250 deg" in row
+
+
+# ---------------------------------------------------------------- the daemon's link as `estimator run` builds it
+
+def test_the_demos_daemon_flags_another_node_sending_on_an_output_id(tmp_path):
+    """The demo's link passes the EST_* IDs beside the inputs (build_link), so a node sending on EST_STATUS
+    while the demo runs reaches the foreign-output check (issue 12); with the inputs alone it saw nothing."""
+    import io
+    import threading
+
+    import can
+    from rich.console import Console
+
+    from estimator import demo
+
+    stop = threading.Event()
+
+    def spoof():  # another node on the demo's virtual channel, on EST_STATUS every 5 ms of wall time
+        bus = can.Bus(interface="virtual", channel=demo.CHANNEL)
+        while not stop.wait(0.005):
+            bus.send(can.Message(arbitration_id=0x302, data=bytes(8), is_extended_id=False))
+        bus.shutdown()
+    thread = threading.Thread(target=spoof, daemon=True)
+    thread.start()
+    try:
+        report = demo.run_demo(scenario="lane_change", fast=True, out=tmp_path / "out",
+                               console=Console(file=io.StringIO()))
+    finally:
+        stop.set()
+        thread.join()
+    assert report["status"]["foreign_output_frames"] > 0, report["status"]
+    assert report["status"]["unknown_frames"] == 0  # none of them was ignored as a stranger's ID
+
+
+def test_the_loop_harness_flags_another_node_sending_on_an_output_id():
+    """tests/loopkit.py builds the daemon's link as `estimator run` does: one foreign EST_DIAG frame in cycle
+    20 is counted and raises EST_DIAG's INTRUSION_OUTPUT_MASK bit of EST_DIAG in the frames the daemon sends."""
+    from estimator import config
+    from estimator.codec import OUTPUT_MESSAGES
+    from loopkit import VirtualCar, messages
+
+    car = VirtualCar(config.default().with_mode("paper"))
+    clean = car.traffic
+    car.traffic = lambda cycle, t: (messages([(0x303, bytes(8))]) if cycle == 20 else []) + clean(cycle, t)
+    records = car.run(60)
+    diag_bit = 1 << OUTPUT_MESSAGES.index("EST_DIAG")
+    flagged = [k for k, r in enumerate(records) if int(r.decoded["EST_DIAG"]["INTRUSION_OUTPUT_MASK"]) & diag_bit]
+    assert records[-1].status["foreign_output_frames"] == 1
+    assert flagged == list(range(20, 60)), flagged  # from that cycle on (the 1 s hold outlasts the run)
