@@ -13,25 +13,27 @@ checks need no sensor beyond the hubs, the IMU, the steering angle and the motor
   gives each axle's lateral force. The residual r = hub sum - inversion goes through two first-order
   low-pass stages (time constant P.HUB_CHECK_TIME_CONSTANT each: one stage keeps too much of the
   differentiated gyro's noise), as do the hub forces it is compared with. Two errors of a healthy car are
-  learned and taken out of it, both slowly (LEARN_WINDOW) and only while no tire is flagged:
-    - a gain common to all four hubs (or a mass error, a passenger): the TOTAL balance, hub sum vs m a_y,
-      has no gyro term and is regressed on the total hub force; the coefficient kappa (within +-the
-      relative tolerance) is removed from each axle as kappa x its hub sum. A gain on ONE tire moves kappa
-      by that tire's share only, and slowly;
-    - the sampling skew: the ECUs sample up to one period apart (their phases are their own), so each axle's
-      residual carries (lag) x d(axle force)/dt; the lag is regressed per axle (within +-one period).
-  The corrected residual r' flags the axle when
-      |r'| > max(hypot(noise, SKEW_UNCERTAINTY dt |dF_axle/dt|), min(force tolerance, relative tolerance
-                 x min_w |F_w (1 - kappa) - r'|))
+  learned and taken out of it (memory LEARN_WINDOW, only while every hub is live and none is flagged): per
+  axle, a weighted least squares of the residual on [hub sum, its rate] gives
+    - the axle's apparent gain. A gain common to all four hubs (or a mass error, a passenger) shows on both
+      axles alike, a gain on ONE tire on its own axle only: the common gain kappa is the two axles' weighted
+      mean while they agree within 3 std (at the first corner the rear, which follows the front's yaw, is
+      not yet known), else the smaller one if they agree in sign, else 0; within +-the relative tolerance;
+    - the sampling skew (lag): the ECUs sample up to one period apart (each its own phase), so an axle's
+      residual carries lag x d(axle force)/dt; within +-one period.
+  The corrected residual r' = r - kappa F_axle - lag dF_axle/dt flags the axle when
+      |r'| > max(hypot(noise, max(SKEW_UNCERTAINTY dt, 3 std(lag)) |dF_axle/dt|),
+                 min(force tolerance, relative tolerance x min_w |F_w (1 - kappa) - r'|))
   F_w (1 - kappa) - r' is the force tire w would carry were its partner exact, so a gain error beyond the
   relative tolerance on either tire, and an offset beyond the force tolerance at any load, both cross it.
   The noise is BALANCE_NOISE_SIGMAS stds of the two-stage residual from the sensors' own noise (measured:
   the gyro from its second differences, the rest from the first differences of the gyro-free residual; at
   least the configured noise), and never below P.HUB_CHECK_BALANCE_NOISE;
 * partner difference in straight driving, for that axle: while the balance gives the axle less than the
-  force tolerance, and its force changes too little to leave it within 2 tau, the tires carry almost no lateral force and no load transfer, so a low-passed
-  |F_l - F_r| beyond the force tolerance is an offset. (The axle's force, not a_y, tells straight: as a_y
-  crosses zero in a lane change the rear axle still carries the yaw moment, 1.8 kN, split 40/60 by load.)
+  force tolerance, and its force changes too little to leave it within 2 tau, the tires carry almost no
+  lateral force and no load transfer, so a low-passed |F_l - F_r| beyond the force tolerance is an offset.
+  (The axle's force, not a_y, tells straight: as a_y crosses zero in a lane change the rear axle still
+  carries the yaw moment, 1.8 kN, split 40/60 by load.)
 
 A flagged tire is cleared only after every check, the axle's balance included, has passed for
 P.HUB_CHECK_HOLD without a break; cycles in which the balance cannot be formed (IMU, steering or a
@@ -47,7 +49,7 @@ from estimator.kernels.slots import IN, OUT, P
 _IN_FY = int(IN.FY_FL)
 _IN_TIRE_OK = int(IN.TIRE_FL_OK)
 NOISE_WINDOW = 2.0  # [s] time constant of the measured noise variances
-LEARN_WINDOW = 10.0  # [s] memory of the common gain and of the sampling skew
+LEARN_WINDOW = 10.0  # [s] memory of the axles' apparent gains and sampling skews
 BALANCE_NOISE_SIGMAS = 5.0  # [-] a residual within this many stds of the sensors' noise is the balance's own
 SKEW_UNCERTAINTY = 0.3  # [periods] the sampling skew left after the learned one, as a residual's lag
 

@@ -62,7 +62,7 @@ HUB_RESIDUAL2 = HUB_RESIDUAL + 2  # [N] per axle: the second stage
 HUB_PARTNER_DIFF = HUB_RESIDUAL2 + 2  # [N] per axle: low-passed F_y,left - F_y,right
 # per axle, the weighted least squares of the residual on [hub sum F, its rate F'] (common gain, sampling skew):
 HUB_LEARN = HUB_PARTNER_DIFF + 2  # [sum F F, sum F F', sum F' F', sum r F, sum r F'] (weights 1 / N^2)
-HUB_RAW_NOISE = HUB_LEARN + 5 * 2  # per axle: [have previous 0/1, previous gyro-free residual N, its noise variance N^2]
+HUB_RAW_NOISE = HUB_LEARN + 5 * 2  # per axle: [have previous 0/1, previous gyro-free residual N, its variance N^2]
 HUB_FORCE = HUB_RAW_NOISE + 3 * 2  # [N] per wheel: F_y, first low-pass stage
 HUB_FORCE2 = HUB_FORCE + N_WHEELS  # [N] per wheel: F_y, second stage
 HUB_EVER_VALID = HUB_FORCE2 + N_WHEELS  # [-] per wheel: 1.0 once a valid TIRE_* frame arrived since reset
