@@ -50,6 +50,7 @@ _DROPPED_FRAMES, _BUS_FAULT = int(CNT.DROPPED_FRAMES), int(CNT.BUS_FAULT)
 _BUS_FAULT_SOURCE = N_OUTPUTS + int(STATUS.BUS_FAULT)
 # one queued frame: t [s], id, dlc [byte], flags (FLAG bits), the first 8 data bytes (shorter data zero-padded)
 _RECORD = struct.Struct(f"=dqqq{FRAME_LENGTH}s")
+_RECORD_SIZE = _RECORD.size  # [byte]
 
 
 @unique
@@ -198,8 +199,8 @@ class Estimator:
                                 for k, frame_id in enumerate(self.codec.output_ids))
         # the frame queue of the current cycle: one record per frame (t, id, dlc, flags, data: _RECORD), written
         # from Python with one struct.pack_into per frame and seen by the kernel through strided numpy views
-        self._records = bytearray(QUEUE_CAPACITY * _RECORD.size)
-        words = np.frombuffer(self._records, dtype=np.int64).reshape(QUEUE_CAPACITY, _RECORD.size // 8)
+        self._records = bytearray(QUEUE_CAPACITY * _RECORD_SIZE)
+        words = np.frombuffer(self._records, dtype=np.int64).reshape(QUEUE_CAPACITY, _RECORD_SIZE // 8)
         self._queue = Frames(t=words[:, 0].view(np.float64), ids=words[:, 1], dlcs=words[:, 2], flags=words[:, 3],
                              data=words[:, 4:].view(np.uint8))
         self._pack_record = _RECORD.pack_into
@@ -319,7 +320,7 @@ class Estimator:
             return
         flags = ((EXTENDED if is_extended else 0) | (FD if is_fd else 0) | (ERROR if is_error else 0)
                  | (REMOTE if is_remote else 0))
-        self._pack_record(self._records, n * _RECORD.size, t, arbitration_id, len(data), flags,
+        self._pack_record(self._records, n * _RECORD_SIZE, t, arbitration_id, len(data), flags,
                           data if isinstance(data, (bytes, bytearray)) else bytes(data))
         self._queued = n + 1
 
@@ -335,9 +336,12 @@ class Estimator:
                      | (ERROR if message.is_error_frame else 0) | (REMOTE if message.is_remote_frame else 0))
         else:
             flags = 0
-        data = message.data
-        self._pack_record(self._records, n * _RECORD.size, t, message.arbitration_id, len(data), flags,
-                          data if isinstance(data, (bytes, bytearray)) else bytes(data))
+        data = message.data  # a bytearray from python-can; any other bytes-like payload is copied to bytes
+        try:
+            self._pack_record(self._records, n * _RECORD_SIZE, t, message.arbitration_id, len(data), flags, data)
+        except struct.error:
+            self._pack_record(self._records, n * _RECORD_SIZE, t, message.arbitration_id, len(data), flags,
+                              bytes(data))
         self._queued = n + 1
 
     def queue_frames(self, t: np.ndarray, ids: np.ndarray, dlcs: np.ndarray, flags: np.ndarray, data: np.ndarray,
