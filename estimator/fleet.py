@@ -5,7 +5,8 @@ Each log goes through :func:`estimator.replay.replay` (read with ``estimator.log
 worker turns the EST_* frames into a Parquet table (one row per cycle: the decoded signals of the four
 output messages and their raw 8-byte payloads) and one summary row, and writes the table atomically
 (temporary file in the same directory, fsync, rename). The summary row also travels in the Parquet file's
-metadata, so a rerun reads it back from the finished table instead of replaying the log again.
+metadata, so a rerun reads it back from the finished table instead of replaying the log again. Before the
+first log, every worker is warmed once (:func:`warm_worker`: imports, cached kernels), timed apart from the logs.
 
 A log is *complete* when its table exists and its metadata fingerprint (input size and mtime, the config,
 the downsampling, the estimator sources and DBCs) matches the run's; everything else is redone. A log that
@@ -317,8 +318,12 @@ def _arrow_table(columns: dict[str, np.ndarray]):
     return pa.Table.from_arrays(arrays, names=names)
 
 
-def write_atomically(path: Path, write) -> None:
-    """write(temp_path) then fsync and rename onto path: a reader sees the old file, the new one, or none."""
+def write_atomically(path: Path, write, sync_dir: bool = True) -> None:
+    """write(temp_path) then fsync and rename onto path: a reader sees the old file, the new one, or none.
+
+    sync_dir False leaves the directory's fsync (which makes the rename itself durable) to the caller, who
+    syncs it once for many files (:func:`fsync_dir`); the file's data is always synced before the rename.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     temp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
     try:
@@ -332,8 +337,14 @@ def write_atomically(path: Path, write) -> None:
         except OSError:
             pass
         raise
+    if sync_dir:
+        fsync_dir(path.parent)
+
+
+def fsync_dir(folder: Path) -> None:
+    """fsync a directory, so the renames into it survive a crash (a no-op where the OS cannot)."""
     try:
-        dir_fd = os.open(path.parent, os.O_RDONLY)
+        dir_fd = os.open(folder, os.O_RDONLY)
         try:
             os.fsync(dir_fd)
         finally:
@@ -442,47 +453,75 @@ def failed_row(job: LogJob, error: str) -> dict:
     return {"log": job.name, "path": job.path, "vehicle": job.vehicle, "status": "failed", "error": error}
 
 
+PHASES = ("replay_s", "truth_s", "decode_s", "parquet_s", "fsync_s")
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
 def process_log(job: LogJob, out_dir: str, every: int = 1) -> dict:
     """Run one log (in a worker): replay it, write its table atomically, return its summary row.
 
-    Never raises for a bad log: the row then has status 'failed' and the one-line error. Timing fields:
-    started_at (epoch s), wall_s (this call), estimate_s (the jitted pass), worker (host:pid).
+    Never raises for a bad log: the row then has status 'failed' and the one-line error. Timing fields [s]:
+    started_at (epoch), wall_s (this call), cpu_s (this thread's CPU time), the phases of :data:`PHASES` (replay_s:
+    ``replay()``, i.e. reading the log and the jitted pass; truth_s: the truth metrics; decode_s: the EST_*
+    columns and the summary row; parquet_s: the Arrow table and the Parquet write; fsync_s: the file's fsync and
+    the rename), estimate_s (the jitted pass alone, inside replay_s) and worker (host:pid).
     """
     started_at = time.time()
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.thread_time()
+    phases: dict[str, float] = {}
     with _quiet():
-        row = _process(job, Path(out_dir), every)
+        row = _process(job, Path(out_dir), every, phases)
+    row.update({k: round(v, 5) for k, v in phases.items()})
     row["started_at"] = started_at
-    row["wall_s"] = round(time.perf_counter() - started, 4)
-    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    row["wall_s"] = round(time.perf_counter() - started, 5)
+    row["cpu_s"] = round(time.thread_time() - cpu, 5)
+    row["worker"] = worker_name()
     return row
 
 
-def _process(job: LogJob, out_dir: Path, every: int) -> dict:
+class _Clock:
+    """Wall time [s] between successive marks, added into a dict by phase name."""
+
+    def __init__(self, phases: dict[str, float]):
+        self.phases, self.last = phases, time.perf_counter()
+
+    def mark(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.phases[phase] = self.phases.get(phase, 0.0) + now - self.last
+        self.last = now
+
+
+def _process(job: LogJob, out_dir: Path, every: int, phases: dict[str, float]) -> dict:
     from estimator import metrics
     from estimator.replay import replay, replay_signals
 
     if job.error is not None or job.config is None:
         return failed_row(job, job.error or "no config")
+    clock = _Clock(phases)
     try:
         stamp = fingerprint(job, every)
         if job.signals_map:
             result = replay_signals(job.path, job.signals_map, job.config)
         else:
             result = replay(job.path, job.config, output=None, truth=None, progress=False)
+        clock.mark("replay_s")
         status = result.status
         if status.get("accepted_frames", 0) == 0:
             counts = result.frames.summary()
             raise EstimatorError(f"no input frame accepted: {counts['frames']} frames, "
                                  f"{status.get('unknown_frames', 0)} with IDs unknown to vehicle.dbc, "
                                  f"{status.get('e2e_errors', 0)} rejected (wrong DBC or not this car's bus?)")
-        columns = decode_outputs(result.cycle_times, result.out_ids, result.out_data)
         metrics_report, truth_error = None, None
         if job.truth is not None:
             try:
                 metrics_report = metrics.evaluate(metrics.load_truth(job.truth), result.estimates())
             except (EstimatorError, OSError, ValueError, KeyError) as exc:
                 truth_error = _one_line(exc, job.truth)
+        clock.mark("truth_s")
+        columns = decode_outputs(result.cycle_times, result.out_ids, result.out_data)
         row = summarize(job, result, columns, metrics_report, truth_error)
         row["estimate_s"] = round(result.estimate_s, 4)
         row["cycles_per_s"] = round(result.cycles / result.estimate_s, 1) if result.estimate_s > 0 else None
@@ -491,9 +530,17 @@ def _process(job: LogJob, out_dir: Path, every: int) -> dict:
         table = _arrow_table(columns)
         meta = {"fingerprint": stamp, "row": row}
         table = table.replace_schema_metadata({META_KEY: json.dumps(meta, default=_json_default).encode()})
+        clock.mark("decode_s")
         import pyarrow.parquet as pq
 
-        write_atomically(table_path(out_dir, job.name), lambda temp: pq.write_table(table, temp))
+        def write(temp: Path) -> None:
+            pq.write_table(table, temp)
+            clock.mark("parquet_s")
+
+        # the logs/ folder is synced once at the end of the run (run_fleet): a rename lost in a crash before
+        # then leaves the old table or none, never a half-written one, and the rerun redoes that log
+        write_atomically(table_path(out_dir, job.name), write, sync_dir=False)
+        clock.mark("fsync_s")
         return row
     except Exception as exc:  # noqa: BLE001 - every bad log is one failed row, the run goes on
         log.debug("%s failed", job.path, exc_info=True)
@@ -516,6 +563,8 @@ class FleetResult:
     summary_s: float  # [s] writing the summary tables and the trend plots
     paths: dict[str, Path] = field(default_factory=dict)
     dashboard: str | None = None
+    warmup: list[dict] = field(default_factory=list)  # warm_workers(): one dict per worker
+    logs_s: float = 0.0  # [s] from the first log submitted to the last row back (workers already warm)
 
     @property
     def failed(self) -> list[dict]:
@@ -566,6 +615,48 @@ def warm_kernels(config=None) -> float:
         np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros((1, 8), dtype=np.uint8),
         np.zeros(1, dtype=np.int64))
     return time.perf_counter() - started
+
+
+def warm_worker() -> dict:
+    """In a worker, before its first log: import the replay path and load its kernels from numba's cache.
+
+    Returns worker (host:pid), import_s and kernels_s [s]; on a worker that is warm already both are ~0.
+    """
+    started = time.perf_counter()
+    import pyarrow.parquet  # noqa: F401 - the table writer
+
+    from estimator import metrics, replay  # noqa: F401 - the replay path and its DBC tables
+    from estimator.core import Estimator  # noqa: F401
+
+    replay.input_lengths()
+    output_layout()
+    imported = time.perf_counter() - started
+    return {"worker": worker_name(), "import_s": imported, "kernels_s": warm_kernels()}
+
+
+def warm_workers(client) -> list[dict]:
+    """:func:`warm_worker` once on every worker the scheduler has now, all at once; one dict per worker, with
+    ready_s [s]: the round trip from this client (the worker unpickling the task, importing, loading, replying).
+
+    A worker that joins later warms up on its first log instead.
+    """
+    from distributed import as_completed
+
+    token = uuid.uuid4().hex[:8]
+    started = time.perf_counter()
+    futures = [client.submit(warm_worker, key=f"estimator-warm-{address}-{token}", workers=[address],
+                             allow_other_workers=False, pure=False)
+               for address in client.scheduler_info()["workers"]]
+    ready = []
+    for future in as_completed(futures):
+        try:
+            info = future.result()
+        except Exception as exc:  # noqa: BLE001 - a worker lost now: its logs go to the others
+            log.warning("a worker failed to warm up: %s", _one_line(exc))
+            continue
+        info["ready_s"] = round(time.perf_counter() - started, 4)
+        ready.append(info)
+    return ready
 
 
 def quiet_dask() -> None:
@@ -659,14 +750,22 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
     remove_stale_temporaries(out_dir)
     done, todo = complete_rows(jobs, out_dir, every, force)
     rows: dict[str, dict] = dict(done)
-    dashboard = None
+    dashboard, warmup, logs_s = None, [], 0.0
     pending = [job for job in jobs if job.name in todo]
     if pending:
         with _Cluster(workers, scheduler, client) as dask_client:
             dashboard = dashboard_link(dask_client)
             if dashboard and report:
                 report(f"Dask dashboard: {dashboard}")
+            warmup = warm_workers(dask_client)
+            if report and warmup:
+                report(f"{len(warmup)} workers ready in {max(w['ready_s'] for w in warmup):.1f} s (importing "
+                       f"{max(w['import_s'] for w in warmup):.1f} s, loading the cached kernels "
+                       f"{max(w['kernels_s'] for w in warmup):.1f} s)")
+            logs_started = time.perf_counter()
             rows.update(_run_jobs(dask_client, pending, out_dir, every, progress, len(done)))
+            logs_s = time.perf_counter() - logs_started
+        fsync_dir(out_dir / "logs")  # the workers' renames, once for the run
     ordered = [rows[job.name] for job in jobs]
     summary_started = time.perf_counter()
     paths = write_summary(ordered, out_dir)
@@ -674,7 +773,7 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
         paths.update(plot_trends(ordered, out_dir))
     summary_s = time.perf_counter() - summary_started
     return FleetResult(rows=ordered, skipped=len(done), ran=len(pending), wall_s=time.perf_counter() - started,
-                       summary_s=summary_s, paths=paths, dashboard=dashboard)
+                       summary_s=summary_s, paths=paths, dashboard=dashboard, warmup=warmup, logs_s=logs_s)
 
 
 def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: bool,

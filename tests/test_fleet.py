@@ -33,8 +33,9 @@ BAD = {
     "carB/wrong_dbc.log": "accepted",  # no input frame accepted (replay says so itself, or the fleet does)
 }
 UNKNOWN_FORMAT = "extra/trace.xyz"  # named on the command line: a folder search would not pick it up
-OUTPUT_IDS = (0x300, 0x301, 0x302)
-PAYLOADS = {0x300: "stiffness_payload", 0x301: "sideslip_payload", 0x302: "status_payload"}
+OUTPUT_IDS = (0x300, 0x301, 0x302, 0x303)
+PAYLOADS = {0x300: "stiffness_payload", 0x301: "sideslip_payload", 0x302: "status_payload",
+            0x303: "diag_payload"}
 
 
 @pytest.fixture(scope="module")
@@ -133,11 +134,19 @@ def test_the_table_holds_the_decoded_signals_of_each_cycle(corpus, cluster, tmp_
 
     from estimator.dbc import ESTIMATOR_DBC
 
-    sideslip = cantools.database.load_file(str(ESTIMATOR_DBC)).get_message_by_name("EST_SIDESLIP")
-    for k in (0, 100, len(table["t"]) - 1):
-        decoded = sideslip.decode(table["sideslip_payload"][k], decode_choices=False)
-        assert table["sideslip_beta"][k] == pytest.approx(decoded["BETA"])
-        assert table["sideslip_beta_valid"][k] == decoded["BETA_VALID"]
+    # the table's numpy decode against cantools, frame by frame: every signal of every EST_* message, every row
+    messages = cantools.database.load_file(str(ESTIMATOR_DBC)).messages
+    assert {m.name for m in messages} == {"EST_STIFFNESS", "EST_SIDESLIP", "EST_STATUS", "EST_DIAG"}
+    checked = 0
+    for message in messages:
+        short = message.name.removeprefix("EST_").lower()
+        for k, payload in enumerate(table[f"{short}_payload"]):
+            for name, value in message.decode(payload, decode_choices=False, scaling=True).items():
+                got = table[f"{short}_{name.lower()}"][k]
+                assert got == pytest.approx(value, rel=1e-12, abs=1e-12), (message.name, name, k, got, value)
+                checked += 1
+    assert checked == len(table["t"]) * sum(len(m.signals) for m in messages)
+    assert len({tuple(v) for v in zip(table["sideslip_beta"], table["stiffness_cf"])}) > 100  # not constant
     assert np.allclose(np.diff(table["t"]), 0.02)  # --every 2 at 100 Hz
     row = fleet.read_meta(fleet.table_path(out, "carA/lane_change_60.log"))["row"]
     assert len(table["t"]) == (row["cycles"] + 1) // 2
@@ -166,6 +175,22 @@ def test_scheduler_address_gives_the_same_results_and_a_rerun_skips_complete_log
         assert changed.skipped == len(GOOD) - 1 and changed.ran == len(BAD) + 1
     finally:
         os.utime(corpus / "carA/lane_change_90.log", (1_700_000_000 + 7 * 86400,) * 2)
+
+
+def test_workers_are_warmed_once_from_numbas_cache_without_compiling(cluster):
+    from distributed import Client
+
+    def kernel_cache_stats():
+        from estimator.core import log_kernel
+
+        return os.getpid(), sum(log_kernel.stats.cache_hits.values()), sum(log_kernel.stats.cache_misses.values())
+
+    with Client(cluster) as client:
+        warm = fleet.warm_workers(client)
+        stats = list(client.run(kernel_cache_stats).values())
+    assert sorted(int(w["worker"].rsplit(":", 1)[1]) for w in warm) == sorted(pid for pid, _, _ in stats)
+    assert all(w["import_s"] >= 0 and w["kernels_s"] > 0 and w["ready_s"] > 0 for w in warm)
+    assert all(hits >= 1 and misses == 0 for _, hits, misses in stats), stats  # loaded, never compiled
 
 
 def test_vehicle_map_gives_each_folder_its_config(corpus, cluster, tmp_path):
