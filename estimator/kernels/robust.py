@@ -4,9 +4,9 @@ State x = [beta, gamma, alpha_f_lag, alpha_r_lag, ln C_f0, ln C_r0, gyro_bias, s
 (1)/(4) drive beta with the IMU a_y less b_y, a random walk that takes the road bank, the body-roll tilt and
 the accelerometer offset; (2)/(5) drive gamma with the yaw moment of the tire model's axle forces; the slips follow (23);
 the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged slip.
-Measurements, one scalar DD1 update each (46)-(50): the gyro (gamma + bias); per axle either the summed
-hub forces (ForceSource.HUBS) or, hub-free (ForceSource.MODEL), the IMU a_y predicted from both axles'
-tire forces. The IMU a_y noise is measured online from its own first differences. A windowed normalised
+Measurements, one scalar DD1 update each (46)-(50): the gyro (gamma + bias); per axle with hubs
+(ForceSource.HUBS) its summed hub forces; and, unless an axle is held, the IMU a_y predicted from both axles'
+tire forces (beside the hubs an independent sensor of their sum; hub-free, ForceSource.MODEL, the only one). The IMU a_y noise is measured online from its own first differences. A windowed normalised
 innovation squared (NIS) against its chi-square bound scales beta's process noise and its published std;
 the tire model's noise inflation near the friction limit is matched online to its rows' innovations.
 """
@@ -688,7 +688,10 @@ def _measurements(params, inputs, outputs, state, gyro, fy_front, fy_rear, front
                                          state[r0 + _ST_REAR_NOISE_VAR])
         nis += _inflated_update(params, state, Y_REAR, fy_rear, std, inflation, learn_front, learn_rear, dt)
         rows += 1
-    if front_source == _MODEL or rear_source == _MODEL:
+    # the IMU a_y measures the summed tire forces in every mode: beside the hubs it is a second, independent
+    # sensor of that sum (an accelerometer and the hubs' strain gauges share no error), hub-free the only one;
+    # not while an axle is held (its tire model is not being followed)
+    if front_source != _HELD and rear_source != _HELD:
         std, inflation = _lat_accel_std(params, inputs, outputs, state, _observation(params, state, x0, Y_LAT_ACCEL))
         nis += _inflated_update(params, state, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, inflation, learn_front,
                                 learn_rear, dt)

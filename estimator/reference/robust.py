@@ -7,8 +7,8 @@ of the kernel's docstring: x = [beta, gamma, alpha_f, alpha_r, ln C_f0, ln C_r0,
 
 The yaw dynamics (2) always take the tire model's axle forces (hubs or not); gamma's random walk is
 inflated with the model's friction utilisation (25). Per axle the measured lateral force comes from its
-hubs (ForceSource.HUBS), from the tire model checked against the IMU a_y (MODEL, hub-free) or from nowhere
-(HELD, stiffness held); the IMU a_y noise and the summed hub force noise are measured online from first
+hubs (ForceSource.HUBS), from the tire model (MODEL, hub-free) or from nowhere (HELD, stiffness held); the
+IMU a_y, predicted from both axles' tire forces, is a measurement unless an axle is held; the IMU a_y noise and the summed hub force noise are measured online from first
 differences (the hub ones only between two cycles that both used the hubs); a windowed NIS against its
 99 % chi-square bound scales beta's process noise and its published std. The tire curve's s is capped at
 4 / (27 grip^2), grip the friction the car has shown (decaying max of the low-passed sqrt(a_x^2 + a_y^2) / g).
@@ -325,7 +325,7 @@ class RobustReference:
             if sources[axle] == HUBS:
                 std, inflation = self._force_std(inputs, outputs, axle, self.g(self.x)[1 + axle])
                 nis.append(self._inflated_update(1 + axle, fy[axle], std, inflation, gate_front, gate_rear, dt))
-        if MODEL in sources:
+        if HELD not in sources:  # the IMU a_y: beside the hubs a second sensor of their sum, hub-free the only one
             std, inflation = self._lat_accel_std(outputs, self.g(self.x)[3])
             nis.append(self._inflated_update(3, inputs[IN.LAT_ACCEL], std, inflation, gate_front, gate_rear, dt))
         if nis:
