@@ -7,13 +7,12 @@
   the vcan tests skip ("ran inside the VM").
 - Else every vcan test skips naming what is missing; REQUIRE_VCAN=1 (set by .ci/run) turns that into a failure.
 
-Tests marked `realtime` judge timing (output rate, learning speed); they skip inside an emulated (TCG) VM, where
-the daemon cannot hold real time.
+Tests marked `realtime` judge timing (output rate, learning speed, the flood) against vcankit.RATE_HZ: 100 Hz
+natively, 50 Hz inside the emulated (TCG) VM, where 100 Hz is out of reach (issue 12 item 4); they run in both.
 """
 from __future__ import annotations
 
 import functools
-import os
 
 import pytest
 
@@ -21,7 +20,7 @@ import vmkit
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "realtime: a timing check; skipped inside an emulated (TCG) VM")
+    config.addinivalue_line("markers", "realtime: a timing check against vcankit.RATE_HZ (50 Hz in the TCG VM)")
 
 
 @functools.cache
@@ -47,8 +46,6 @@ def pytest_runtest_setup(item):
         if vmkit.required():
             pytest.fail(f"REQUIRE_VCAN=1 but {message}")
         pytest.skip(message)
-    if item.get_closest_marker("realtime") is not None and os.environ.get(vmkit.EMULATED_ENV):
-        pytest.skip("realtime check: the daemon cannot hold real time inside an emulated (TCG) VM")
 
 
 def pytest_terminal_summary(terminalreporter):

@@ -1,7 +1,7 @@
 """End to end on a real vcan0: `estimator run` as a subprocess, canplayer/candump/cangen, `ip link` faults.
 
-Inside the emulated VM timing is ~10x off, so these judge the protocol and the estimates; rates and accuracy
-against the truth are `realtime` checks.
+Rates and accuracy against the truth are `realtime` checks, against RATE_HZ (100 Hz natively, 50 Hz inside the
+emulated VM, see vcankit.py); the others judge the protocol and the estimates.
 """
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ PRIOR = {"format": "ev-state-estimator/learned-stiffness", "version": 1, "saved_
          "front_variance_n2_per_rad2": 4.0e6, "rear_variance_n2_per_rad2": 9.0e6}
 ROBUST_VALID_AFTER_CYCLES = 250  # cycles with fresh inputs in the lane change after which CF/CR must be valid
 # cangen gap [ms]: 1 natively (~1000 frames/s); 10 in the emulated VM, where each frame costs ~10x the CPU
-# (a 1 ms flood there left the daemon ~1 cycle/s of its 25 Hz)
+# (a 1 ms flood there left the daemon ~1 cycle/s of 25 Hz)
 FLOOD_GAP_MS = 10 if os.environ.get(EMULATED_ENV) else 1
 _DECODED = re.compile(r"::\s+(EST_\w+)\((.*)\)\s*$")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import itertools
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -17,13 +18,19 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 from estimator import config
 
-from vmkit import CHANNEL, ROOT
+from vmkit import CHANNEL, EMULATED_ENV, ROOT
 
 OUTPUT_IDS = (0x300, 0x301, 0x302, 0x303)  # EST_STIFFNESS, EST_SIDESLIP, EST_STATUS, EST_DIAG (dbc/estimator.dbc)
 STIFFNESS_ID, SIDESLIP_ID, STATUS_ID, DIAG_ID = OUTPUT_IDS
 LOG = ROOT / "tests" / "data" / "lane_change_90.log"
 TRUTH = ROOT / "tests" / "data" / "lane_change_90.truth.csv"
-RATE_HZ = 25.0  # headroom for the emulated VM (a 100 Hz cycle there takes longer than 10 ms)
+# the daemon's rate: the default 100 Hz natively; 50 Hz inside the emulated (TCG) VM, where a cycle costs ~12 ms of
+# CPU on a loaded host (tests/vcan/profile_cycle.py) and 100 Hz is out of reach (issue 12 item 4: hold what is
+# reachable there, with the same checks against that rate)
+RATE_HZ = 50.0 if os.environ.get(EMULATED_ENV) else 100.0
+# how systemd/realtime.conf runs the daemon (SCHED_FIFO 40, its own CPU), so canplayer, candump, cangen and the test
+# process do not delay its cycles; the vcan tests run as root
+REALTIME_PREFIX = ("chrt", "--fifo", "40", "taskset", "--cpu-list", "1")
 # import + kernel load of the daemon: ~30 s under TCG emulation, ~6 min when the host is loaded (load 5 on 2 cores)
 START_TIMEOUT_S = 900.0
 _names = itertools.count()
@@ -144,10 +151,16 @@ def estimator_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "estimator"]
 
 
+def realtime_prefix() -> list[str]:
+    """REALTIME_PREFIX where there is a CPU 1 to pin to and chrt/taskset exist, else nothing."""
+    usable = len(os.sched_getaffinity(0)) >= 2 and 1 in os.sched_getaffinity(0)
+    return list(REALTIME_PREFIX) if usable and shutil.which("chrt") and shutil.which("taskset") else []
+
+
 def start_daemon(directory: Path, notify: NotifyListener, config: Path, name: str = "daemon") -> Process:
     env = {**os.environ, "NOTIFY_SOCKET": notify.address, "WATCHDOG_USEC": "2000000"}
-    command = estimator_command() + ["run", "--config", str(config), "--interface", "socketcan",
-                                     "--channel", CHANNEL]
+    command = realtime_prefix() + estimator_command() + ["run", "--config", str(config), "--interface", "socketcan",
+                                                         "--channel", CHANNEL]
     return Process(command, directory / f"{name}.out", env=env, cwd=directory)
 
 
@@ -167,14 +180,33 @@ def wait_ready(daemon: Process, notify: NotifyListener) -> None:
              daemon)
 
 
-def candump(directory: Path, name: str, *extra: str) -> Process:
-    """candump -L vcan0 into <name>.log; give it a moment to bind before traffic starts.
+class Capture(Process):
+    """candump -l on vcan0, its log file renamed to <name>.log when it stops (see candump())."""
 
-    -r: an 8 MB socket buffer, so candump writing to the VM's shared (slow) file system loses no frame;
-    -d: a lost frame would show as a DROPCOUNT line (see capture_drops).
+    def __init__(self, directory: Path, name: str, *extra: str):
+        self.workdir = directory / f"{name}.candump"  # candump -l names its file candump-<date>.log in its cwd
+        self.workdir.mkdir()
+        self.log_path = directory / f"{name}.log"
+        super().__init__(["candump", "-l", "-d", "-r", str(8 << 20), *extra, CHANNEL], directory / f"{name}.out",
+                         errors=directory / f"{name}.err", cwd=self.workdir)
+
+    def stop(self, signum=signal.SIGINT, timeout: float = 60.0) -> int:
+        code = super().stop(signum, timeout)  # SIGINT: candump closes (flushes) its log file and exits
+        if not self.log_path.exists():
+            (log,) = self.workdir.glob("candump-*.log")
+            log.rename(self.log_path)
+        return code
+
+
+def candump(directory: Path, name: str, *extra: str) -> Capture:
+    """Capture vcan0 into <name>.log (candump's log format, as -L prints it); a moment to bind before traffic.
+
+    -l writes through stdio's buffer (one write per ~4 KB), where -L flushes stdout after every frame: one write(2)
+    per frame, each a round trip to the host when the file is on the VM's shared 9p file system, which cost the
+    emulated guest CPU the daemon needed (and once lost frames). -r: an 8 MB socket buffer; -d: a lost frame shows
+    as a DROPCOUNT line (see capture_drops).
     """
-    process = Process(["candump", "-L", "-d", "-r", str(8 << 20), *extra, CHANNEL], directory / f"{name}.log",
-                      errors=directory / f"{name}.err")
+    process = Capture(directory, name, *extra)
     time.sleep(0.5)
     return process
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 CHANNEL = "vcan0"
 GUEST_ENV = "ESTIMATOR_VCAN_GUEST"  # set inside the VM by the runner: vcan0 exists, never boot another VM
-EMULATED_ENV = "ESTIMATOR_VCAN_EMULATED"  # set inside a TCG VM: `realtime` checks skip
+EMULATED_ENV = "ESTIMATOR_VCAN_EMULATED"  # set inside a TCG VM: `realtime` checks hold 50 Hz (vcankit.RATE_HZ)
 RUNNER_NAME = "test_vcan_tests_inside_one_vm"
 RUNNER_NODEID = f"tests/vcan/test_vm.py::{RUNNER_NAME}"
 ROOT = Path(__file__).resolve().parents[2]
