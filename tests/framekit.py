@@ -39,15 +39,20 @@ def straight_values(speed_mps: float = 20.0, wheel_radius_m: float = 0.30, load_
 
 
 def cornering_values(speed_mps: float, steer_deg: float, time_s: float, *, front_stiffness=30000.0,
-                     rear_stiffness=35000.0, mass=1159.0, lf=1.04, lr=1.56, ratio=16.0) -> dict:
+                     rear_stiffness=35000.0, mass=1159.0, lf=1.04, lr=1.56, ratio=16.0,
+                     yaw_inertia=1750.0) -> dict:
     """Steady-state linear bicycle model values (DBC units) for a sinusoidal steer; consistent forces."""
-    delta = math.radians(steer_deg) * math.sin(2 * math.pi * 0.5 * time_s) / ratio
+    omega = 2 * math.pi * 0.5
+    delta = math.radians(steer_deg) * math.sin(omega * time_s) / ratio
+    delta_rate = math.radians(steer_deg) * omega * math.cos(omega * time_s) / ratio
     length = lf + lr
     understeer = mass * (lr * rear_stiffness - lf * front_stiffness) / (2 * front_stiffness * rear_stiffness * length)
     yaw_rate = speed_mps * delta / (length + understeer * speed_mps ** 2)
+    yaw_accel = speed_mps * delta_rate / (length + understeer * speed_mps ** 2)
     ay = speed_mps * yaw_rate
-    front_force = mass * ay * lr / length  # axle force, + left
-    rear_force = mass * ay * lf / length
+    # both balances (1)/(2): F_f + F_r = m a_y and l_f F_f - l_r F_r = I_z d(gamma)/dt
+    front_force = (mass * ay * lr + yaw_inertia * yaw_accel) / length  # axle force, + left
+    rear_force = (mass * ay * lf - yaw_inertia * yaw_accel) / length
     values = straight_values(speed_mps)
     for wheel, force in (("FL", front_force / 2), ("FR", front_force / 2), ("RL", rear_force / 2),
                          ("RR", rear_force / 2)):
