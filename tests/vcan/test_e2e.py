@@ -239,12 +239,24 @@ def test_replay_estimates_finite_and_valid(first_run, record_property):
     assert all(m["MODE"] == 2 for m in status)  # robust, the default
 
 
+#: the output-rate checks inside the TCG VM (issue 12 item 4, not met there): the daemon under canplayer and candump
+#: held 46.4 and 45.2 Hz of 50 with the host near idle (20.6 Hz at load 12-17); natively they are strict
+EMULATED_RATE = pytest.mark.xfail(bool(os.environ.get(EMULATED_ENV)), strict=False,
+                                  reason="TCG VM: the replay held 45.2-46.4 Hz of 50 on an idle host (limit +-5 %)")
+
+
 @pytest.mark.realtime
-def test_replay_output_rate_and_accuracy(first_run):
+@EMULATED_RATE
+def test_replay_output_rate(first_run):
     start, end = first_run.played
     inside = [f for f in outputs(first_run.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
     rate = len(inside) / (end - start - 1.0)
     assert abs(rate / RATE_HZ - 1.0) <= 0.05, rate
+
+
+@pytest.mark.realtime
+def test_replay_accuracy(first_run):
+    _, end = first_run.played
     truth = _truth_at_end()
     valid = [m for m in first_run.decoded(STIFFNESS_ID, end) if m["CF_VALID"] and m["CR_VALID"]][-1]
     assert valid["CF"] == pytest.approx(truth["cf_n_per_rad"], rel=0.10)
@@ -305,13 +317,21 @@ def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
 
 
 @pytest.mark.realtime
-def test_flood_keeps_rate_and_inputs(restart):
+@EMULATED_RATE
+def test_flood_keeps_rate(restart):
     run, _ = restart
     start, end = run.played
     flood = [f for f in run.frames if f.frame_id == 0x7FF and start <= f.t <= end]
     assert len(flood) >= 0.5 * (end - start) * 1000.0 / FLOOD_GAP_MS, len(flood)  # a real load
     inside = [f for f in outputs(run.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
     assert abs(len(inside) / (end - start - 1.0) / RATE_HZ - 1.0) <= 0.05
+
+
+@pytest.mark.realtime
+def test_flood_keeps_inputs(restart):
+    run, _ = restart
+    start, end = run.played
+    inside = [f for f in outputs(run.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
     status = [DB.decode_message(f.frame_id, f.data, decode_choices=False)
               for f in outputs(run.frames, STATUS_ID) if start + 0.5 <= f.t <= end - 0.5]
     assert all(m["TIMEOUT_MASK"] == 0 for m in status)  # every input got through beside the flood
