@@ -103,6 +103,51 @@ def _balance_noise(params, state, axle, dt, white_gain, difference_gain):
 
 
 @njit(cache=True)
+def _learned_gain_and_lag(params, state, axle, dt, rate, learning, learn_memory, correlation, white_gain,
+                          difference_gain):
+    """(gain, its variance, lag [s], its std [s], noise floor [N]) of an axle: the weighted least squares of its
+    two-stage residual on [hub sum, its rate], the sums updated while ``learning``."""
+    relative_tolerance = params[P.HUB_CHECK_RELATIVE_TOLERANCE]
+    s = L.HUB_LEARN + 5 * axle
+    floor = max(params[P.HUB_CHECK_BALANCE_NOISE], _balance_noise(params, state, axle, dt, white_gain, difference_gain))
+    weight = (BALANCE_NOISE_SIGMAS / floor) ** 2 / correlation  # 1 / the residual's noise variance
+    hub_sum = state[L.HUB_FORCE2 + 2 * axle] + state[L.HUB_FORCE2 + 2 * axle + 1]
+    if learning:
+        residual = state[L.HUB_RESIDUAL2 + axle]
+        for i, value in enumerate((hub_sum * hub_sum, hub_sum * rate, rate * rate, residual * hub_sum,
+                                   residual * rate)):
+            state[s + i] += weight * value - learn_memory * state[s + i]
+    # priors: gain 0 with std the relative tolerance, lag 0 with std half a period
+    a11 = state[s] + relative_tolerance ** -2
+    a12 = state[s + 1]
+    a22 = state[s + 2] + (0.5 * dt) ** -2
+    determinant = a11 * a22 - a12 * a12
+    gain = (a22 * state[s + 3] - a12 * state[s + 4]) / determinant
+    lag = min(max((a11 * state[s + 4] - a12 * state[s + 3]) / determinant, -dt), dt)
+    return gain, a22 / determinant, lag, math.sqrt(a11 / determinant), floor
+
+
+@njit(cache=True)
+def _common_gain(front_gain, front_variance, rear_gain, rear_variance, relative_tolerance):
+    """The gain common to all four hubs [-], within +-relative_tolerance.
+
+    A gain common to all four hubs (or a mass error, a passenger) shows on both axles alike, a gain on one
+    tire on its axle only. While the two axles' gains agree within 3 std they are one common gain (their
+    weighted mean: at the first corner the rear, which follows the front's yaw, has not been seen yet);
+    once they differ, the common part is the smaller one when they agree in sign, else none.
+    """
+    difference = front_gain - rear_gain
+    if difference * difference <= 9.0 * (front_variance + rear_variance):
+        kappa = (front_gain / front_variance + rear_gain / rear_variance) / \
+            (1.0 / front_variance + 1.0 / rear_variance)
+    elif front_gain * rear_gain > 0.0:
+        kappa = min(abs(front_gain), abs(rear_gain)) * (1.0 if front_gain > 0.0 else -1.0)
+    else:
+        kappa = 0.0
+    return min(max(kappa, -relative_tolerance), relative_tolerance)
+
+
+@njit(cache=True)
 def hub_check(params, inputs, state, outputs):
     """One cycle of the hub fault check (outputs VX, STEER_ANGLE, FX_*, YAW_MOMENT already filled)."""
     nominal_dt = params[P.DT]
@@ -206,56 +251,14 @@ def hub_check(params, inputs, state, outputs):
     # --- per axle, the weighted least squares of the residual on [hub sum, its rate]: the axle's apparent gain
     # and sampling skew, learned while every hub is live and no tire is flagged
     learning = front_balanced and rear_balanced and all_live and not any_flagged
-    gains = (0.0, 0.0)
-    variances = (1.0, 1.0)
-    lags = (0.0, 0.0)
-    lag_stds = (0.0, 0.0)
-    floors = (0.0, 0.0)
-    for axle in range(2):
-        s = L.HUB_LEARN + 5 * axle
-        floor = max(params[P.HUB_CHECK_BALANCE_NOISE],
-                    _balance_noise(params, state, axle, dt, white_gain, difference_gain))
-        weight = (BALANCE_NOISE_SIGMAS / floor) ** 2 / correlation  # 1 / the residual's noise variance
-        hub_sum = state[L.HUB_FORCE2 + 2 * axle] + state[L.HUB_FORCE2 + 2 * axle + 1]
-        rate = front_rate if axle == 0 else rear_rate
-        if learning:
-            residual = state[L.HUB_RESIDUAL2 + axle]
-            for i, value in enumerate((hub_sum * hub_sum, hub_sum * rate, rate * rate, residual * hub_sum,
-                                       residual * rate)):
-                state[s + i] += weight * value - learn_memory * state[s + i]
-        # priors: gain 0 with std the relative tolerance, lag 0 with std half a period
-        a11 = state[s] + relative_tolerance ** -2
-        a12 = state[s + 1]
-        a22 = state[s + 2] + (0.5 * dt) ** -2
-        determinant = a11 * a22 - a12 * a12
-        gain = (a22 * state[s + 3] - a12 * state[s + 4]) / determinant
-        lag = min(max((a11 * state[s + 4] - a12 * state[s + 3]) / determinant, -dt), dt)
-        variance = a22 / determinant  # of the gain
-        lag_std = math.sqrt(a11 / determinant)
-        if axle == 0:
-            gains = (gain, gains[1])
-            variances = (variance, variances[1])
-            lags = (lag, lags[1])
-            lag_stds = (lag_std, lag_stds[1])
-            floors = (floor, floors[1])
-        else:
-            gains = (gains[0], gain)
-            variances = (variances[0], variance)
-            lags = (lags[0], lag)
-            lag_stds = (lag_stds[0], lag_std)
-            floors = (floors[0], floor)
-    # A gain common to all four hubs (or a mass error, a passenger) shows on both axles alike, a gain on one
-    # tire on its axle only. While the two axles' gains agree within 3 std they are one common gain (their
-    # weighted mean: at the first corner the rear, which follows the front's yaw, has not been seen yet);
-    # once they differ, the common part is the smaller one when they agree in sign, else none.
-    difference = gains[0] - gains[1]
-    if difference * difference <= 9.0 * (variances[0] + variances[1]):
-        kappa = (gains[0] / variances[0] + gains[1] / variances[1]) / (1.0 / variances[0] + 1.0 / variances[1])
-    elif gains[0] * gains[1] > 0.0:
-        kappa = min(abs(gains[0]), abs(gains[1])) * (1.0 if gains[0] > 0.0 else -1.0)
-    else:
-        kappa = 0.0
-    kappa = min(max(kappa, -relative_tolerance), relative_tolerance)
+    front = _learned_gain_and_lag(params, state, 0, dt, front_rate, learning, learn_memory, correlation,
+                                  white_gain, difference_gain)
+    rear = _learned_gain_and_lag(params, state, 1, dt, rear_rate, learning, learn_memory, correlation,
+                                 white_gain, difference_gain)
+    kappa = _common_gain(front[0], front[1], rear[0], rear[1], relative_tolerance)
+    lags = (front[2], rear[2])
+    lag_stds = (front[3], rear[3])
+    floors = (front[4], rear[4])
 
     mask = 0
     for axle in range(2):
