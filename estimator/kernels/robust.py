@@ -6,9 +6,10 @@ the accelerometer offset; (2)/(5) drive gamma with the yaw moment of the tire mo
 the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged slip.
 Measurements, one scalar DD1 update each (46)-(50): the gyro (gamma + bias); per axle with hubs
 (ForceSource.HUBS) its summed hub forces; and, unless an axle is held, the IMU a_y predicted from both axles'
-tire forces (beside the hubs an independent sensor of their sum; hub-free, ForceSource.MODEL, the only one). The IMU a_y noise is measured online from its own first differences. A windowed normalised
-innovation squared (NIS) against its chi-square bound scales beta's process noise and its published std;
-the tire model's noise inflation near the friction limit is matched online to its rows' innovations.
+tire forces (beside the hubs an independent sensor of their sum; hub-free, ForceSource.MODEL, the only one).
+The IMU a_y noise is measured online from its own first differences. A windowed normalised innovation squared
+(NIS) against its chi-square bound scales beta's process noise and its published std; the tire model's noise
+inflation near the friction limit is matched online to its rows' innovations.
 """
 import math
 
