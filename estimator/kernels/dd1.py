@@ -61,6 +61,19 @@ def triangularise(matrix, rows, cols):
 
 
 @njit(cache=True)
+def sigma_point(x, sqrt_cov, column, step, point):
+    """point = x + step s_column, step = +h or -h [units of x]: the points of (44)/(48)."""
+    for i in range(x.shape[0]):
+        point[i] = x[i] + step * sqrt_cov[i, column]
+
+
+@njit(cache=True)
+def divided_difference(plus, minus):
+    """(44)/(48): (f(x + h s_j) - f(x - h s_j)) / 2h of one component, h = INTERVAL."""
+    return (plus - minus) / (2.0 * INTERVAL)
+
+
+@njit(cache=True)
 def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
              compound, syx, gain, point, value, innovation):
     """One DD1 step (time update with u over dt, then measurement update with y), in place.
@@ -73,17 +86,15 @@ def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
     m = y.shape[0]
     h = INTERVAL
     # ---- time update (42)-(45)
-    for j in range(n):
-        for i in range(n):
-            point[i] = x[i] + h * sqrt_cov[i, j]
+    for j in range(n):  # (44)
+        sigma_point(x, sqrt_cov, j, h, point)
         transition(model, model_params, model_inputs, dt, point, value)
         for i in range(n):
             compound[i, j] = value[i]
-        for i in range(n):
-            point[i] = x[i] - h * sqrt_cov[i, j]
+        sigma_point(x, sqrt_cov, j, -h, point)
         transition(model, model_params, model_inputs, dt, point, value)
         for i in range(n):
-            compound[i, j] = (compound[i, j] - value[i]) / (2.0 * h)
+            compound[i, j] = divided_difference(compound[i, j], value[i])
     for i in range(n):
         for j in range(n):
             compound[i, n + j] = 0.0
@@ -97,16 +108,14 @@ def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
             sqrt_cov[i, j] = compound[i, j]
     # ---- measurement update (46)-(50), (34), (35), (40)
     for j in range(n):
-        for i in range(n):
-            point[i] = x[i] + h * sqrt_cov[i, j]
+        sigma_point(x, sqrt_cov, j, h, point)
         measurement(model, model_params, point, value[:m])
         for i in range(m):
             syx[i, j] = value[i]
-        for i in range(n):
-            point[i] = x[i] - h * sqrt_cov[i, j]
+        sigma_point(x, sqrt_cov, j, -h, point)
         measurement(model, model_params, point, value[:m])
         for i in range(m):
-            syx[i, j] = (syx[i, j] - value[i]) / (2.0 * h)  # (48), both points at x_bar
+            syx[i, j] = divided_difference(syx[i, j], value[i])  # (48), both points at x_bar
     measurement(model, model_params, x, innovation)  # (46)
     for i in range(m):
         innovation[i] = y[i] - innovation[i]

@@ -15,7 +15,7 @@ import math
 
 from numba import njit
 
-from estimator.kernels.dd1 import triangularise
+from estimator.kernels.dd1 import INTERVAL, divided_difference, sigma_point, triangularise
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, ForceSource, HubSensors
 
 
@@ -36,7 +36,6 @@ Y_FRONT = 1  # [N] summed front hub forces (wheel frame)
 Y_REAR = 2  # [N] summed rear hub forces
 Y_LAT_ACCEL = 3  # [m/s^2] IMU a_y = (F_f cos delta + F_x,f sin delta + F_r) / m (hub-free)
 
-DIVIDED_DIFFERENCE_STEP = math.sqrt(3.0)  # h of (44)/(48); sqrt(3) is optimal for Gaussian priors
 CURVATURE_MAX = 2.0  # [-] upper clamp of s (s = 0.22 / mu^2 reaches it at mu 0.33)
 LOAD_SENSITIVITY_MAX = 0.9  # [-] upper clamp of q (C stays positive for any load transfer)
 AXLE_LOAD_FLOOR = 500.0  # [N] the axle load used in the tire curve never goes below this
@@ -514,17 +513,17 @@ def _time_update(params, state, u, dt):
     xp = r0 + _W_XP
     fp = r0 + _W_FP
     fm = r0 + _W_FM
-    h = DIVIDED_DIFFERENCE_STEP
+    x = state[x0:x0 + N_X]
+    sqrt_cov = state[s0:s0 + N_X * N_X].reshape((N_X, N_X))
+    point = state[xp:xp + N_X]
     cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added by rank-one updates below
     for j in range(N_X):  # (44): column j from the j-th column of S_x
-        for i in range(N_X):
-            state[xp + i] = state[x0 + i] + h * state[s0 + i * N_X + j]
+        sigma_point(x, sqrt_cov, j, INTERVAL, point)
         _transition(params, state, xp, fp, u, dt)
-        for i in range(N_X):
-            state[xp + i] = state[x0 + i] - h * state[s0 + i * N_X + j]
+        sigma_point(x, sqrt_cov, j, -INTERVAL, point)
         _transition(params, state, xp, fm, u, dt)
         for i in range(N_X):
-            state[a0 + i * cols + j] = (state[fp + i] - state[fm + i]) / (2.0 * h)
+            state[a0 + i * cols + j] = divided_difference(state[fp + i], state[fm + i])
     _transition(params, state, x0, fp, u, dt)  # (42)
     for i in range(N_X):
         state[x0 + i] = state[fp + i]
@@ -737,15 +736,15 @@ def _scalar_update(params, state, which, measured, std, update_front_stiffness, 
     gain = r0 + _W_K
     xp = r0 + _W_XP
     cols = N_X + 1  # A = [S_bar - K S_yx, K S_w]
-    h = DIVIDED_DIFFERENCE_STEP
+    x = state[x0:x0 + N_X]
+    sqrt_cov = state[s0:s0 + N_X * N_X].reshape((N_X, N_X))
+    point = state[xp:xp + N_X]
     innovation = measured - _observation(params, state, x0, which)  # (46)
     for j in range(N_X):  # (48), both evaluations at the a priori x_bar (erratum of (48))
-        for i in range(N_X):
-            state[xp + i] = state[x0 + i] + h * state[s0 + i * N_X + j]
+        sigma_point(x, sqrt_cov, j, INTERVAL, point)
         plus = _observation(params, state, xp, which)
-        for i in range(N_X):
-            state[xp + i] = state[x0 + i] - h * state[s0 + i * N_X + j]
-        state[syx + j] = (plus - _observation(params, state, xp, which)) / (2.0 * h)
+        sigma_point(x, sqrt_cov, j, -INTERVAL, point)
+        state[syx + j] = divided_difference(plus, _observation(params, state, xp, which))
     innovation_var = std * std  # (47): P_y = S_yx S_yx^T + S_w S_w^T
     for j in range(N_X):
         innovation_var += state[syx + j] * state[syx + j]
