@@ -100,9 +100,38 @@ _HELD = float(ForceSource.HELD)
 
 
 @njit(cache=True)
-def _triangularise(state, a0, cols):
-    """(43)/(40) on the N_X x cols work matrix state[a0:] (row-major): dd1.triangularise on its 2-D view."""
-    triangularise(state[a0:a0 + N_X * cols].reshape((N_X, cols)), N_X, cols)
+def _memory(state):
+    """The robust filter's region of ``state``, indexed by the _ST_* and _W_* offsets (a view)."""
+    return state[ROBUST_STATE_OFFSET:ROBUST_STATE_OFFSET + ROBUST_STATE_SIZE]
+
+
+@njit(cache=True)
+def _estimate(mem):
+    """The state estimate x [N_X], indexed by X_* (a view)."""
+    return mem[_ST_X:_ST_X + N_X]
+
+
+@njit(cache=True)
+def _sqrt_cov(mem):
+    """The lower-triangular square root S of P [N_X, N_X] (a view)."""
+    return mem[_ST_S:_ST_S + N_X * N_X].reshape((N_X, N_X))
+
+
+@njit(cache=True)
+def _work_vector(mem, offset):
+    """The N_X-long scratch vector at mem[offset] (a view)."""
+    return mem[offset:offset + N_X]
+
+
+@njit(cache=True)
+def _triangularise_into_sqrt_cov(mem, cols):
+    """(43)/(40): S = the lower triangle of dd1.triangularise applied to the N_X x cols work matrix."""
+    work = mem[_W_A:_W_A + N_X * cols].reshape((N_X, cols))
+    triangularise(work, N_X, cols)
+    sqrt_cov = _sqrt_cov(mem)
+    for i in range(N_X):
+        for j in range(N_X):
+            sqrt_cov[i, j] = work[i, j] if j <= i else 0.0
 
 
 @njit(cache=True)
@@ -158,23 +187,22 @@ def _tire_curve(stiffness, slip, curvature, axle_load):
 
 
 @njit(cache=True)
-def _axle_forces(state, x0):
-    """The tire model's front and rear axle lateral forces [N] at the state buf[x0:] (wheel frame)."""
-    r0 = ROBUST_STATE_OFFSET
+def _axle_forces(mem, x):
+    """The tire model's front and rear axle lateral forces [N] at the state x (wheel frame)."""
     # the curve may bend no more than lets it reach the friction the car has shown (a tire at its limit
     # gives the force it gives: a model peak below it would leave no slip that explains the force)
-    grip = max(state[r0 + _ST_GRIP_USED], 1.0e-3)
-    curvature = min(state[x0 + X_CURVATURE], CUBIC_PEAK_SHARE / (grip * grip))
-    sensitivity = state[x0 + X_LOAD_SENSITIVITY]
-    front_c = _axle_stiffness(state[x0 + X_LN_CF], sensitivity, state[r0 + _ST_R2_FRONT])
-    rear_c = _axle_stiffness(state[x0 + X_LN_CR], sensitivity, state[r0 + _ST_R2_REAR])
-    front = _tire_curve(front_c, state[x0 + X_ALPHA_F], curvature, state[r0 + _ST_FZ_FRONT])
-    rear = _tire_curve(rear_c, state[x0 + X_ALPHA_R], curvature, state[r0 + _ST_FZ_REAR])
+    grip = max(mem[_ST_GRIP_USED], 1.0e-3)
+    curvature = min(x[X_CURVATURE], CUBIC_PEAK_SHARE / (grip * grip))
+    sensitivity = x[X_LOAD_SENSITIVITY]
+    front_c = _axle_stiffness(x[X_LN_CF], sensitivity, mem[_ST_R2_FRONT])
+    rear_c = _axle_stiffness(x[X_LN_CR], sensitivity, mem[_ST_R2_REAR])
+    front = _tire_curve(front_c, x[X_ALPHA_F], curvature, mem[_ST_FZ_FRONT])
+    rear = _tire_curve(rear_c, x[X_ALPHA_R], curvature, mem[_ST_FZ_REAR])
     return front, rear
 
 
 @njit(cache=True)
-def _transition(params, buf, x0, out0, u, dt):
+def _transition(params, mem, x, out, u, dt):
     """x_{k+1} = f(x_k, u_k): the discretised model (33) of the module docstring's state.
 
     u = (v_x, delta, a_y, a_x, M_z, F_x,f, F_x,r) at the middle of the step; beta and gamma take a midpoint (Euler on
@@ -183,13 +211,13 @@ def _transition(params, buf, x0, out0, u, dt):
     forces in (2) instead, beta RMSE 1.38 deg, with the model's 0.66 deg).
     """
     vx, delta, lat_accel, long_accel, yaw_moment, fx_front, _ = u
-    beta = buf[x0 + X_BETA]
-    yaw_rate = buf[x0 + X_YAW_RATE]
-    front, rear = _axle_forces(buf, x0)
+    beta = x[X_BETA]
+    yaw_rate = x[X_YAW_RATE]
+    front, rear = _axle_forces(mem, x)
     front_body = front * math.cos(delta) + fx_front * math.sin(delta)
     yaw_accel = (params[P.LF] * front_body - params[P.LR] * rear + yaw_moment) / params[P.YAW_INERTIA]  # (2)
     # kinematics of (1)/(4): the IMU's a_y less the disturbance b_y (bank, roll tilt, offset)
-    lateral = lat_accel - buf[x0 + X_LAT_BIAS]
+    lateral = lat_accel - x[X_LAT_BIAS]
     beta_rate = lateral / vx - yaw_rate - beta * long_accel / vx
     # slip angles of (6)/(7) (front axle velocity angle beta + l_f gamma / v_x), at the step's midpoint
     beta_mid = beta + 0.5 * dt * beta_rate
@@ -198,117 +226,117 @@ def _transition(params, buf, x0, out0, u, dt):
     alpha_rear = -math.atan(beta_mid - params[P.LR] * yaw_mid / vx)
     # relaxation (23) with tau = sigma_y / v_x, discretised exactly (zero-order hold)
     lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
-    buf[out0 + X_BETA] = beta + dt * (lateral / vx - yaw_mid - beta * long_accel / vx)
-    buf[out0 + X_YAW_RATE] = yaw_rate + dt * yaw_accel
-    buf[out0 + X_ALPHA_F] = buf[x0 + X_ALPHA_F] + lag_gain * (alpha_front - buf[x0 + X_ALPHA_F])
-    buf[out0 + X_ALPHA_R] = buf[x0 + X_ALPHA_R] + lag_gain * (alpha_rear - buf[x0 + X_ALPHA_R])
+    out[X_BETA] = beta + dt * (lateral / vx - yaw_mid - beta * long_accel / vx)
+    out[X_YAW_RATE] = yaw_rate + dt * yaw_accel
+    out[X_ALPHA_F] = x[X_ALPHA_F] + lag_gain * (alpha_front - x[X_ALPHA_F])
+    out[X_ALPHA_R] = x[X_ALPHA_R] + lag_gain * (alpha_rear - x[X_ALPHA_R])
     for i in range(X_LN_CF, N_X):  # random walks (30): stiffness, gyro bias, tire shape, b_y
-        buf[out0 + i] = buf[x0 + i]
+        out[i] = x[i]
 
 
 @njit(cache=True)
-def _observation(params, state, x0, which):
+def _observation(params, mem, x, which):
     """One row of g(x) (32): the gyro [rad/s], an axle's tire force [N] or the IMU a_y [m/s^2]."""
     if which == Y_GYRO:
-        return state[x0 + X_YAW_RATE] + state[x0 + X_GYRO_BIAS]
-    front, rear = _axle_forces(state, x0)
+        return x[X_YAW_RATE] + x[X_GYRO_BIAS]
+    front, rear = _axle_forces(mem, x)
     if which == Y_FRONT:
         return front
     if which == Y_REAR:
         return rear
-    r0 = ROBUST_STATE_OFFSET
-    delta = state[r0 + _ST_DELTA]
-    return (front * math.cos(delta) + state[r0 + _ST_FX_FRONT] * math.sin(delta) + rear) / params[P.MASS]
+    delta = mem[_ST_DELTA]
+    return (front * math.cos(delta) + mem[_ST_FX_FRONT] * math.sin(delta) + rear) / params[P.MASS]
 
 
 @njit(cache=True)
-def _set_diagonal_sqrt(state, stds):
-    base = ROBUST_STATE_OFFSET + _ST_S
+def _set_diagonal_sqrt(mem, stds):
+    """S = diag(stds) (P diagonal)."""
+    sqrt_cov = _sqrt_cov(mem)
     for i in range(N_X):
         for j in range(N_X):
-            state[base + i * N_X + j] = 0.0
-        state[base + i * N_X + i] = stds[i]
+            sqrt_cov[i, j] = 0.0
+        sqrt_cov[i, i] = stds[i]
 
 
 @njit(cache=True)
 def robust_reset(params, state):
     """Cold-start the robust filter's region of ``state`` (beta 0, C_f = C_r = P.STIFFNESS_INIT)."""
-    r0 = ROBUST_STATE_OFFSET
+    mem = _memory(state)
+    x = _estimate(mem)
     for i in range(ROBUST_STATE_SIZE):
-        state[r0 + i] = 0.0
+        mem[i] = 0.0
     log_init = math.log(params[P.STIFFNESS_INIT])
-    state[r0 + _ST_X + X_LN_CF] = log_init
-    state[r0 + _ST_X + X_LN_CR] = log_init
-    state[r0 + _ST_X + X_CURVATURE] = params[P.ROBUST_TIRE_CURVATURE_INIT]
+    x[X_LN_CF] = log_init
+    x[X_LN_CR] = log_init
+    x[X_CURVATURE] = params[P.ROBUST_TIRE_CURVATURE_INIT]
     beta_std = params[P.DD1_P0_BETA]
     stiffness_std = params[P.ROBUST_P0_STIFFNESS_REL]
     shape_std = params[P.ROBUST_TIRE_SHAPE_STD]
     stds = (beta_std, 10.0 * params[P.DD1_R_YAW_RATE], beta_std, beta_std, stiffness_std, stiffness_std,
             params[P.ROBUST_P0_GYRO_BIAS], shape_std, shape_std, params[P.ROBUST_P0_LAT_ACCEL_BIAS])
-    _set_diagonal_sqrt(state, stds)
-    state[r0 + _ST_INITIALISED] = 1.0
-    state[r0 + _ST_SINCE_EXCITATION] = 1.0e9
-    state[r0 + _ST_FZ_FRONT] = AXLE_LOAD_FLOOR
-    state[r0 + _ST_FZ_REAR] = AXLE_LOAD_FLOOR
-    state[r0 + _ST_LAT_NOISE_VAR] = params[P.ROBUST_R_LAT_ACCEL] ** 2
-    state[r0 + _ST_NIS] = 1.0
-    state[r0 + _ST_LIMIT_NIS] = 1.0
-    state[r0 + _ST_LIMIT_SCALE] = 1.0
+    _set_diagonal_sqrt(mem, stds)
+    mem[_ST_INITIALISED] = 1.0
+    mem[_ST_SINCE_EXCITATION] = 1.0e9
+    mem[_ST_FZ_FRONT] = AXLE_LOAD_FLOOR
+    mem[_ST_FZ_REAR] = AXLE_LOAD_FLOOR
+    mem[_ST_LAT_NOISE_VAR] = params[P.ROBUST_R_LAT_ACCEL] ** 2
+    mem[_ST_NIS] = 1.0
+    mem[_ST_LIMIT_NIS] = 1.0
+    mem[_ST_LIMIT_SCALE] = 1.0
 
 
 @njit(cache=True)
-def _covariance(state, i, j):
+def _covariance(mem, i, j):
     """P[i, j] from the lower-triangular square root."""
-    s0 = ROBUST_STATE_OFFSET + _ST_S
+    sqrt_cov = _sqrt_cov(mem)
     total = 0.0
     for k in range(min(i, j) + 1):
-        total += state[s0 + i * N_X + k] * state[s0 + j * N_X + k]
+        total += sqrt_cov[i, k] * sqrt_cov[j, k]
     return total
 
 
 @njit(cache=True)
-def _variance(state, i):
-    return _covariance(state, i, i)
+def _variance(mem, i):
+    return _covariance(mem, i, i)
 
 
 @njit(cache=True)
-def _axle_output(state, log_index, load_transfer2):
+def _axle_output(mem, log_index, load_transfer2):
     """Published stiffness [N/rad] of an axle and its relative std (first order in ln C_0 and q)."""
-    x0 = ROBUST_STATE_OFFSET + _ST_X
-    sensitivity = state[x0 + X_LOAD_SENSITIVITY]
-    value = _axle_stiffness(state[x0 + log_index], sensitivity, load_transfer2)
+    x = _estimate(mem)
+    sensitivity = x[X_LOAD_SENSITIVITY]
+    value = _axle_stiffness(x[log_index], sensitivity, load_transfer2)
     dq = -load_transfer2 / (1.0 - sensitivity * load_transfer2)  # d ln C / d q
-    rel_var = _variance(state, log_index) + 2.0 * dq * _covariance(state, log_index, X_LOAD_SENSITIVITY) + \
-        dq * dq * _variance(state, X_LOAD_SENSITIVITY)
+    rel_var = _variance(mem, log_index) + 2.0 * dq * _covariance(mem, log_index, X_LOAD_SENSITIVITY) + \
+        dq * dq * _variance(mem, X_LOAD_SENSITIVITY)
     return value, math.sqrt(max(rel_var, 0.0))
 
 
 @njit(cache=True)
-def _nis_scale(params, state):
+def _nis_scale(params, mem):
     """max(1, windowed NIS / its 99 % chi-square bound) [-]: how much the innovations exceed the model."""
     samples = max(NIS_WINDOW / params[P.DT], 1.0)
     bound = 1.0 + NIS_QUANTILE * math.sqrt(2.0 / samples)
-    return min(max(state[ROBUST_STATE_OFFSET + _ST_NIS] / bound, 1.0), NIS_SCALE_MAX)
+    return min(max(mem[_ST_NIS] / bound, 1.0), NIS_SCALE_MAX)
 
 
 @njit(cache=True)
-def _write_outputs(params, state, outputs, front_source, rear_source, moving):
+def _write_outputs(params, mem, outputs, front_source, rear_source, moving):
     """CF, CR, their std and validity; BETA_RAW, BETA_STD, BETA_VALID; the axles' force sources."""
-    r0 = ROBUST_STATE_OFFSET
-    front, front_rel_std = _axle_output(state, X_LN_CF, state[r0 + _ST_R2_FRONT])
-    rear, rear_rel_std = _axle_output(state, X_LN_CR, state[r0 + _ST_R2_REAR])
-    beta_std = math.sqrt(_variance(state, X_BETA) * _nis_scale(params, state))
+    front, front_rel_std = _axle_output(mem, X_LN_CF, mem[_ST_R2_FRONT])
+    rear, rear_rel_std = _axle_output(mem, X_LN_CR, mem[_ST_R2_REAR])
+    beta_std = math.sqrt(_variance(mem, X_BETA) * _nis_scale(params, mem))
     outputs[OUT.CF] = front
     outputs[OUT.CR] = rear
     outputs[OUT.CF_STD] = front * front_rel_std
     outputs[OUT.CR_STD] = rear * rear_rel_std
-    excited = state[r0 + _ST_SINCE_EXCITATION] <= params[P.VALID_EXCITATION_HOLD]
+    excited = mem[_ST_SINCE_EXCITATION] <= params[P.VALID_EXCITATION_HOLD]
     rel_limit = params[P.VALID_STIFFNESS_REL_STD]
     outputs[OUT.CF_VALID] = 1.0 if (moving and excited and front_source != _HELD and front_rel_std < rel_limit) \
         else 0.0
     outputs[OUT.CR_VALID] = 1.0 if (moving and excited and rear_source != _HELD and rear_rel_std < rel_limit) \
         else 0.0
-    outputs[OUT.BETA_RAW] = state[r0 + _ST_X + X_BETA]
+    outputs[OUT.BETA_RAW] = _estimate(mem)[X_BETA]
     outputs[OUT.BETA_STD] = beta_std
     # beta is observable only through some lateral force: with both axles held it is never valid
     observed = front_source != _HELD or rear_source != _HELD
@@ -339,9 +367,8 @@ def _force_source(params, axle_hubs_ok):
 
 
 @njit(cache=True)
-def _set_axle_loads(params, inputs, state, front_source, rear_source, excited):
+def _set_axle_loads(params, inputs, mem, front_source, rear_source, excited):
     """This cycle's axle loads and load-transfer ratios: the hubs' F_z, or the rigid-body estimate hub-free."""
-    r0 = ROBUST_STATE_OFFSET
     mass = params[P.MASS]
     wheelbase = params[P.LF] + params[P.LR]
     height = params[P.CG_HEIGHT]
@@ -349,21 +376,21 @@ def _set_axle_loads(params, inputs, state, front_source, rear_source, excited):
     # left minus right load of the whole car, 2 m a_y h / d (each side gains or loses m a_y h / d)
     lateral = 2.0 * mass * abs(inputs[IN.LAT_ACCEL]) * height / params[P.TRACK] if excited else 0.0
     if front_source == _HUBS:
-        state[r0 + _ST_FZ_FRONT] = max(inputs[IN.FZ_FL] + inputs[IN.FZ_FR], AXLE_LOAD_FLOOR)
-        state[r0 + _ST_R2_FRONT] = _load_transfer2(inputs[IN.FZ_FL], inputs[IN.FZ_FR]) if excited else 0.0
+        mem[_ST_FZ_FRONT] = max(inputs[IN.FZ_FL] + inputs[IN.FZ_FR], AXLE_LOAD_FLOOR)
+        mem[_ST_R2_FRONT] = _load_transfer2(inputs[IN.FZ_FL], inputs[IN.FZ_FR]) if excited else 0.0
     elif front_source == _MODEL:
         load = max(mass * params[P.GRAVITY] * params[P.LR] / wheelbase - longitudinal, AXLE_LOAD_FLOOR)
         ratio = min(lateral * params[P.LR] / wheelbase / load, 1.0)
-        state[r0 + _ST_FZ_FRONT] = load
-        state[r0 + _ST_R2_FRONT] = ratio * ratio
+        mem[_ST_FZ_FRONT] = load
+        mem[_ST_R2_FRONT] = ratio * ratio
     if rear_source == _HUBS:
-        state[r0 + _ST_FZ_REAR] = max(inputs[IN.FZ_RL] + inputs[IN.FZ_RR], AXLE_LOAD_FLOOR)
-        state[r0 + _ST_R2_REAR] = _load_transfer2(inputs[IN.FZ_RL], inputs[IN.FZ_RR]) if excited else 0.0
+        mem[_ST_FZ_REAR] = max(inputs[IN.FZ_RL] + inputs[IN.FZ_RR], AXLE_LOAD_FLOOR)
+        mem[_ST_R2_REAR] = _load_transfer2(inputs[IN.FZ_RL], inputs[IN.FZ_RR]) if excited else 0.0
     elif rear_source == _MODEL:
         load = max(mass * params[P.GRAVITY] * params[P.LF] / wheelbase + longitudinal, AXLE_LOAD_FLOOR)
         ratio = min(lateral * params[P.LF] / wheelbase / load, 1.0)
-        state[r0 + _ST_FZ_REAR] = load
-        state[r0 + _ST_R2_REAR] = ratio * ratio
+        mem[_ST_FZ_REAR] = load
+        mem[_ST_R2_REAR] = ratio * ratio
 
 
 @njit(cache=True)
@@ -382,38 +409,36 @@ def _axle_sources(params, inputs, outputs):
 
 
 @njit(cache=True)
-def _track_sensor_noises(state, lat_accel, fy_front, fy_rear, front_source, rear_source, dt):
+def _track_sensor_noises(mem, lat_accel, fy_front, fy_rear, front_source, rear_source, dt):
     """The IMU a_y's and the summed hub forces' noise, from their own first differences (var(diff) = 2 sigma^2)."""
-    r0 = ROBUST_STATE_OFFSET
-    _track_noise(state, _ST_LAT_NOISE_VAR, lat_accel - state[r0 + _ST_PREV_LAT_ACCEL], dt)
-    if front_source == _HUBS and state[r0 + _ST_PREV_FRONT_HUBS] != NO_FORCE:
-        _track_noise(state, _ST_FRONT_NOISE_VAR, fy_front - state[r0 + _ST_PREV_FRONT_HUBS], dt)
-    if rear_source == _HUBS and state[r0 + _ST_PREV_REAR_HUBS] != NO_FORCE:
-        _track_noise(state, _ST_REAR_NOISE_VAR, fy_rear - state[r0 + _ST_PREV_REAR_HUBS], dt)
+    _track_noise(mem, _ST_LAT_NOISE_VAR, lat_accel - mem[_ST_PREV_LAT_ACCEL], dt)
+    if front_source == _HUBS and mem[_ST_PREV_FRONT_HUBS] != NO_FORCE:
+        _track_noise(mem, _ST_FRONT_NOISE_VAR, fy_front - mem[_ST_PREV_FRONT_HUBS], dt)
+    if rear_source == _HUBS and mem[_ST_PREV_REAR_HUBS] != NO_FORCE:
+        _track_noise(mem, _ST_REAR_NOISE_VAR, fy_rear - mem[_ST_PREV_REAR_HUBS], dt)
 
 
 @njit(cache=True)
-def _remember_inputs(state, vx, delta, lat_accel, long_accel, yaw_moment, front_hubs, rear_hubs):
+def _remember_inputs(mem, vx, delta, lat_accel, long_accel, yaw_moment, front_hubs, rear_hubs):
     """This cycle's inputs, for the next cycle's midpoint step and first differences (NO_FORCE: hubs unused)."""
-    r0 = ROBUST_STATE_OFFSET
-    state[r0 + _ST_HAVE_PREV] = 1.0
-    state[r0 + _ST_PREV_VX] = vx
-    state[r0 + _ST_PREV_DELTA] = delta
-    state[r0 + _ST_PREV_LAT_ACCEL] = lat_accel
-    state[r0 + _ST_PREV_LONG_ACCEL] = long_accel
-    state[r0 + _ST_PREV_FRONT_HUBS] = front_hubs
-    state[r0 + _ST_PREV_REAR_HUBS] = rear_hubs
-    state[r0 + _ST_PREV_YAW_MOMENT] = yaw_moment
+    mem[_ST_HAVE_PREV] = 1.0
+    mem[_ST_PREV_VX] = vx
+    mem[_ST_PREV_DELTA] = delta
+    mem[_ST_PREV_LAT_ACCEL] = lat_accel
+    mem[_ST_PREV_LONG_ACCEL] = long_accel
+    mem[_ST_PREV_FRONT_HUBS] = front_hubs
+    mem[_ST_PREV_REAR_HUBS] = rear_hubs
+    mem[_ST_PREV_YAW_MOMENT] = yaw_moment
 
 
 @njit(cache=True)
-def _excited(params, state, delta, lat_accel):
+def _excited(params, mem, delta, lat_accel):
     """The excitation gate (ERRATA: real excitation, not the paper's 0.001 dead zone).
 
     Steering or gamma of the last cycle, and a lateral acceleration that makes the slip angles large against
     the steering and timing noise.
     """
-    turning = abs(delta) > params[P.GATE_STEER] or abs(state[ROBUST_STATE_OFFSET + _ST_X + X_YAW_RATE]) > \
+    turning = abs(delta) > params[P.GATE_STEER] or abs(_estimate(mem)[X_YAW_RATE]) > \
         params[P.GATE_YAW_RATE]
     return turning and abs(lat_accel) > params[P.GATE_LAT_ACCEL]
 
@@ -426,8 +451,9 @@ def robust_update(params, inputs, state, outputs):
     (46)-(50) of this cycle's gyro and, per axle, its hub forces or (hub-free) the IMU a_y. Writes CF, CR,
     CF_STD, CR_STD, CF_VALID, CR_VALID, BETA_RAW, BETA_STD, BETA_VALID, FRONT_SOURCE, REAR_SOURCE.
     """
-    r0 = ROBUST_STATE_OFFSET
-    if state[r0 + _ST_INITIALISED] != 1.0:
+    mem = _memory(state)
+    x = _estimate(mem)
+    if mem[_ST_INITIALISED] != 1.0:
         robust_reset(params, state)
     nominal_dt = params[P.DT]
     dt = min(max(inputs[IN.DT], 0.1 * nominal_dt), 10.0 * nominal_dt)
@@ -439,103 +465,107 @@ def robust_update(params, inputs, state, outputs):
     moving = vx >= params[P.MIN_SPEED] and imu_ok and math.isfinite(vx)
     if not moving:
         # hold: no prediction, no update, everything invalid; restart the kinematics when moving again
-        state[r0 + _ST_HAVE_PREV] = 0.0
-        state[r0 + _ST_SINCE_EXCITATION] += dt
-        _write_outputs(params, state, outputs, front_source, rear_source, False)
+        mem[_ST_HAVE_PREV] = 0.0
+        mem[_ST_SINCE_EXCITATION] += dt
+        _write_outputs(params, mem, outputs, front_source, rear_source, False)
         return
 
     lat_accel = inputs[IN.LAT_ACCEL]
     fx_front = outputs[OUT.FX_FL] + outputs[OUT.FX_FR]
-    excited = _excited(params, state, delta, lat_accel)
+    excited = _excited(params, mem, delta, lat_accel)
     # without excitation there is no load transfer to speak of: r = 0, so the published C (= C_0) holds
-    _set_axle_loads(params, inputs, state, front_source, rear_source, excited)
-    state[r0 + _ST_DELTA] = delta
-    state[r0 + _ST_FX_FRONT] = fx_front
+    _set_axle_loads(params, inputs, mem, front_source, rear_source, excited)
+    mem[_ST_DELTA] = delta
+    mem[_ST_FX_FRONT] = fx_front
     fy_front = inputs[IN.FY_FL] + inputs[IN.FY_FR]  # wheel frame
     fy_rear = inputs[IN.FY_RL] + inputs[IN.FY_RR]
     yaw_moment = outputs[OUT.YAW_MOMENT]
 
-    if state[r0 + _ST_HAVE_PREV] == 1.0:
-        _track_sensor_noises(state, lat_accel, fy_front, fy_rear, front_source, rear_source, dt)
-        _track_grip(params, state, lat_accel, inputs[IN.LONG_ACCEL], dt)
-        # inputs at the midpoint of the step (mean of the previous and this cycle): second-order accurate
-        mid = (0.5 * (state[r0 + _ST_PREV_VX] + vx), 0.5 * (state[r0 + _ST_PREV_DELTA] + delta),
-               0.5 * (state[r0 + _ST_PREV_LAT_ACCEL] + lat_accel),
-               0.5 * (state[r0 + _ST_PREV_LONG_ACCEL] + inputs[IN.LONG_ACCEL]),
-               0.5 * (state[r0 + _ST_PREV_YAW_MOMENT] + yaw_moment), fx_front,
-               outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
-        _time_update(params, state, mid, dt)
-        state[r0 + _ST_SINCE_EXCITATION] = 0.0 if excited else state[r0 + _ST_SINCE_EXCITATION] + dt
-        # beta is known apart from C only while the kinematics move it: in quasi-steady cornering
-        # a_y / v_x - gamma is the difference of two large, slightly miscalibrated numbers, beta and C slide
-        # together, so C learns only while the sideslip rate clearly exceeds the gyro noise
-        sideslip_rate = (mid[2] - state[r0 + _ST_X + X_LAT_BIAS]) / vx - state[r0 + _ST_X + X_YAW_RATE]
-        learn = excited and abs(sideslip_rate) > TRANSIENT_GYRO_NOISE_FACTOR * params[P.DD1_R_YAW_RATE]
-        _measurements(params, inputs, outputs, state, gyro, fy_front, fy_rear, front_source, rear_source,
+    if mem[_ST_HAVE_PREV] == 1.0:
+        _track_sensor_noises(mem, lat_accel, fy_front, fy_rear, front_source, rear_source, dt)
+        _track_grip(params, mem, lat_accel, inputs[IN.LONG_ACCEL], dt)
+        mid = _midpoint_inputs(mem, inputs, outputs, vx, delta, yaw_moment)
+        _time_update(params, mem, mid, dt)
+        mem[_ST_SINCE_EXCITATION] = 0.0 if excited else mem[_ST_SINCE_EXCITATION] + dt
+        learn = excited and _in_transient(params, x, mid[2], vx)
+        _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_source, rear_source,
                       learn, dt)
     else:
-        state[r0 + _ST_X + X_YAW_RATE] = gyro - state[r0 + _ST_X + X_GYRO_BIAS]
-    _remember_inputs(state, vx, delta, lat_accel, inputs[IN.LONG_ACCEL], yaw_moment,
+        x[X_YAW_RATE] = gyro - x[X_GYRO_BIAS]
+    _remember_inputs(mem, vx, delta, lat_accel, inputs[IN.LONG_ACCEL], yaw_moment,
                      fy_front if front_source == _HUBS else NO_FORCE, fy_rear if rear_source == _HUBS else NO_FORCE)
-    _write_outputs(params, state, outputs, front_source, rear_source, True)
+    _write_outputs(params, mem, outputs, front_source, rear_source, True)
 
 
 @njit(cache=True)
-def _track_noise(state, slot, step, dt):
+def _midpoint_inputs(mem, inputs, outputs, vx, delta, yaw_moment):
+    """u = (v_x, delta, a_y, a_x, M_z, F_x,f, F_x,r) at the middle of the step (mean of the previous and this
+    cycle's): second-order accurate."""
+    return (0.5 * (mem[_ST_PREV_VX] + vx), 0.5 * (mem[_ST_PREV_DELTA] + delta),
+            0.5 * (mem[_ST_PREV_LAT_ACCEL] + inputs[IN.LAT_ACCEL]),
+            0.5 * (mem[_ST_PREV_LONG_ACCEL] + inputs[IN.LONG_ACCEL]),
+            0.5 * (mem[_ST_PREV_YAW_MOMENT] + yaw_moment), outputs[OUT.FX_FL] + outputs[OUT.FX_FR],
+            outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
+
+
+@njit(cache=True)
+def _in_transient(params, x, lat_accel, vx):
+    """The learning gate: the sideslip rate a_y / v_x - gamma clearly exceeds the gyro noise.
+
+    beta is known apart from C only while the kinematics move it: in quasi-steady cornering a_y / v_x - gamma
+    is the difference of two large, slightly miscalibrated numbers, and beta and C slide together.
+    """
+    sideslip_rate = (lat_accel - x[X_LAT_BIAS]) / vx - x[X_YAW_RATE]
+    return abs(sideslip_rate) > TRANSIENT_GYRO_NOISE_FACTOR * params[P.DD1_R_YAW_RATE]
+
+
+@njit(cache=True)
+def _track_noise(mem, slot, step, dt):
     """One step of a first-difference noise-variance estimate: var <- var + k (step^2 / 2 - var)."""
-    index = ROBUST_STATE_OFFSET + slot
-    state[index] += min(dt / NOISE_WINDOW, 1.0) * (0.5 * step * step - state[index])
+    mem[slot] += min(dt / NOISE_WINDOW, 1.0) * (0.5 * step * step - mem[slot])
 
 
 @njit(cache=True)
-def _track_grip(params, state, lat_accel, long_accel, dt):
+def _track_grip(params, mem, lat_accel, long_accel, dt):
     """The friction the car has shown: the low-passed horizontal acceleration / g, held as a decaying max."""
-    r0 = ROBUST_STATE_OFFSET
-    state[r0 + _ST_PLANAR_ACCEL] += min(dt / PLANAR_ACCEL_WINDOW, 1.0) * \
-        (math.hypot(lat_accel, long_accel) - state[r0 + _ST_PLANAR_ACCEL])
-    shown = state[r0 + _ST_PLANAR_ACCEL] / params[P.GRAVITY]
-    state[r0 + _ST_GRIP_USED] = max(shown, state[r0 + _ST_GRIP_USED] * math.exp(-dt / GRIP_MEMORY))
+    mem[_ST_PLANAR_ACCEL] += min(dt / PLANAR_ACCEL_WINDOW, 1.0) * \
+        (math.hypot(lat_accel, long_accel) - mem[_ST_PLANAR_ACCEL])
+    shown = mem[_ST_PLANAR_ACCEL] / params[P.GRAVITY]
+    mem[_ST_GRIP_USED] = max(shown, mem[_ST_GRIP_USED] * math.exp(-dt / GRIP_MEMORY))
 
 
 @njit(cache=True)
-def _lat_accel_noise(params, state):
+def _lat_accel_noise(params, mem):
     """IMU a_y noise std [m/s^2]: the online estimate, never below the configured sensor noise."""
-    return math.sqrt(max(state[ROBUST_STATE_OFFSET + _ST_LAT_NOISE_VAR], params[P.ROBUST_R_LAT_ACCEL] ** 2))
+    return math.sqrt(max(mem[_ST_LAT_NOISE_VAR], params[P.ROBUST_R_LAT_ACCEL] ** 2))
 
 
 @njit(cache=True)
-def _time_update(params, state, u, dt):
+def _time_update(params, mem, u, dt):
     """DD1 a priori step (42)-(45): x_bar = f(x_hat, u), S_bar = tria([S_xx_hat, S_v])."""
-    r0 = ROBUST_STATE_OFFSET
-    x0 = r0 + _ST_X
-    s0 = r0 + _ST_S
-    a0 = r0 + _W_A
-    xp = r0 + _W_XP
-    fp = r0 + _W_FP
-    fm = r0 + _W_FM
-    x = state[x0:x0 + N_X]
-    sqrt_cov = state[s0:s0 + N_X * N_X].reshape((N_X, N_X))
-    point = state[xp:xp + N_X]
+    x = _estimate(mem)
+    sqrt_cov = _sqrt_cov(mem)
+    point = _work_vector(mem, _W_XP)
+    plus = _work_vector(mem, _W_FP)
+    minus = _work_vector(mem, _W_FM)
     cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added by rank-one updates below
+    work = mem[_W_A:_W_A + N_X * cols].reshape((N_X, cols))
     for j in range(N_X):  # (44): column j from the j-th column of S_x
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
-        _transition(params, state, xp, fp, u, dt)
+        _transition(params, mem, point, plus, u, dt)
         sigma_point(x, sqrt_cov, j, -INTERVAL, point)
-        _transition(params, state, xp, fm, u, dt)
+        _transition(params, mem, point, minus, u, dt)
         for i in range(N_X):
-            state[a0 + i * cols + j] = divided_difference(state[fp + i], state[fm + i])
-    _transition(params, state, x0, fp, u, dt)  # (42)
+            work[i, j] = divided_difference(plus[i], minus[i])
+    _transition(params, mem, x, plus, u, dt)  # (42)
     for i in range(N_X):
-        state[x0 + i] = state[fp + i]
-    _triangularise(state, a0, cols)
-    for i in range(N_X):
-        for j in range(N_X):
-            state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
-    _add_process_noises(params, state, u, dt)
+        x[i] = plus[i]
+    _triangularise_into_sqrt_cov(mem, cols)  # (43) without S_v
+    _add_process_noises(params, mem, u, dt)
 
 
 @njit(cache=True)
-def _add_process_noises(params, state, u, dt):
+def _add_process_noises(params, mem, u, dt):
     """(45): additive process noise, S_v diagonal.
 
     beta: its model-error density, scaled by the NIS (an inconsistent filter trusts its model less), plus the
@@ -545,70 +575,70 @@ def _add_process_noises(params, state, u, dt):
     """
     vx = u[0]
     sqrt_dt = math.sqrt(dt)
-    beta_rate_noise = _lat_accel_noise(params, state) / vx  # the IMU a_y integrated by (1)
-    beta_std = math.sqrt(params[P.ROBUST_Q_BETA] ** 2 * dt * _nis_scale(params, state) + (dt * beta_rate_noise) ** 2)
+    beta_rate_noise = _lat_accel_noise(params, mem) / vx  # the IMU a_y integrated by (1)
+    beta_std = math.sqrt(params[P.ROBUST_Q_BETA] ** 2 * dt * _nis_scale(params, mem) + (dt * beta_rate_noise) ** 2)
     # the tire model's yaw moment is as good as the model: worse near the friction limit (25)
-    yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt * _utilisation_inflation(params, state, _model_utilisation(params, state,
+    yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt * _utilisation_inflation(params, mem, _model_utilisation(params, mem,
                                                                                                       u[5], u[6]))
     lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
     stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
     stiffness_cap2 = params[P.ROBUST_P0_STIFFNESS_REL] ** 2
     shape_std = params[P.ROBUST_TIRE_SHAPE_STD]
-    _add_process_noise(state, X_BETA, beta_std)
-    _add_process_noise(state, X_YAW_RATE, yaw_std)
-    _add_process_noise(state, X_ALPHA_F, lag_gain * params[P.ROBUST_R_STEER])
+    _add_process_noise(mem, X_BETA, beta_std)
+    _add_process_noise(mem, X_YAW_RATE, yaw_std)
+    _add_process_noise(mem, X_ALPHA_F, lag_gain * params[P.ROBUST_R_STEER])
     # the random walks stop at their initial std (a continuous cap: the variance settles on it)
-    _add_process_noise(state, X_LN_CF, _capped_walk(state, X_LN_CF, stiffness_walk, stiffness_cap2))
-    _add_process_noise(state, X_LN_CR, _capped_walk(state, X_LN_CR, stiffness_walk, stiffness_cap2))
-    _add_process_noise(state, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
+    _add_process_noise(mem, X_LN_CF, _capped_walk(mem, X_LN_CF, stiffness_walk, stiffness_cap2))
+    _add_process_noise(mem, X_LN_CR, _capped_walk(mem, X_LN_CR, stiffness_walk, stiffness_cap2))
+    _add_process_noise(mem, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
     for i in (X_CURVATURE, X_LOAD_SENSITIVITY):  # the tire shape may change with the road
-        _add_process_noise(state, i, _capped_walk(state, i, shape_std * sqrt_dt, shape_std * shape_std))
+        _add_process_noise(mem, i, _capped_walk(mem, i, shape_std * sqrt_dt, shape_std * shape_std))
     bias_cap = params[P.ROBUST_P0_LAT_ACCEL_BIAS]
-    _add_process_noise(state, X_LAT_BIAS, _capped_walk(state, X_LAT_BIAS, params[P.ROBUST_Q_LAT_ACCEL_BIAS] * sqrt_dt,
+    _add_process_noise(mem, X_LAT_BIAS, _capped_walk(mem, X_LAT_BIAS, params[P.ROBUST_Q_LAT_ACCEL_BIAS] * sqrt_dt,
                                                         bias_cap * bias_cap))
 
 
 @njit(cache=True)
-def _capped_walk(state, index, step_std, cap_variance):
+def _capped_walk(mem, index, step_std, cap_variance):
     """Random-walk std of one step, reduced so that the variance never exceeds cap_variance."""
-    room = cap_variance - _variance(state, index)
+    room = cap_variance - _variance(mem, index)
     return math.sqrt(min(step_std * step_std, room)) if room > 0.0 else 0.0
 
 
 @njit(cache=True)
-def _add_process_noise(state, index, std):
+def _add_process_noise(mem, index, std):
     """S S^T + std^2 e_i e_i^T by Givens rotations on the lower-triangular S (the S_v block of (43))."""
     if std <= 0.0:
         return
-    s0 = ROBUST_STATE_OFFSET + _ST_S
-    x = ROBUST_STATE_OFFSET + _W_V  # the appended column std * e_index, rotated into S column by column
+    sqrt_cov = _sqrt_cov(mem)
+    column = _work_vector(mem, _W_V)  # the appended column std * e_index, rotated into S column by column
     for i in range(N_X):
-        state[x + i] = std if i == index else 0.0
+        column[i] = std if i == index else 0.0
     for k in range(index, N_X):
-        diag = state[s0 + k * N_X + k]
-        radius = math.sqrt(diag * diag + state[x + k] * state[x + k])
+        diag = sqrt_cov[k, k]
+        radius = math.sqrt(diag * diag + column[k] * column[k])
         if radius == 0.0:
             continue
         c = diag / radius
-        sn = state[x + k] / radius
-        state[s0 + k * N_X + k] = radius
+        sn = column[k] / radius
+        sqrt_cov[k, k] = radius
         for i in range(k + 1, N_X):
-            sik = state[s0 + i * N_X + k]
-            state[s0 + i * N_X + k] = c * sik + sn * state[x + i]
-            state[x + i] = -sn * sik + c * state[x + i]
+            sik = sqrt_cov[i, k]
+            sqrt_cov[i, k] = c * sik + sn * column[i]
+            column[i] = -sn * sik + c * column[i]
 
 
 @njit(cache=True)
-def _utilisation_inflation(params, state, utilisation):
+def _utilisation_inflation(params, mem, utilisation):
     """Noise inflation 1 + lambda (u / u_0)^4 of the tire model at friction utilisation u (25) [-].
 
     lambda is matched online to the innovations of the rows it dominates (_match_limit_inflation).
     """
-    return 1.0 + state[ROBUST_STATE_OFFSET + _ST_LIMIT_SCALE] * (utilisation / params[P.ROBUST_FRICTION_UTILISATION]) ** 4
+    return 1.0 + mem[_ST_LIMIT_SCALE] * (utilisation / params[P.ROBUST_FRICTION_UTILISATION]) ** 4
 
 
 @njit(cache=True)
-def _match_limit_inflation(state, excess, inflation, dt):
+def _match_limit_inflation(mem, excess, inflation, dt):
     """Covariance matching of the tire model's error near the friction limit (lambda of the inflation).
 
     A row whose variance R is mostly the inflation (std inflated > 2x) feeds its excess (nu^2 - H P H^T) / R, 1
@@ -617,15 +647,14 @@ def _match_limit_inflation(state, excess, inflation, dt):
     """
     if inflation <= 2.0:
         return
-    r0 = ROBUST_STATE_OFFSET
     share = min(dt / LIMIT_NIS_WINDOW, 1.0)
-    state[r0 + _ST_LIMIT_NIS] += share * (excess - state[r0 + _ST_LIMIT_NIS])
-    scale = state[r0 + _ST_LIMIT_SCALE] * math.exp(share * math.log(max(state[r0 + _ST_LIMIT_NIS], 1.0e-3)))
-    state[r0 + _ST_LIMIT_SCALE] = min(max(scale, LIMIT_SCALE_MIN), LIMIT_SCALE_MAX)
+    mem[_ST_LIMIT_NIS] += share * (excess - mem[_ST_LIMIT_NIS])
+    scale = mem[_ST_LIMIT_SCALE] * math.exp(share * math.log(max(mem[_ST_LIMIT_NIS], 1.0e-3)))
+    mem[_ST_LIMIT_SCALE] = min(max(scale, LIMIT_SCALE_MIN), LIMIT_SCALE_MAX)
 
 
 @njit(cache=True)
-def _axle_force_std(params, inputs, outputs, state, predicted, fl, fr, zl, zr, xl, xr, measured_noise_var):
+def _axle_force_std(params, inputs, outputs, mem, predicted, fl, fr, zl, zr, xl, xr, measured_noise_var):
     """Measurement std of one axle's summed hub force [N], inflated near the friction limit (25).
 
     The utilisation is the friction circle's, sqrt(F_x^2 + F_y^2) / (mu F_z), per tire (F_x from the observer
@@ -638,139 +667,130 @@ def _axle_force_std(params, inputs, outputs, state, predicted, fl, fr, zl, zr, x
     use_l = math.hypot(inputs[fl], outputs[xl]) / (mu * max(inputs[zl], TIRE_LOAD_FLOOR))
     use_r = math.hypot(inputs[fr], outputs[xr]) / (mu * max(inputs[zr], TIRE_LOAD_FLOOR))
     std = math.sqrt(max(2.0 * tire_std * tire_std, measured_noise_var))
-    return std, _utilisation_inflation(params, state, max(use_l, use_r))
+    return std, _utilisation_inflation(params, mem, max(use_l, use_r))
 
 
 @njit(cache=True)
-def _lat_accel_std(params, inputs, outputs, state, predicted):
+def _lat_accel_std(params, inputs, outputs, mem, predicted):
     """Measurement std of the IMU a_y against the tire model [m/s^2] (hub-free), inflated near the limit (25).
 
     The sensor noise (online estimate) plus the model's relative force error; the utilisation is each
     axle's predicted force with the observer's F_x against mu times the axle load.
     """
-    use = _model_utilisation(params, state, outputs[OUT.FX_FL] + outputs[OUT.FX_FR],
+    use = _model_utilisation(params, mem, outputs[OUT.FX_FL] + outputs[OUT.FX_FR],
                              outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
     model = params[P.ROBUST_R_FORCE_REL] * abs(predicted)
-    noise = _lat_accel_noise(params, state)
-    return math.sqrt(noise * noise + model * model), _utilisation_inflation(params, state, use)
+    noise = _lat_accel_noise(params, mem)
+    return math.sqrt(noise * noise + model * model), _utilisation_inflation(params, mem, use)
 
 
 @njit(cache=True)
-def _model_utilisation(params, state, fx_front, fx_rear):
+def _model_utilisation(params, mem, fx_front, fx_rear):
     """Friction utilisation (25) of the tire model's axle forces with the observer's F_x [-], the larger axle."""
-    r0 = ROBUST_STATE_OFFSET
-    front, rear = _axle_forces(state, r0 + _ST_X)
+    front, rear = _axle_forces(mem, _estimate(mem))
     mu = params[P.FRICTION_COEFFICIENT]
-    use_front = math.hypot(front, fx_front) / (mu * state[r0 + _ST_FZ_FRONT])
-    use_rear = math.hypot(rear, fx_rear) / (mu * state[r0 + _ST_FZ_REAR])
+    use_front = math.hypot(front, fx_front) / (mu * mem[_ST_FZ_FRONT])
+    use_rear = math.hypot(rear, fx_rear) / (mu * mem[_ST_FZ_REAR])
     return max(use_front, use_rear)
 
 
 @njit(cache=True)
-def _measurements(params, inputs, outputs, state, gyro, fy_front, fy_rear, front_source, rear_source, learn, dt):
+def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_source, rear_source, learn, dt):
     """The scalar updates of this cycle; the windowed NIS of the force and a_y rows."""
-    r0 = ROBUST_STATE_OFFSET
-    x0 = r0 + _ST_X
+    x = _estimate(mem)
     learn_front = learn and front_source != _HELD
     learn_rear = learn and rear_source != _HELD
-    _scalar_update(params, state, Y_GYRO, gyro, params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
+    _scalar_update(params, mem, Y_GYRO, gyro, params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
     nis = 0.0
     rows = 0
     if front_source == _HUBS:
-        std, inflation = _axle_force_std(params, inputs, outputs, state, _observation(params, state, x0, Y_FRONT),
+        std, inflation = _axle_force_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_FRONT),
                                          IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR,
-                                         state[r0 + _ST_FRONT_NOISE_VAR])
-        nis += _inflated_update(params, state, Y_FRONT, fy_front, std, inflation, learn_front, learn_rear, dt)
+                                         mem[_ST_FRONT_NOISE_VAR])
+        nis += _inflated_update(params, mem, Y_FRONT, fy_front, std, inflation, learn_front, learn_rear, dt)
         rows += 1
     if rear_source == _HUBS:
-        std, inflation = _axle_force_std(params, inputs, outputs, state, _observation(params, state, x0, Y_REAR),
+        std, inflation = _axle_force_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_REAR),
                                          IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR,
-                                         state[r0 + _ST_REAR_NOISE_VAR])
-        nis += _inflated_update(params, state, Y_REAR, fy_rear, std, inflation, learn_front, learn_rear, dt)
+                                         mem[_ST_REAR_NOISE_VAR])
+        nis += _inflated_update(params, mem, Y_REAR, fy_rear, std, inflation, learn_front, learn_rear, dt)
         rows += 1
     # the IMU a_y measures the summed tire forces in every mode: beside the hubs it is a second, independent
     # sensor of that sum (an accelerometer and the hubs' strain gauges share no error), hub-free the only one;
     # not while an axle is held (its tire model is not being followed)
     if front_source != _HELD and rear_source != _HELD:
-        std, inflation = _lat_accel_std(params, inputs, outputs, state, _observation(params, state, x0, Y_LAT_ACCEL))
-        nis += _inflated_update(params, state, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, inflation, learn_front,
+        std, inflation = _lat_accel_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_LAT_ACCEL))
+        nis += _inflated_update(params, mem, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, inflation, learn_front,
                                 learn_rear, dt)
         rows += 1
     if rows > 0:
-        state[r0 + _ST_NIS] += min(dt / NIS_WINDOW, 1.0) * (nis / rows - state[r0 + _ST_NIS])
-    _clamp_state(params, state)
+        mem[_ST_NIS] += min(dt / NIS_WINDOW, 1.0) * (nis / rows - mem[_ST_NIS])
+    _clamp_state(params, mem)
 
 
 @njit(cache=True)
-def _inflated_update(params, state, which, measured, std, inflation, learn_front, learn_rear, dt):
+def _inflated_update(params, mem, which, measured, std, inflation, learn_front, learn_rear, dt):
     """One force / a_y row with its std x the near-limit inflation, then lambda's matching; returns its NIS."""
-    nis, excess = _scalar_update(params, state, which, measured, std * inflation, learn_front, learn_rear)
-    _match_limit_inflation(state, excess, inflation, dt)
+    nis, excess = _scalar_update(params, mem, which, measured, std * inflation, learn_front, learn_rear)
+    _match_limit_inflation(mem, excess, inflation, dt)
     return nis
 
 
 @njit(cache=True)
-def _clamp_state(params, state):
+def _clamp_state(params, mem):
     """Keep the stiffness within [C_min, C_max] and the tire shape within its physical range."""
-    x0 = ROBUST_STATE_OFFSET + _ST_X
+    x = _estimate(mem)
     log_min = math.log(params[P.STIFFNESS_MIN])
     log_max = math.log(params[P.STIFFNESS_MAX])
-    state[x0 + X_LN_CF] = min(max(state[x0 + X_LN_CF], log_min), log_max)
-    state[x0 + X_LN_CR] = min(max(state[x0 + X_LN_CR], log_min), log_max)
-    state[x0 + X_CURVATURE] = min(max(state[x0 + X_CURVATURE], 0.0), CURVATURE_MAX)
-    state[x0 + X_LOAD_SENSITIVITY] = min(max(state[x0 + X_LOAD_SENSITIVITY], 0.0), LOAD_SENSITIVITY_MAX)
+    x[X_LN_CF] = min(max(x[X_LN_CF], log_min), log_max)
+    x[X_LN_CR] = min(max(x[X_LN_CR], log_min), log_max)
+    x[X_CURVATURE] = min(max(x[X_CURVATURE], 0.0), CURVATURE_MAX)
+    x[X_LOAD_SENSITIVITY] = min(max(x[X_LOAD_SENSITIVITY], 0.0), LOAD_SENSITIVITY_MAX)
 
 
 @njit(cache=True)
-def _scalar_update(params, state, which, measured, std, update_front_stiffness, update_rear_stiffness):
+def _scalar_update(params, mem, which, measured, std, update_front_stiffness, update_rear_stiffness):
     """DD1 measurement step (46)-(50), (34), (35), (40) of one scalar row in square-root Joseph form.
 
     The stiffness (and tire-shape) rows of the gain are zeroed outside the excitation gate. Returns the
     normalised innovation squared nu^2 / P_y [-].
     """
-    r0 = ROBUST_STATE_OFFSET
-    x0 = r0 + _ST_X
-    s0 = r0 + _ST_S
-    a0 = r0 + _W_A
-    syx = r0 + _W_SYX
-    gain = r0 + _W_K
-    xp = r0 + _W_XP
+    x = _estimate(mem)
+    sqrt_cov = _sqrt_cov(mem)
+    point = _work_vector(mem, _W_XP)
+    syx = _work_vector(mem, _W_SYX)
+    gain = _work_vector(mem, _W_K)
     cols = N_X + 1  # A = [S_bar - K S_yx, K S_w]
-    x = state[x0:x0 + N_X]
-    sqrt_cov = state[s0:s0 + N_X * N_X].reshape((N_X, N_X))
-    point = state[xp:xp + N_X]
-    innovation = measured - _observation(params, state, x0, which)  # (46)
+    work = mem[_W_A:_W_A + N_X * cols].reshape((N_X, cols))
+    innovation = measured - _observation(params, mem, x, which)  # (46)
     for j in range(N_X):  # (48), both evaluations at the a priori x_bar (erratum of (48))
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
-        plus = _observation(params, state, xp, which)
+        plus = _observation(params, mem, point, which)
         sigma_point(x, sqrt_cov, j, -INTERVAL, point)
-        state[syx + j] = divided_difference(plus, _observation(params, state, xp, which))
+        syx[j] = divided_difference(plus, _observation(params, mem, point, which))
     innovation_var = std * std  # (47): P_y = S_yx S_yx^T + S_w S_w^T
     for j in range(N_X):
-        innovation_var += state[syx + j] * state[syx + j]
+        innovation_var += syx[j] * syx[j]
     for i in range(N_X):  # (50) P_xy = S_x S_yx^T, then (35) K = P_xy / P_y
         pxy = 0.0
         for j in range(i + 1):
-            pxy += state[s0 + i * N_X + j] * state[syx + j]
-        state[gain + i] = pxy / innovation_var
+            pxy += sqrt_cov[i, j] * syx[j]
+        gain[i] = pxy / innovation_var
     if not update_front_stiffness:
-        state[gain + X_LN_CF] = 0.0
+        gain[X_LN_CF] = 0.0
     if not update_rear_stiffness:
-        state[gain + X_LN_CR] = 0.0
+        gain[X_LN_CR] = 0.0
     if not (update_front_stiffness and update_rear_stiffness):
-        state[gain + X_CURVATURE] = 0.0
-        state[gain + X_LOAD_SENSITIVITY] = 0.0
+        gain[X_CURVATURE] = 0.0
+        gain[X_LOAD_SENSITIVITY] = 0.0
     for i in range(N_X):  # (34)
-        state[x0 + i] += state[gain + i] * innovation
+        x[i] += gain[i] * innovation
     # (40) in square-root Joseph form: S_hat = tria([S_bar - K S_yx, K S_w]) (valid for the gated K too)
     for i in range(N_X):
         for j in range(N_X):
-            state[a0 + i * cols + j] = state[s0 + i * N_X + j] - state[gain + i] * state[syx + j]
-        state[a0 + i * cols + N_X] = state[gain + i] * std
-    _triangularise(state, a0, cols)
-    for i in range(N_X):
-        for j in range(N_X):
-            state[s0 + i * N_X + j] = state[a0 + i * cols + j] if j <= i else 0.0
+            work[i, j] = sqrt_cov[i, j] - gain[i] * syx[j]
+        work[i, N_X] = gain[i] * std
+    _triangularise_into_sqrt_cov(mem, cols)
     nu2 = innovation * innovation
     return nu2 / innovation_var, (nu2 - (innovation_var - std * std)) / (std * std)
 
@@ -782,26 +802,27 @@ def robust_restore(params, state, front_stiffness, rear_stiffness, front_varianc
     The values are taken as the equal-load stiffness C_0. Non-finite values keep the current estimate;
     stiffness is clamped to [STIFFNESS_MIN, STIFFNESS_MAX], its relative std to ROBUST_P0_STIFFNESS_REL.
     """
-    r0 = ROBUST_STATE_OFFSET
-    if state[r0 + _ST_INITIALISED] != 1.0:
+    mem = _memory(state)
+    x = _estimate(mem)
+    if mem[_ST_INITIALISED] != 1.0:
         robust_reset(params, state)
     low = params[P.STIFFNESS_MIN]
     high = params[P.STIFFNESS_MAX]
     cap = params[P.ROBUST_P0_STIFFNESS_REL]
-    front = math.exp(state[r0 + _ST_X + X_LN_CF])
-    rear = math.exp(state[r0 + _ST_X + X_LN_CR])
-    front_rel = math.sqrt(_variance(state, X_LN_CF))
-    rear_rel = math.sqrt(_variance(state, X_LN_CR))
+    front = math.exp(x[X_LN_CF])
+    rear = math.exp(x[X_LN_CR])
+    front_rel = math.sqrt(_variance(mem, X_LN_CF))
+    rear_rel = math.sqrt(_variance(mem, X_LN_CR))
     if math.isfinite(front_stiffness) and math.isfinite(front_variance) and front_variance >= 0.0:
         front = min(max(front_stiffness, low), high)
         front_rel = min(math.sqrt(front_variance) / front, cap)
     if math.isfinite(rear_stiffness) and math.isfinite(rear_variance) and rear_variance >= 0.0:
         rear = min(max(rear_stiffness, low), high)
         rear_rel = min(math.sqrt(rear_variance) / rear, cap)
-    stds = (math.sqrt(_variance(state, X_BETA)), math.sqrt(_variance(state, X_YAW_RATE)),
-            math.sqrt(_variance(state, X_ALPHA_F)), math.sqrt(_variance(state, X_ALPHA_R)), front_rel, rear_rel,
-            math.sqrt(_variance(state, X_GYRO_BIAS)), math.sqrt(_variance(state, X_CURVATURE)),
-            math.sqrt(_variance(state, X_LOAD_SENSITIVITY)), math.sqrt(_variance(state, X_LAT_BIAS)))
-    _set_diagonal_sqrt(state, stds)
-    state[r0 + _ST_X + X_LN_CF] = math.log(front)
-    state[r0 + _ST_X + X_LN_CR] = math.log(rear)
+    stds = (math.sqrt(_variance(mem, X_BETA)), math.sqrt(_variance(mem, X_YAW_RATE)),
+            math.sqrt(_variance(mem, X_ALPHA_F)), math.sqrt(_variance(mem, X_ALPHA_R)), front_rel, rear_rel,
+            math.sqrt(_variance(mem, X_GYRO_BIAS)), math.sqrt(_variance(mem, X_CURVATURE)),
+            math.sqrt(_variance(mem, X_LOAD_SENSITIVITY)), math.sqrt(_variance(mem, X_LAT_BIAS)))
+    _set_diagonal_sqrt(mem, stds)
+    x[X_LN_CF] = math.log(front)
+    x[X_LN_CR] = math.log(rear)
