@@ -666,12 +666,27 @@ def quiet_dask() -> None:
             logging.getLogger(name).setLevel(logging.ERROR)
 
 
+# an embedded cluster's housekeeping, made light. Measured idle with 2 worker processes (load 5.6-6.5): the client
+# process (with the scheduler and the nannies) 47-60 -> 12 ms of CPU per s, each worker 32-37 -> 5-7 ms/s; alone,
+# the profiler off took a worker 33 -> 22 and the tick the client 47 -> 27, the monitors only told with the others
+# (profile + tick: 32 / 12; + the memory monitor: 17 / 8; all four: 12 / 6); per log, the client 16 -> 7 ms of CPU
+# and a worker process 65 -> 50 ms (/tmp/h13 experiments of issue 13)
+LIGHT_CLUSTER = {
+    "distributed.worker.profile.enabled": False,  # the workers' statistical profiler: a stack sample every 10 ms
+    "distributed.admin.tick.interval": "1s",  # every server's event-loop watchdog: 20 ms
+    "distributed.admin.system-monitor.interval": "5s",  # psutil samples for the dashboard: 500 ms
+    "distributed.worker.memory.monitor-interval": "1s",  # the nannies' and workers' memory checks: 100 ms
+}
+
+
 def local_cluster(workers: int, threads: int = 1, **kwargs):
-    """An embedded LocalCluster of worker processes that takes every task up front.
+    """An embedded LocalCluster of worker processes that takes every task up front, with light housekeeping.
 
     worker-saturation inf: each worker is sent its share of the logs at once instead of one at a time (Dask's
     default queues root tasks on the scheduler), so a worker never waits for a scheduler round trip between
-    two logs; a killed worker's logs are still rescheduled.
+    two logs; a killed worker's logs are still rescheduled, work stealing rebalances the end of the run.
+    :data:`LIGHT_CLUSTER`: the profiler off and the periodic monitors slower, because on a small machine the
+    client, the scheduler and the nannies share the cores with the workers.
     """
     import dask
     from distributed import LocalCluster
@@ -679,7 +694,7 @@ def local_cluster(workers: int, threads: int = 1, **kwargs):
     import distributed  # noqa: F401 - registers the distributed config defaults
 
     quiet_dask()
-    with dask.config.set({"distributed.scheduler.worker-saturation": "inf"}):
+    with dask.config.set({"distributed.scheduler.worker-saturation": "inf", **LIGHT_CLUSTER}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
                                silence_logs=logging.ERROR, **kwargs)
     quiet_dask()
@@ -737,8 +752,12 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
               signals_map: str | Path | None = None,
               workers: int | None = None, scheduler: str | None = None, client=None, force: bool = False,
               every: int = 1, truth_suffix: str | None = ".truth.csv", progress: bool = False,
-              plots: bool = True, report=print) -> FleetResult:
-    """Run every log of ``inputs`` on Dask; write the tables, the summary and the trend plots into out_dir."""
+              plots: bool = True, report=print, submit: dict | None = None) -> FleetResult:
+    """Run every log of ``inputs`` on Dask; write the tables, the summary and the trend plots into out_dir.
+
+    submit: extra keyword arguments of ``Client.submit`` for every log's task, e.g. ``workers=[address]`` to run
+    them on some of the cluster's workers only.
+    """
     if every < 1:
         raise ConfigError("--every must be >= 1")
     started = time.perf_counter()
@@ -763,7 +782,7 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
                        f"{max(w['import_s'] for w in warmup):.1f} s, loading the cached kernels "
                        f"{max(w['kernels_s'] for w in warmup):.1f} s)")
             logs_started = time.perf_counter()
-            rows.update(_run_jobs(dask_client, pending, out_dir, every, progress, len(done)))
+            rows.update(_run_jobs(dask_client, pending, out_dir, every, progress, len(done), submit or {}))
             logs_s = time.perf_counter() - logs_started
         fsync_dir(out_dir / "logs")  # the workers' renames, once for the run
     ordered = [rows[job.name] for job in jobs]
@@ -777,28 +796,38 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
 
 
 def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: bool,
-              skipped: int) -> dict[str, dict]:
+              skipped: int, submit: dict) -> dict[str, dict]:
+    """Every job as one task (one ``Client.map`` call: one graph sent to the scheduler), rows gathered in batches.
+
+    Each batch is what has finished since the last one, fetched with one ``gather``; a batch holding a task
+    that failed (a worker lost for good) is fetched one by one, so only that log becomes a failed row.
+    """
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:8]
-    futures = {}
-    for job in jobs:
-        key = f"estimator-fleet-{job.name}-{token}"
-        futures[client.submit(process_log, job, str(out_dir), every, key=key, pure=False, retries=0)] = job
+    keys = [f"estimator-fleet-{job.name}-{token}" for job in jobs]
+    futures = client.map(process_log, jobs, [str(out_dir)] * len(jobs), [every] * len(jobs), key=keys,
+                         pure=False, retries=0, **submit)
+    by_key = {key: job for key, job in zip(keys, jobs)}
     rows: dict[str, dict] = {}
     bar = _Progress(len(jobs), skipped) if progress else None
     cycles, first = 0, time.perf_counter()
     try:
-        for future in as_completed(futures):
-            job = futures[future]
+        for batch in as_completed(futures).batches():
             try:
-                row = future.result()
-            except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker after Dask's own retries
-                row = failed_row(job, f"worker lost: {_one_line(exc)}")
-            rows[job.name] = row
-            cycles += int(row.get("cycles") or 0)
-            if bar is not None:
-                bar.update(row, cycles / max(time.perf_counter() - first, 1e-9))
+                results = list(zip(batch, client.gather(batch)))
+            except Exception:  # noqa: BLE001 - e.g. KilledWorker after Dask's own retries: find which
+                results = []
+                for future in batch:
+                    try:
+                        results.append((future, future.result()))
+                    except Exception as exc:  # noqa: BLE001
+                        results.append((future, failed_row(by_key[future.key], f"worker lost: {_one_line(exc)}")))
+            for future, row in results:
+                rows[by_key[future.key].name] = row
+                cycles += int(row.get("cycles") or 0)
+                if bar is not None:
+                    bar.update(row, cycles / max(time.perf_counter() - first, 1e-9))
     finally:
         if bar is not None:
             bar.close()

@@ -193,6 +193,27 @@ def test_workers_are_warmed_once_from_numbas_cache_without_compiling(cluster):
     assert all(hits >= 1 and misses == 0 for _, hits, misses in stats), stats  # loaded, never compiled
 
 
+def test_the_embedded_cluster_is_light_and_logs_can_be_kept_on_one_of_its_workers(corpus, reference, tmp_path):
+    """local_cluster's workers run with the profiler off and slow monitors; submit=workers=[one] (what the bench's
+    1-worker run does on its 2-worker cluster) runs every log on that worker, with the same outputs."""
+    import dask
+    from distributed import Client
+
+    def settings():
+        return os.getpid(), {key: dask.config.get(key) for key in fleet.LIGHT_CLUSTER}
+
+    with fleet.local_cluster(2, 1, dashboard_address=None) as local, Client(local) as client:
+        seen = client.run(settings)
+        assert len(seen) == 2 and all(values == fleet.LIGHT_CLUSTER for _, values in seen.values()), seen
+        address = sorted(seen)[0]
+        result = fleet.run_fleet([corpus], tmp_path / "out", client=client, plots=False, report=None,
+                                 submit={"workers": [address]})
+    ok = [row for row in result.rows if row["status"] == "ok"]
+    assert len(ok) == len(GOOD)
+    assert {int(row["worker"].rsplit(":", 1)[1]) for row in ok} == {seen[address][0]}
+    assert_tables_equal_replay(tmp_path / "out", reference)
+
+
 def test_vehicle_map_gives_each_folder_its_config(corpus, cluster, tmp_path):
     def write_config(path: Path, mode: str) -> None:
         path.write_text(config.vehicle_table() + f'[estimator]\nmode = "{mode}"\n')

@@ -1,23 +1,28 @@
 """Fleet replay on Dask (``estimator fleet``): logs/s and cycles/s with 1 and 2 workers, the fleet path's overhead
-per log against ``replay()`` in one process, a new worker's warm-up (its first-log overhead), where a log's time
-goes inside a worker, and the summary's wall time.
+per log against ``replay()`` in one process, where the CPU goes (client + scheduler, workers), a new worker's
+warm-up (its first-log overhead), where a log's time goes inside a worker, and the summary's wall time.
 
 The corpus: CORPUS_LOGS drives recorded with firmware_sim (what ``firmware-sim record`` writes: candump -L logs,
 truth CSVs beside every third), over varied scenarios, speeds, seeds, both cars, with ECU faults in some.
 
-Each cluster shape is started and warmed (``fleet.warm_workers``: imports and cached kernels) before anything is
-timed; the warm-up is reported apart. Then REPEATS interleaved rounds (the machine is shared: neighbours in time
-see the same load), each round timing, on the same logs: ``replay()`` in this process without and with its
+One embedded cluster (``fleet.local_cluster``: 2 worker processes x 1 thread, no dashboard) serves both
+measurements: the 1-worker run submits every log to its first worker only (``workers=[address]``), the
+2-worker run to both, so no idle second cluster costs the client CPU and both runs share one client and one
+scheduler. Its workers are warmed (``fleet.warm_workers``: imports and cached kernels) before anything is timed;
+the warm-up is reported apart. Then REPEATS interleaved rounds (the machine is shared: neighbours in time see
+the same load), each round timing, on the same logs: ``replay()`` in this process without and with its
 ``--output`` log, the fleet's own per-log work (``fleet.process_log``) in this process, and ``run_fleet`` with
-``force`` on each warm cluster (order reversed every other round). Every ratio is taken inside one round and
+``force`` on 1 and on 2 workers (order reversed every other round). Every ratio is taken inside one round and
 the figure is the median over the rounds. Like with like, per log, both sides read the log, run the same jitted
-pass and compute the truth metrics where a truth file is beside the log; what differs is stated per figure:
+pass and compute the truth metrics where a truth file is beside the log; what differs is stated per figure.
+The threads question is measured last, on its own cluster (1 worker process with 2 threads), so that no other
+cluster is alive meanwhile: the same worker runs the logs one at a time (each task holds both of its 2
+``slot`` resources) and two at a time (one slot each).
 
   fleet_1w_logs_per_s, fleet_1w_cycles_per_s   one worker process (first log submitted to last row back)
   fleet_2w_logs_per_s, fleet_2w_cycles_per_s   two worker processes
-  fleet_1w2t_logs_per_s                        one worker process with 2 threads (the GIL question)
   fleet_2w_over_1w                             2 workers / 1 worker, cycles/s (goal >= 1.7 on 2 cores)
-  fleet_1w2t_over_1w                           1 worker x 2 threads / 1 worker x 1 thread
+  fleet_1w2t_over_1w                           1 worker, 2 logs at a time on 2 threads / 1 at a time
   fleet_replay_s_per_log                       replay(log, truth=...) in this process, no output written
   fleet_s_per_log_1w                           run_fleet on one warm worker per log (planning, fingerprints,
                                                Dask round trips, the final folder fsync included; summary not)
@@ -27,7 +32,17 @@ pass and compute the truth metrics where a truth file is beside the log; what di
   fleet_overhead_with_writes_pct               fleet_s_per_log_1w / replay(log, output=..., truth=...) - 1:
                                                each side writes its EST_* output (Parquet + fsync / candump)
   fleet_dask_overhead_pct                      fleet_s_per_log_1w / process_log in this process - 1: the same
-                                               work, so only what Dask and the client add
+                                               work, so only what Dask and the client add (wall)
+  fleet_cpu_overhead_pct                       the same in CPU time: (client + scheduler + nannies) + worker
+                                               processes' CPU per log on 1 worker / process_log's CPU - 1
+  fleet_replay_cpu_ms_per_log, fleet_process_log_cpu_ms_per_log   CPU of replay() / process_log in this process
+  fleet_worker_cpu_ms_per_log_1w, _2w          the worker processes' CPU per log (task thread + event loop)
+  fleet_task_cpu_ms_per_log_1w, _2w            the task thread's CPU per log (process_log alone)
+  fleet_client_cpu_ms_per_log_1w, _2w          this process's CPU (client + embedded scheduler + nannies) per log
+  fleet_idle_cpu_ms_per_s                      the cluster doing nothing: this process + both workers' CPU per s
+  fleet_2w_cpu_bound                           what 2 workers could reach over 1 on 2 free cores, from the CPU
+                                               figures (insensitive to the load): min(2, 2 x the 1-worker run's
+                                               worker CPU per log / (worker + client CPU per log, 2 workers))
   fleet_worker_warmup_s                        a new worker's warm-up round trip (= its first-log overhead);
   fleet_worker_import_s, fleet_worker_kernels_s  its imports and its loading of numba's cached kernels
   fleet_first_log_after_warmup_s               first log on a warm worker minus its median log (~0)
@@ -35,8 +50,6 @@ pass and compute the truth metrics where a truth file is beside the log; what di
                                                estimate (the pass), truth, decode (columns + row), parquet,
                                                fsync (file fsync + rename), dask (round trip: logs_s / n minus
                                                the worker's wall per log)
-  fleet_worker_cpu_ms_per_log_1w, _2w          the task thread's CPU per log (insensitive to the load)
-  fleet_client_cpu_ms_per_log_1w, _2w          this process's CPU (client + embedded scheduler) per log
   fleet_summary_s, fleet_trend_plots_s         summary.parquet + summary.md; the per-vehicle PNGs
   fleet_loadavg_1m, _min, _max                 the 1-minute load average over the timed rounds (median, range)
 """
@@ -51,11 +64,10 @@ from pathlib import Path
 NEEDS = {"distributed": "fleet", "pyarrow": "fleet"}
 FIGURES = ("fleet_1w_logs_per_s", "fleet_1w_cycles_per_s", "fleet_2w_logs_per_s", "fleet_2w_cycles_per_s",
            "fleet_2w_over_1w", "fleet_1w2t_over_1w", "fleet_overhead_pct", "fleet_overhead_with_writes_pct",
-           "fleet_dask_overhead_pct", "fleet_worker_warmup_s", "fleet_summary_s", "fleet_trend_plots_s",
-           "fleet_loadavg_1m")
+           "fleet_dask_overhead_pct", "fleet_cpu_overhead_pct", "fleet_2w_cpu_bound", "fleet_worker_warmup_s",
+           "fleet_summary_s", "fleet_trend_plots_s", "fleet_loadavg_1m")
 CORPUS_LOGS = 56
 QUICK_LOGS = 12
-SHAPES = ((1, 1), (2, 1), (1, 2))  # (workers, threads per worker)
 SCENARIOS = (("lane_change", (60, 90, 120, 150)), ("slalom", (50, 60)), ("step_steer", (70, 80)),
              ("sine_with_dwell", (80,)), ("road_change", (90,)), ("constant_radius", (60,)))
 FAULTS = ("bad_crc:IMU:2-3", "drop:TIRE_FL:1-4", "stuck_counter:STEERING:3-3.5", "silence:MOTOR_RR:2-2.5")
@@ -86,6 +98,15 @@ def _cpu_s() -> float:
     return t.user + t.system
 
 
+def _process_cpu_s() -> float:
+    """This whole process's CPU time [s] (run in each worker with Client.run)."""
+    return _cpu_s()
+
+
+def _workers_cpu_s(client) -> float:
+    return sum(client.run(_process_cpu_s).values())
+
+
 def _first_log_overhead(rows: list[dict]) -> list[float]:
     """Per worker: its first log's wall minus the median of its other logs, scaled to the first's cycles."""
     by_worker: dict[str, list[dict]] = {}
@@ -108,9 +129,37 @@ def _timed(run) -> tuple[float, float]:
     return time.perf_counter() - wall, _cpu_s() - cpu
 
 
-def run(quick: bool = False) -> dict[str, float]:
+def _cluster(workers: int, threads: int, **kwargs):
     from distributed import Client
 
+    from estimator import fleet
+
+    cluster = fleet.local_cluster(workers, threads, dashboard_address=None, **kwargs)
+    client = Client(cluster)
+    return cluster, client, fleet.warm_workers(client)
+
+
+def _threads_ratio(corpus, tmp: Path, cfg, rounds: int) -> float:
+    """1 worker process with 2 threads: 2 logs at a time over 1 at a time (median of interleaved rounds)."""
+    from estimator import fleet
+
+    cluster, client, _ = _cluster(1, 2, resources={"slot": 2})
+    try:
+        ratios = []
+        for k in range(rounds):
+            times = {}
+            for slots in ((2, 1) if k % 2 == 0 else (1, 2)):
+                result = fleet.run_fleet(corpus, tmp / f"out-slots{slots}", config=cfg, client=client, plots=False,
+                                         force=True, report=None, submit={"resources": {"slot": slots}})
+                times[slots] = result.logs_s
+            ratios.append(times[2] / times[1])
+        return statistics.median(ratios)
+    finally:
+        client.close()
+        cluster.close()
+
+
+def run(quick: bool = False) -> dict[str, float]:
     from estimator import config, fleet
     from estimator.replay import replay
 
@@ -126,84 +175,90 @@ def run(quick: bool = False) -> dict[str, float]:
         corpus = [tmp / "corpus"]
         jobs = fleet.plan_jobs(corpus, config=cfg)
         truths = {Path(job.path): job.truth for job in jobs}
+        n = len(logs)
+        samples: dict[str, list[float]] = {}
+        loads: list[float] = []
 
-        clusters, warmups = {}, []
+        def note(key: str, value: float) -> None:
+            samples.setdefault(key, []).append(value)
+
+        cluster, client, warmups = _cluster(2, 1)
         try:
-            for shape in SHAPES:  # one at a time, so a new worker's warm-up is not shared with other clusters'
-                cluster = fleet.local_cluster(*shape, dashboard_address=":0")
-                client = Client(cluster)
-                clusters[shape] = (cluster, client)
-                warmups += fleet.warm_workers(client)
-            first = fleet.run_fleet(corpus, tmp / "out-1w1t", config=cfg, client=clusters[(1, 1)][1],
-                                    plots=False, report=None)
-            samples: dict[str, list[float]] = {}
-            loads: list[float] = []
-            results = {shape: [] for shape in SHAPES}
-
-            def note(key: str, value: float) -> None:
-                samples.setdefault(key, []).append(value)
-
+            addresses = sorted(client.scheduler_info()["workers"])
+            shapes = {"1w": {"workers": addresses[:1]}, "2w": {}}
+            first = fleet.run_fleet(corpus, tmp / "out-first", config=cfg, client=client, plots=False, report=None,
+                                    submit=shapes["1w"])
+            idle = (_cpu_s(), _workers_cpu_s(client), time.perf_counter())
+            time.sleep(1.0 if quick else 5.0)
+            figures["fleet_idle_cpu_ms_per_s"] = 1000.0 * (
+                _cpu_s() - idle[0] + _workers_cpu_s(client) - idle[1]) / (time.perf_counter() - idle[2])
+            results: dict[str, list] = {shape: [] for shape in shapes}
             for k in range(rounds):
                 loads.append(os.getloadavg()[0])
-                wall = {}
-                wall["replay"], _ = _timed(lambda: [replay(p, cfg, truth=truths[p], progress=False) for p in logs])
+                wall, cpu = {}, {}
+                wall["replay"], cpu["replay"] = _timed(
+                    lambda: [replay(p, cfg, truth=truths[p], progress=False) for p in logs])
                 wall["replay_out"], _ = _timed(lambda: [replay(p, cfg, output=tmp / "replay-out.log",
                                                                truth=truths[p], progress=False) for p in logs])
-                wall["in_process"], _ = _timed(lambda: [fleet.process_log(j, str(tmp / "in-process"))
-                                                        for j in jobs])
-                for shape in (SHAPES if k % 2 == 0 else SHAPES[::-1]):
-                    workers, threads = shape
-                    out = tmp / f"out-{workers}w{threads}t"
-                    cpu = _cpu_s()
-                    result = fleet.run_fleet(corpus, out, config=cfg, client=clusters[shape][1], plots=False,
-                                             force=True, report=None)
+                wall["in_process"], cpu["in_process"] = _timed(
+                    lambda: [fleet.process_log(j, str(tmp / "in-process")) for j in jobs])
+                for shape in (("1w", "2w") if k % 2 == 0 else ("2w", "1w")):
+                    client_cpu, workers_cpu = _cpu_s(), _workers_cpu_s(client)
+                    result = fleet.run_fleet(corpus, tmp / f"out-{shape}", config=cfg, client=client, plots=False,
+                                             force=True, report=None, submit=shapes[shape])
+                    workers_cpu = _workers_cpu_s(client) - workers_cpu  # before this process's own CPU is read
+                    note(f"client_cpu_{shape}", (_cpu_s() - client_cpu) / n)
+                    note(f"worker_cpu_{shape}", workers_cpu / n)
                     results[shape].append(result)
-                    note(f"client_cpu_{shape}", (_cpu_s() - cpu) / len(logs))
                 loads.append(os.getloadavg()[0])
-                one, two, threaded = (results[s][-1] for s in SHAPES)
+                one, two = results["1w"][-1], results["2w"][-1]
                 processing = one.wall_s - one.summary_s
                 ok = [r for r in one.rows if r["status"] == "ok"]
                 writes = sum(r["parquet_s"] + r["fsync_s"] for r in ok)
                 note("2w_over_1w", one.logs_s / two.logs_s)
-                note("1w2t_over_1w", one.logs_s / threaded.logs_s)
                 note("overhead", 100.0 * ((processing - writes) / wall["replay"] - 1.0))
                 note("overhead_with_writes", 100.0 * (processing / wall["replay_out"] - 1.0))
                 note("dask_overhead", 100.0 * (processing / wall["in_process"] - 1.0))
-                note("replay_s_per_log", wall["replay"] / len(logs))
-                note("s_per_log_1w", processing / len(logs))
-                for shape in SHAPES:
+                note("cpu_overhead", 100.0 * ((samples["client_cpu_1w"][-1] + samples["worker_cpu_1w"][-1]) * n
+                                              / cpu["in_process"] - 1.0))
+                note("replay_s_per_log", wall["replay"] / n)
+                note("replay_cpu", cpu["replay"] / n)
+                note("process_log_cpu", cpu["in_process"] / n)
+                note("s_per_log_1w", processing / n)
+                note("2w_cpu_bound", min(2.0, 2.0 * samples["worker_cpu_1w"][-1] / (samples["client_cpu_2w"][-1]
+                                                                                  + samples["worker_cpu_2w"][-1])))
+                for shape in shapes:
                     note(f"logs_s_{shape}", results[shape][-1].logs_s)
-                for phase in phases:
-                    note(phase, sum(r[phase] for r in ok) / len(logs))
-                note("dask", (one.logs_s - sum(r["wall_s"] for r in one.rows)) / len(logs))
-                for shape in ((1, 1), (2, 1)):
                     rows = [r for r in results[shape][-1].rows if r["status"] == "ok"]
-                    note(f"worker_cpu_{shape}", sum(r["cpu_s"] for r in rows) / len(logs))
+                    note(f"task_cpu_{shape}", sum(r["cpu_s"] for r in rows) / n)
+                for phase in phases:
+                    note(phase, sum(r[phase] for r in ok) / n)
+                note("dask", (one.logs_s - sum(r["wall_s"] for r in one.rows)) / n)
         finally:
-            for cluster, client in clusters.values():
-                client.close()
-                cluster.close()
+            client.close()
+            cluster.close()
+        figures["fleet_1w2t_over_1w"] = _threads_ratio(corpus, tmp, cfg, rounds)
+        loads.append(os.getloadavg()[0])
         med = {key: statistics.median(values) for key, values in samples.items()}
-        ok = [r for r in results[(1, 1)][0].rows if r["status"] == "ok"]
+        ok = [r for r in results["1w"][0].rows if r["status"] == "ok"]
         cycles = sum(r["cycles"] for r in ok)
-        for (workers, threads) in SHAPES:
-            tag = f"{workers}w" if threads == 1 else f"{workers}w{threads}t"
-            figures[f"fleet_{tag}_logs_per_s"] = len(logs) / med[f"logs_s_{(workers, threads)}"]
-            figures[f"fleet_{tag}_cycles_per_s"] = cycles / med[f"logs_s_{(workers, threads)}"]
+        for shape in ("1w", "2w"):
+            figures[f"fleet_{shape}_logs_per_s"] = n / med[f"logs_s_{shape}"]
+            figures[f"fleet_{shape}_cycles_per_s"] = cycles / med[f"logs_s_{shape}"]
+            for what in ("worker", "task", "client"):
+                figures[f"fleet_{what}_cpu_ms_per_log_{shape}"] = 1000.0 * med[f"{what}_cpu_{shape}"]
         figures.update({
-            "fleet_logs": float(len(logs)), "fleet_failed_logs": float(len(logs) - len(ok)),
+            "fleet_logs": float(n), "fleet_failed_logs": float(n - len(ok)),
             "fleet_cycles": float(cycles), "fleet_rounds": float(rounds),
-            "fleet_2w_over_1w": med["2w_over_1w"], "fleet_1w2t_over_1w": med["1w2t_over_1w"],
+            "fleet_2w_over_1w": med["2w_over_1w"], "fleet_2w_cpu_bound": med["2w_cpu_bound"],
             "fleet_replay_s_per_log": med["replay_s_per_log"], "fleet_s_per_log_1w": med["s_per_log_1w"],
             "fleet_overhead_pct": med["overhead"], "fleet_overhead_with_writes_pct": med["overhead_with_writes"],
-            "fleet_dask_overhead_pct": med["dask_overhead"],
+            "fleet_dask_overhead_pct": med["dask_overhead"], "fleet_cpu_overhead_pct": med["cpu_overhead"],
+            "fleet_replay_cpu_ms_per_log": 1000.0 * med["replay_cpu"],
+            "fleet_process_log_cpu_ms_per_log": 1000.0 * med["process_log_cpu"],
             "fleet_worker_warmup_s": statistics.median(w["ready_s"] for w in warmups),
             "fleet_worker_import_s": statistics.median(w["import_s"] for w in warmups),
             "fleet_worker_kernels_s": statistics.median(w["kernels_s"] for w in warmups),
-            "fleet_worker_cpu_ms_per_log_1w": 1000.0 * med["worker_cpu_(1, 1)"],
-            "fleet_worker_cpu_ms_per_log_2w": 1000.0 * med["worker_cpu_(2, 1)"],
-            "fleet_client_cpu_ms_per_log_1w": 1000.0 * med["client_cpu_(1, 1)"],
-            "fleet_client_cpu_ms_per_log_2w": 1000.0 * med["client_cpu_(2, 1)"],
             "fleet_dask_ms_per_log": 1000.0 * med["dask"],
             "fleet_loadavg_1m": statistics.median(loads), "fleet_loadavg_1m_min": min(loads),
             "fleet_loadavg_1m_max": max(loads),
@@ -214,10 +269,10 @@ def run(quick: bool = False) -> dict[str, float]:
         if overheads:
             figures["fleet_first_log_after_warmup_s"] = statistics.median(overheads)
         summaries, plots = [], []
-        rows = results[(1, 1)][-1].rows
+        rows = results["1w"][-1].rows
         for _ in range(rounds):
-            summaries.append(_timed(lambda: fleet.write_summary(rows, tmp / "out-1w1t"))[0])
-            plots.append(_timed(lambda: fleet.plot_trends(rows, tmp / "out-1w1t"))[0])
+            summaries.append(_timed(lambda: fleet.write_summary(rows, tmp / "out-1w"))[0])
+            plots.append(_timed(lambda: fleet.plot_trends(rows, tmp / "out-1w"))[0])
         figures["fleet_summary_s"] = statistics.median(summaries)
         figures["fleet_trend_plots_s"] = statistics.median(plots)
     return figures
