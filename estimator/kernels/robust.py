@@ -174,9 +174,7 @@ def _tire_curve(stiffness, slip, curvature, axle_load):
     F = F_peak sin(B atan(x / B)), x = 2 C alpha / F_peak, shape factor B = TIRE_SHAPE: C stays the slope at
     alpha = 0 and the peak share F_peak / F_z,axle = sqrt(4 / (27 s)) is the state s (the peak of the cubic
     2 C alpha (1 - s w^2) it replaced). Past the peak (x = B tan(pi / (2 B))) the force stays at the peak: a
-    slip beyond the limit must not predict a falling force. (Measured: the cubic reaches its peak at half the
-    slip the magic formula does, so near the limit it saw too little slip: C_f -5.2 % at firmware_sim's
-    a_y 8 once the near-limit inflation was matched; the real run's F_y(alpha) follows B = 1.3 to ~5 %.)
+    slip beyond the limit must not predict a falling force (why this shape: docs/estimator-design.md, 2).
     """
     linear = 2.0 * stiffness * slip
     if curvature <= 0.0:
@@ -643,7 +641,7 @@ def _match_limit_inflation(mem, excess, inflation, dt):
 
     A row whose variance R is mostly the inflation (std inflated > 2x) feeds its excess (nu^2 - H P H^T) / R, 1
     when R is right, into a windowed mean; lambda moves by that mean's log, so the near-limit rows come out consistent
-    instead of as the configured exponent guessed (measured: both firmware_sim and the real run gave ~0.15).
+    instead of as the configured exponent guessed (docs/estimator-design.md, 2).
     """
     if inflation <= 2.0:
         return
@@ -753,7 +751,7 @@ def _scalar_update(params, mem, which, measured, std, update_front_stiffness, up
     """DD1 measurement step (46)-(50), (34), (35), (40) of one scalar row in square-root Joseph form.
 
     The stiffness (and tire-shape) rows of the gain are zeroed outside the excitation gate. Returns the
-    normalised innovation squared nu^2 / P_y [-].
+    normalised innovation squared nu^2 / P_y and the excess (nu^2 - H P H^T) / R of _match_limit_inflation [-].
     """
     x = _estimate(mem)
     sqrt_cov = _sqrt_cov(mem)
