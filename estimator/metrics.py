@@ -48,7 +48,8 @@ WINDOW_DEFINITIONS = {
     "beta": f"excited samples from {SETTLE_S} s after the excitation start; e = beta_est - beta_true [deg]",
     "stiffness": f"all samples with v_x > {MIN_SPEED_MPS} m/s from {SETTLE_S} s after the excitation start, "
                  f"without the recovery periods (stiffness change -> {SETTLE_S} s after excitation resumes); "
-                 "e = (C_est - C_true) / C_true [%]",
+                 "e = (C_est - C_true) / C_true [%]; within_3std_of_valid: share of those with *_VALID = 1 and "
+                 "|C_est - C_true| <= 3 *_STD",
     "stiffness_change": f"start of a change of mu by more than {MU_STEP} (a step or a ramp), or a jump of "
                         f"|delta C_true| / C_true > {STIFFNESS_STEP_REL} within one truth sample; changes closer "
                         f"than {EVENT_MERGE_S} s are one",
@@ -250,7 +251,7 @@ def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
     moving = vx > MIN_SPEED_MPS
     excited = ((np.abs(ay) > EXCITED_LAT_ACCEL_MPS2) | (np.abs(steer) > EXCITED_STEER_RAD)) & moving
     values = {name: np.asarray(getattr(est, name))[inside] for name in
-              ("beta_deg", "beta_raw_deg", "cf", "cr", "cf_valid", "cr_valid", "beta_valid")}
+              ("beta_deg", "beta_raw_deg", "cf", "cr", "cf_std", "cr_std", "cf_valid", "cr_valid", "beta_valid")}
     report: dict = {"windows": dict(WINDOW_DEFINITIONS), "duration_s": _round(float(t_truth[-1] - t_truth[0]), 3),
                     "estimates": int(t.size)}
     excited_idx = np.flatnonzero(excited)
@@ -294,11 +295,15 @@ def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
         c_est = values[axle]
         error_pct = 100.0 * (c_est - c_true) / c_true
         stats = _error_stats(error_pct[stiffness_mask])
+        judged = stiffness_mask & values[f"{axle}_valid"]
+        # issue 10 item 3: the published std is calibrated when the truth lies within 3 std while valid
+        consistent = np.abs(c_est - c_true)[judged] <= 3.0 * values[f"{axle}_std"][judged]
         report[axle] = {
             "bias_pct": _round(stats["bias"], 3), "mean_abs_pct": _round(stats["mean_abs"], 3),
             "max_abs_pct": _round(stats["max_abs"], 3), "samples": int(stiffness_mask.sum()),
             "valid_fraction": _round(float(np.mean(values[f"{axle}_valid"][stiffness_mask]))
                                      if stiffness_mask.any() else None, 3),
+            "within_3std_of_valid": _round(float(np.mean(consistent)), 4) if judged.any() else None,
         }
         within = np.abs(np.nan_to_num(error_pct, nan=np.inf)) <= CONVERGED_PCT
         for k, reference in enumerate(boundaries):

@@ -45,6 +45,7 @@ STRAIGHT_DRIFT_PCT = 5.0
 GYRO_BIAS_RAD_S = 0.003
 FORCE_GAIN_ERROR = 0.02
 GYRO_AND_GAIN_BETA_RMS_DEG = 0.15
+STD_COVERAGE = 0.99  # issue 10 item 3: while C is valid, |C - C_true| <= 3 CF_STD / CR_STD in this share
 
 
 def vehicle_keys(path: Path) -> dict:
@@ -86,6 +87,9 @@ def violations(report: dict, limits: Limits, label: str) -> list[str]:
             found.append(f"{label}: {axle} mean |e| {stats['mean_abs_pct']:.2f} % (limit {limits.mean_abs_pct})")
         if stats["max_abs_pct"] > limits.max_abs_pct:
             found.append(f"{label}: {axle} max |e| {stats['max_abs_pct']:.2f} % (limit {limits.max_abs_pct})")
+        covered = stats["within_3std_of_valid"]
+        if covered is not None and covered < STD_COVERAGE:
+            found.append(f"{label}: {axle} within 3 std while valid {covered:.3f} (limit {STD_COVERAGE})")
     beta = report["beta"]
     assert beta["samples"] > 100, f"{label}: too few beta samples to judge"
     for name in ("", "raw_"):
