@@ -113,7 +113,7 @@ def _estimate(mem):
 
 @njit(cache=True)
 def _sqrt_cov(mem):
-    """The lower-triangular square root S of P [N_X, N_X] (a view)."""
+    """The lower-triangular square root S of P [N_X, N_X] (a view; made once per caller, a reshape costs ~45 ns)."""
     return mem[_ST_S:_ST_S + N_X * N_X].reshape((N_X, N_X))
 
 
@@ -124,11 +124,15 @@ def _work_vector(mem, offset):
 
 
 @njit(cache=True)
-def _triangularise_into_sqrt_cov(mem, cols):
+def _work_matrix(mem, cols):
+    """The N_X x cols scratch matrix that (43)/(40) triangularise (a view)."""
+    return mem[_W_A:_W_A + N_X * cols].reshape((N_X, cols))
+
+
+@njit(cache=True)
+def _triangularise_into_sqrt_cov(work, sqrt_cov):
     """(43)/(40): S = the lower triangle of dd1.triangularise applied to the N_X x cols work matrix."""
-    work = mem[_W_A:_W_A + N_X * cols].reshape((N_X, cols))
-    triangularise(work, N_X, cols)
-    sqrt_cov = _sqrt_cov(mem)
+    triangularise(work, N_X, work.shape[1])
     for i in range(N_X):
         for j in range(N_X):
             sqrt_cov[i, j] = work[i, j] if j <= i else 0.0
@@ -247,9 +251,8 @@ def _observation(params, mem, x, which):
 
 
 @njit(cache=True)
-def _set_diagonal_sqrt(mem, stds):
+def _set_diagonal_sqrt(sqrt_cov, stds):
     """S = diag(stds) (P diagonal)."""
-    sqrt_cov = _sqrt_cov(mem)
     for i in range(N_X):
         for j in range(N_X):
             sqrt_cov[i, j] = 0.0
@@ -272,7 +275,7 @@ def robust_reset(params, state):
     shape_std = params[P.ROBUST_TIRE_SHAPE_STD]
     stds = (beta_std, 10.0 * params[P.DD1_R_YAW_RATE], beta_std, beta_std, stiffness_std, stiffness_std,
             params[P.ROBUST_P0_GYRO_BIAS], shape_std, shape_std, params[P.ROBUST_P0_LAT_ACCEL_BIAS])
-    _set_diagonal_sqrt(mem, stds)
+    _set_diagonal_sqrt(_sqrt_cov(mem), stds)
     mem[_ST_INITIALISED] = 1.0
     mem[_ST_SINCE_EXCITATION] = 1.0e9
     mem[_ST_FZ_FRONT] = AXLE_LOAD_FLOOR
@@ -284,9 +287,8 @@ def robust_reset(params, state):
 
 
 @njit(cache=True)
-def _covariance(mem, i, j):
+def _covariance(sqrt_cov, i, j):
     """P[i, j] from the lower-triangular square root."""
-    sqrt_cov = _sqrt_cov(mem)
     total = 0.0
     for k in range(min(i, j) + 1):
         total += sqrt_cov[i, k] * sqrt_cov[j, k]
@@ -294,19 +296,19 @@ def _covariance(mem, i, j):
 
 
 @njit(cache=True)
-def _variance(mem, i):
-    return _covariance(mem, i, i)
+def _variance(sqrt_cov, i):
+    return _covariance(sqrt_cov, i, i)
 
 
 @njit(cache=True)
-def _axle_output(mem, log_index, load_transfer2):
+def _axle_output(mem, sqrt_cov, log_index, load_transfer2):
     """Published stiffness [N/rad] of an axle and its relative std (first order in ln C_0 and q)."""
     x = _estimate(mem)
     sensitivity = x[X_LOAD_SENSITIVITY]
     value = _axle_stiffness(x[log_index], sensitivity, load_transfer2)
     dq = -load_transfer2 / (1.0 - sensitivity * load_transfer2)  # d ln C / d q
-    rel_var = _variance(mem, log_index) + 2.0 * dq * _covariance(mem, log_index, X_LOAD_SENSITIVITY) + \
-        dq * dq * _variance(mem, X_LOAD_SENSITIVITY)
+    rel_var = _variance(sqrt_cov, log_index) + 2.0 * dq * _covariance(sqrt_cov, log_index, X_LOAD_SENSITIVITY) + \
+        dq * dq * _variance(sqrt_cov, X_LOAD_SENSITIVITY)
     return value, math.sqrt(max(rel_var, 0.0))
 
 
@@ -321,9 +323,10 @@ def _nis_scale(params, mem):
 @njit(cache=True)
 def _write_outputs(params, mem, outputs, front_source, rear_source, moving):
     """CF, CR, their std and validity; BETA_RAW, BETA_STD, BETA_VALID; the axles' force sources."""
-    front, front_rel_std = _axle_output(mem, X_LN_CF, mem[_ST_R2_FRONT])
-    rear, rear_rel_std = _axle_output(mem, X_LN_CR, mem[_ST_R2_REAR])
-    beta_std = math.sqrt(_variance(mem, X_BETA) * _nis_scale(params, mem))
+    sqrt_cov = _sqrt_cov(mem)
+    front, front_rel_std = _axle_output(mem, sqrt_cov, X_LN_CF, mem[_ST_R2_FRONT])
+    rear, rear_rel_std = _axle_output(mem, sqrt_cov, X_LN_CR, mem[_ST_R2_REAR])
+    beta_std = math.sqrt(_variance(sqrt_cov, X_BETA) * _nis_scale(params, mem))
     outputs[OUT.CF] = front
     outputs[OUT.CR] = rear
     outputs[OUT.CF_STD] = front * front_rel_std
@@ -547,7 +550,7 @@ def _time_update(params, mem, u, dt):
     plus = _work_vector(mem, _W_FP)
     minus = _work_vector(mem, _W_FM)
     cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added by rank-one updates below
-    work = mem[_W_A:_W_A + N_X * cols].reshape((N_X, cols))
+    work = _work_matrix(mem, cols)
     for j in range(N_X):  # (44): column j from the j-th column of S_x
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
         _transition(params, mem, point, plus, u, dt)
@@ -558,12 +561,12 @@ def _time_update(params, mem, u, dt):
     _transition(params, mem, x, plus, u, dt)  # (42)
     for i in range(N_X):
         x[i] = plus[i]
-    _triangularise_into_sqrt_cov(mem, cols)  # (43) without S_v
-    _add_process_noises(params, mem, u, dt)
+    _triangularise_into_sqrt_cov(work, sqrt_cov)  # (43) without S_v
+    _add_process_noises(params, mem, sqrt_cov, u, dt)
 
 
 @njit(cache=True)
-def _add_process_noises(params, mem, u, dt):
+def _add_process_noises(params, mem, sqrt_cov, u, dt):
     """(45): additive process noise, S_v diagonal.
 
     beta: its model-error density, scaled by the NIS (an inconsistent filter trusts its model less), plus the
@@ -582,33 +585,32 @@ def _add_process_noises(params, mem, u, dt):
     stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
     stiffness_cap2 = params[P.ROBUST_P0_STIFFNESS_REL] ** 2
     shape_std = params[P.ROBUST_TIRE_SHAPE_STD]
-    _add_process_noise(mem, X_BETA, beta_std)
-    _add_process_noise(mem, X_YAW_RATE, yaw_std)
-    _add_process_noise(mem, X_ALPHA_F, lag_gain * params[P.ROBUST_R_STEER])
+    _add_process_noise(mem, sqrt_cov, X_BETA, beta_std)
+    _add_process_noise(mem, sqrt_cov, X_YAW_RATE, yaw_std)
+    _add_process_noise(mem, sqrt_cov, X_ALPHA_F, lag_gain * params[P.ROBUST_R_STEER])
     # the random walks stop at their initial std (a continuous cap: the variance settles on it)
-    _add_process_noise(mem, X_LN_CF, _capped_walk(mem, X_LN_CF, stiffness_walk, stiffness_cap2))
-    _add_process_noise(mem, X_LN_CR, _capped_walk(mem, X_LN_CR, stiffness_walk, stiffness_cap2))
-    _add_process_noise(mem, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
+    _add_process_noise(mem, sqrt_cov, X_LN_CF, _capped_walk(sqrt_cov, X_LN_CF, stiffness_walk, stiffness_cap2))
+    _add_process_noise(mem, sqrt_cov, X_LN_CR, _capped_walk(sqrt_cov, X_LN_CR, stiffness_walk, stiffness_cap2))
+    _add_process_noise(mem, sqrt_cov, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
     for i in (X_CURVATURE, X_LOAD_SENSITIVITY):  # the tire shape may change with the road
-        _add_process_noise(mem, i, _capped_walk(mem, i, shape_std * sqrt_dt, shape_std * shape_std))
+        _add_process_noise(mem, sqrt_cov, i, _capped_walk(sqrt_cov, i, shape_std * sqrt_dt, shape_std * shape_std))
     bias_cap = params[P.ROBUST_P0_LAT_ACCEL_BIAS]
-    _add_process_noise(mem, X_LAT_BIAS, _capped_walk(mem, X_LAT_BIAS, params[P.ROBUST_Q_LAT_ACCEL_BIAS] * sqrt_dt,
-                                                        bias_cap * bias_cap))
+    bias_walk = _capped_walk(sqrt_cov, X_LAT_BIAS, params[P.ROBUST_Q_LAT_ACCEL_BIAS] * sqrt_dt, bias_cap * bias_cap)
+    _add_process_noise(mem, sqrt_cov, X_LAT_BIAS, bias_walk)
 
 
 @njit(cache=True)
-def _capped_walk(mem, index, step_std, cap_variance):
+def _capped_walk(sqrt_cov, index, step_std, cap_variance):
     """Random-walk std of one step, reduced so that the variance never exceeds cap_variance."""
-    room = cap_variance - _variance(mem, index)
+    room = cap_variance - _variance(sqrt_cov, index)
     return math.sqrt(min(step_std * step_std, room)) if room > 0.0 else 0.0
 
 
 @njit(cache=True)
-def _add_process_noise(mem, index, std):
+def _add_process_noise(mem, sqrt_cov, index, std):
     """S S^T + std^2 e_i e_i^T by Givens rotations on the lower-triangular S (the S_v block of (43))."""
     if std <= 0.0:
         return
-    sqrt_cov = _sqrt_cov(mem)
     column = _work_vector(mem, _W_V)  # the appended column std * e_index, rotated into S column by column
     for i in range(N_X):
         column[i] = std if i == index else 0.0
@@ -696,30 +698,34 @@ def _model_utilisation(params, mem, fx_front, fx_rear):
 def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_source, rear_source, learn, dt):
     """The scalar updates of this cycle; the windowed NIS of the force and a_y rows."""
     x = _estimate(mem)
+    sqrt_cov = _sqrt_cov(mem)
+    work = _work_matrix(mem, N_X + 1)
     learn_front = learn and front_source != _HELD
     learn_rear = learn and rear_source != _HELD
-    _scalar_update(params, mem, Y_GYRO, gyro, params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
+    _scalar_update(params, mem, sqrt_cov, work, Y_GYRO, gyro, params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
     nis = 0.0
     rows = 0
     if front_source == _HUBS:
         std, inflation = _axle_force_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_FRONT),
                                          IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR,
                                          mem[_ST_FRONT_NOISE_VAR])
-        nis += _inflated_update(params, mem, Y_FRONT, fy_front, std, inflation, learn_front, learn_rear, dt)
+        nis += _inflated_update(params, mem, sqrt_cov, work, Y_FRONT, fy_front, std, inflation, learn_front,
+                                learn_rear, dt)
         rows += 1
     if rear_source == _HUBS:
         std, inflation = _axle_force_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_REAR),
                                          IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR,
                                          mem[_ST_REAR_NOISE_VAR])
-        nis += _inflated_update(params, mem, Y_REAR, fy_rear, std, inflation, learn_front, learn_rear, dt)
+        nis += _inflated_update(params, mem, sqrt_cov, work, Y_REAR, fy_rear, std, inflation, learn_front,
+                                learn_rear, dt)
         rows += 1
     # the IMU a_y measures the summed tire forces in every mode: beside the hubs it is a second, independent
     # sensor of that sum (an accelerometer and the hubs' strain gauges share no error), hub-free the only one;
     # not while an axle is held (its tire model is not being followed)
     if front_source != _HELD and rear_source != _HELD:
         std, inflation = _lat_accel_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_LAT_ACCEL))
-        nis += _inflated_update(params, mem, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, inflation, learn_front,
-                                learn_rear, dt)
+        nis += _inflated_update(params, mem, sqrt_cov, work, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, inflation,
+                                learn_front, learn_rear, dt)
         rows += 1
     if rows > 0:
         mem[_ST_NIS] += min(dt / NIS_WINDOW, 1.0) * (nis / rows - mem[_ST_NIS])
@@ -727,9 +733,9 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
 
 
 @njit(cache=True)
-def _inflated_update(params, mem, which, measured, std, inflation, learn_front, learn_rear, dt):
+def _inflated_update(params, mem, sqrt_cov, work, which, measured, std, inflation, learn_front, learn_rear, dt):
     """One force / a_y row with its std x the near-limit inflation, then lambda's matching; returns its NIS."""
-    nis, excess = _scalar_update(params, mem, which, measured, std * inflation, learn_front, learn_rear)
+    nis, excess = _scalar_update(params, mem, sqrt_cov, work, which, measured, std * inflation, learn_front, learn_rear)
     _match_limit_inflation(mem, excess, inflation, dt)
     return nis
 
@@ -747,19 +753,17 @@ def _clamp_state(params, mem):
 
 
 @njit(cache=True)
-def _scalar_update(params, mem, which, measured, std, update_front_stiffness, update_rear_stiffness):
+def _scalar_update(params, mem, sqrt_cov, work, which, measured, std, update_front_stiffness,
+                   update_rear_stiffness):
     """DD1 measurement step (46)-(50), (34), (35), (40) of one scalar row in square-root Joseph form.
 
     The stiffness (and tire-shape) rows of the gain are zeroed outside the excitation gate. Returns the
     normalised innovation squared nu^2 / P_y and the excess (nu^2 - H P H^T) / R of _match_limit_inflation [-].
     """
     x = _estimate(mem)
-    sqrt_cov = _sqrt_cov(mem)
     point = _work_vector(mem, _W_XP)
     syx = _work_vector(mem, _W_SYX)
     gain = _work_vector(mem, _W_K)
-    cols = N_X + 1  # A = [S_bar - K S_yx, K S_w]
-    work = mem[_W_A:_W_A + N_X * cols].reshape((N_X, cols))
     innovation = measured - _observation(params, mem, x, which)  # (46)
     for j in range(N_X):  # (48), both evaluations at the a priori x_bar (erratum of (48))
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
@@ -783,12 +787,12 @@ def _scalar_update(params, mem, which, measured, std, update_front_stiffness, up
         gain[X_LOAD_SENSITIVITY] = 0.0
     for i in range(N_X):  # (34)
         x[i] += gain[i] * innovation
-    # (40) in square-root Joseph form: S_hat = tria([S_bar - K S_yx, K S_w]) (valid for the gated K too)
+    # (40) in square-root Joseph form: S_hat = tria(A), A = work = [S_bar - K S_yx, K S_w] (valid for the gated K too)
     for i in range(N_X):
         for j in range(N_X):
             work[i, j] = sqrt_cov[i, j] - gain[i] * syx[j]
         work[i, N_X] = gain[i] * std
-    _triangularise_into_sqrt_cov(mem, cols)
+    _triangularise_into_sqrt_cov(work, sqrt_cov)
     nu2 = innovation * innovation
     return nu2 / innovation_var, (nu2 - (innovation_var - std * std)) / (std * std)
 
@@ -809,18 +813,19 @@ def robust_restore(params, state, front_stiffness, rear_stiffness, front_varianc
     cap = params[P.ROBUST_P0_STIFFNESS_REL]
     front = math.exp(x[X_LN_CF])
     rear = math.exp(x[X_LN_CR])
-    front_rel = math.sqrt(_variance(mem, X_LN_CF))
-    rear_rel = math.sqrt(_variance(mem, X_LN_CR))
+    sqrt_cov = _sqrt_cov(mem)
+    front_rel = math.sqrt(_variance(sqrt_cov, X_LN_CF))
+    rear_rel = math.sqrt(_variance(sqrt_cov, X_LN_CR))
     if math.isfinite(front_stiffness) and math.isfinite(front_variance) and front_variance >= 0.0:
         front = min(max(front_stiffness, low), high)
         front_rel = min(math.sqrt(front_variance) / front, cap)
     if math.isfinite(rear_stiffness) and math.isfinite(rear_variance) and rear_variance >= 0.0:
         rear = min(max(rear_stiffness, low), high)
         rear_rel = min(math.sqrt(rear_variance) / rear, cap)
-    stds = (math.sqrt(_variance(mem, X_BETA)), math.sqrt(_variance(mem, X_YAW_RATE)),
-            math.sqrt(_variance(mem, X_ALPHA_F)), math.sqrt(_variance(mem, X_ALPHA_R)), front_rel, rear_rel,
-            math.sqrt(_variance(mem, X_GYRO_BIAS)), math.sqrt(_variance(mem, X_CURVATURE)),
-            math.sqrt(_variance(mem, X_LOAD_SENSITIVITY)), math.sqrt(_variance(mem, X_LAT_BIAS)))
-    _set_diagonal_sqrt(mem, stds)
+    stds = (math.sqrt(_variance(sqrt_cov, X_BETA)), math.sqrt(_variance(sqrt_cov, X_YAW_RATE)),
+            math.sqrt(_variance(sqrt_cov, X_ALPHA_F)), math.sqrt(_variance(sqrt_cov, X_ALPHA_R)), front_rel, rear_rel,
+            math.sqrt(_variance(sqrt_cov, X_GYRO_BIAS)), math.sqrt(_variance(sqrt_cov, X_CURVATURE)),
+            math.sqrt(_variance(sqrt_cov, X_LOAD_SENSITIVITY)), math.sqrt(_variance(sqrt_cov, X_LAT_BIAS)))
+    _set_diagonal_sqrt(sqrt_cov, stds)
     x[X_LN_CF] = math.log(front)
     x[X_LN_CR] = math.log(rear)
