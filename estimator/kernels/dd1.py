@@ -82,16 +82,10 @@ def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
     Q and R; y[m]. Work: compound[n, >= 2n], syx[m, n], gain[n, m], point[n], value[n], innovation[m].
     Needs m <= n.
     """
-    _time_update(model, model_params, model_inputs, dt, x, sqrt_cov, sq, compound, point, value)
-    _measurement_update(model, model_params, y, x, sqrt_cov, sr, compound, syx, gain, point, value, innovation)
-    constrain(model, model_params, x)
-
-
-@njit(cache=True)
-def _time_update(model, model_params, model_inputs, dt, x, sqrt_cov, sq, compound, point, value):
-    """(42)-(45): x_bar = f(x_hat), S_bar = tri([S_xx  S_v]), in place of x and sqrt_cov."""
     n = x.shape[0]
+    m = y.shape[0]
     h = INTERVAL
+    # ---- time update (42)-(45)
     for j in range(n):  # (44)
         sigma_point(x, sqrt_cov, j, h, point)
         transition(model, model_params, model_inputs, dt, point, value)
@@ -112,14 +106,7 @@ def _time_update(model, model_params, model_inputs, dt, x, sqrt_cov, sq, compoun
     for i in range(n):
         for j in range(n):
             sqrt_cov[i, j] = compound[i, j]
-
-
-@njit(cache=True)
-def _measurement_update(model, model_params, y, x, sqrt_cov, sr, compound, syx, gain, point, value, innovation):
-    """(46)-(50), (34), (35), (40): x_hat and S_hat from x_bar, S_bar and y, in place of x and sqrt_cov."""
-    n = x.shape[0]
-    m = y.shape[0]
-    h = INTERVAL
+    # ---- measurement update (46)-(50), (34), (35), (40)
     for j in range(n):
         sigma_point(x, sqrt_cov, j, h, point)
         measurement(model, model_params, point, value[:m])
@@ -139,7 +126,23 @@ def _measurement_update(model, model_params, y, x, sqrt_cov, sr, compound, syx, 
             compound[i, n + j] = 0.0
         compound[i, n + i] = sr[i]
     triangularise(compound, m, n + m)  # (47): S_y = compound[:m, :m]
-    _kalman_gain(sqrt_cov, syx, compound, gain)
+    # gain rows: P_xy = S_bar S_yx^T (50); solve K S_y S_y^T = P_xy (35) by two triangular solves
+    for k in range(n):
+        for i in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += sqrt_cov[k, j] * syx[i, j]
+            gain[k, i] = acc
+        for i in range(m):  # forward: S_y z = p
+            acc = gain[k, i]
+            for j in range(i):
+                acc -= compound[i, j] * gain[k, j]
+            gain[k, i] = acc / compound[i, i]
+        for i in range(m - 1, -1, -1):  # backward: S_y^T k = z
+            acc = gain[k, i]
+            for j in range(i + 1, m):
+                acc -= compound[j, i] * gain[k, j]
+            gain[k, i] = acc / compound[i, i]
     for k in range(n):  # (34)
         acc = 0.0
         for i in range(m):
@@ -157,29 +160,4 @@ def _measurement_update(model, model_params, y, x, sqrt_cov, sr, compound, syx, 
     for i in range(n):
         for j in range(n):
             sqrt_cov[i, j] = compound[i, j] if j <= i else 0.0
-
-
-@njit(cache=True)
-def _kalman_gain(sqrt_cov, syx, sqrt_innovation_cov, gain):
-    """gain[n, m] = K: P_xy = S_bar S_yx^T (50), solved K S_y S_y^T = P_xy (35) by two triangular solves.
-
-    S_y is the lower-triangular sqrt_innovation_cov[:m, :m] of (47).
-    """
-    n, m = gain.shape
-    s_y = sqrt_innovation_cov
-    for k in range(n):
-        for i in range(m):
-            acc = 0.0
-            for j in range(n):
-                acc += sqrt_cov[k, j] * syx[i, j]
-            gain[k, i] = acc
-        for i in range(m):  # forward: S_y z = p
-            acc = gain[k, i]
-            for j in range(i):
-                acc -= s_y[i, j] * gain[k, j]
-            gain[k, i] = acc / s_y[i, i]
-        for i in range(m - 1, -1, -1):  # backward: S_y^T k = z
-            acc = gain[k, i]
-            for j in range(i + 1, m):
-                acc -= s_y[j, i] * gain[k, j]
-            gain[k, i] = acc / s_y[i, i]
+    constrain(model, model_params, x)
