@@ -122,6 +122,7 @@ class TuningConfig:
     hub_check_time_constant_s: float = 0.1
     hub_check_stuck_s: float = 0.2
     hub_check_hold_s: float = 1.0
+    robust_slip_offset_std_rad: float = 0.0035
 
 
 # TuningConfig field -> params slot (values are SI already).
@@ -171,6 +172,7 @@ _TUNING_SLOTS: dict[str, P] = {
     "hub_check_time_constant_s": P.HUB_CHECK_TIME_CONSTANT,
     "hub_check_stuck_s": P.HUB_CHECK_STUCK,
     "hub_check_hold_s": P.HUB_CHECK_HOLD,
+    "robust_slip_offset_std_rad": P.ROBUST_SLIP_OFFSET_STD,
 }
 
 _VEHICLE_SLOTS: dict[str, P] = {
@@ -281,9 +283,9 @@ def _check_section(name: str, cls: type, values: Any) -> Any:
 
 def _zero_means_off(key: str) -> bool:
     """Keys where 0 switches a mechanism off: random-walk densities, excitation gates, the (51) low-pass, the
-    intrusion rate check."""
+    intrusion rate check, the sideslip offset's std."""
     return (key.endswith("_per_sqrt_s") or key.startswith("gate_")
-            or key in ("beta_lpf_time_constant_s", "intrusion_rate_factor"))
+            or key in ("beta_lpf_time_constant_s", "intrusion_rate_factor", "robust_slip_offset_std_rad"))
 
 
 def _check_data_id_lists(where: str, value: Any) -> tuple[tuple[str, tuple[int, ...]], ...]:

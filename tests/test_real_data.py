@@ -45,8 +45,8 @@ NO_HUBS_TARGETS = {"all": 0.60, "<4": 0.20, ">8": 1.0}  # [deg] issue 11's beta 
                          ids=["virtual-hub-forces", "no-hub-sensors"])
 def test_real_run(car, map_name):
     """The issue targets met on this half, with the virtual hub forces (issue 10) and without hubs (issue 11):
-    |a_y| < 4 <= 0.20 deg, max |e| <= 2.5 deg with the virtual hubs (3 deg without), valid >= 80 %, C off its clamps; without hubs every beta target
-    of issue 11 (0.60 overall, 1.0 at |a_y| > 8)."""
+    |a_y| < 4 <= 0.20 deg, max |e| <= 2.5 deg with the virtual hubs (3 deg without), valid >= 80 % and the error
+    within 3 BETA_STD in >= 99 % of the valid samples, C off its clamps; without hubs every beta target of issue 11 (0.60 overall, 1.0 at |a_y| > 8)."""
     report = replay(map_name, car)
     _assert_beats_beta_zero(report)
     beta, bands = report["beta"], report["beta_bands_lat_accel_mps2"]
@@ -59,6 +59,8 @@ def test_real_run(car, map_name):
     # max |e|: issue 10's 2.5 deg with the virtual hub forces, issue 11's 3 deg without hubs
     assert beta["max_abs_deg"] <= (3.0 if map_name == "stanford_map_nohubs.toml" else 2.5), beta
     assert beta["valid_fraction"] >= 0.80, beta
+    # issue 10 item 3: while BETA_VALID = 1, |e| <= 3 BETA_STD in at least 99 % of the samples
+    assert beta["within_3std_of_valid"] >= 0.99, beta
 
 
 def test_required_hubs_on_a_car_without_them_hold_everything_invalid(car):

@@ -326,7 +326,9 @@ def _write_outputs(params, mem, outputs, front_source, rear_source, moving):
     sqrt_cov = _sqrt_cov(mem)
     front, front_rel_std = _axle_output(mem, sqrt_cov, X_LN_CF, mem[_ST_R2_FRONT])
     rear, rear_rel_std = _axle_output(mem, sqrt_cov, X_LN_CR, mem[_ST_R2_REAR])
-    beta_std = math.sqrt(_variance(sqrt_cov, X_BETA) * _nis_scale(params, mem))
+    # the filter's std holds for slips that are zero at zero lateral force; no sensor here shows the axles' offset
+    # from that (toe, ply steer) or the IMU's yaw misalignment, so its std is added to the published one
+    beta_std = math.sqrt(_variance(sqrt_cov, X_BETA) * _nis_scale(params, mem) + params[P.ROBUST_SLIP_OFFSET_STD] ** 2)
     outputs[OUT.CF] = front
     outputs[OUT.CR] = rear
     outputs[OUT.CF_STD] = front * front_rel_std

@@ -103,6 +103,7 @@ class P(IntEnum):
     HUB_CHECK_TIME_CONSTANT = 55  # [s] low-pass of the residuals and hub forces
     HUB_CHECK_STUCK = 56  # [s] a live tire's F_y bit-identical this long while its partner's changes: stuck
     HUB_CHECK_HOLD = 57  # [s] a flagged tire is cleared after passing every check this long
+    ROBUST_SLIP_OFFSET_STD = 58  # [rad] std of the unobservable sideslip offset (toe, ply steer, IMU yaw alignment)
 
 
 N_PARAMS = len(P)

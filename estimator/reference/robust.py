@@ -355,7 +355,7 @@ class RobustReference:
                                     and self.since_excitation <= p[P.VALID_EXCITATION_HOLD]
                                     and rel_std < p[P.VALID_STIFFNESS_REL_STD])
         out[OUT.BETA_RAW] = self.x[BETA]
-        out[OUT.BETA_STD] = math.sqrt(cov[BETA, BETA] * self.nis_scale())
+        out[OUT.BETA_STD] = math.sqrt(cov[BETA, BETA] * self.nis_scale() + p[P.ROBUST_SLIP_OFFSET_STD] ** 2)
         # beta is observable only through some lateral force: with both axles held it is never valid
         observed = sources[FRONT] != HELD or sources[REAR] != HELD
         out[OUT.BETA_VALID] = float(moving and observed and out[OUT.BETA_STD] < p[P.VALID_BETA_STD])
