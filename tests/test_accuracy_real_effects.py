@@ -23,14 +23,16 @@ CASES = {
     "track": ("track", {}),
 }
 
-#: (case, vehicle) the current estimator misses, with the figures measured on it at 003a105 (remove when it passes)
+#: (case, vehicle) the current estimator misses, with the figures measured on it at 9371480 (remove when it passes).
+#: At 003a105 they were C_f -9.3 % (corner_brake), C -32..-38 % (banked), C_r +15..+19 % (track); since then the
+#: a_y row beside the hubs (840d966) and the hub check's balance (ab25f12) landed (docs/estimator-design.md, session 6)
 FAILING: dict[tuple[str, str], str] = {
-    ("corner_brake", "default"): "measured: C_f bias -9.30 %, beta RMS 0.457 deg",
-    ("corner_brake", "heavy"): "measured: C_f bias -9.77 %, beta RMS 0.475 deg",
-    ("banked_corner", "default"): "measured: C_f bias -31.55 %, C_r -33.98 %, beta RMS 0.897 deg",
-    ("banked_corner", "heavy"): "measured: C_f bias -37.82 %, C_r -37.79 %, beta RMS 0.986 deg",
-    ("track", "default"): "measured: C_r bias +15.18 %, beta RMS 0.998 deg",
-    ("track", "heavy"): "measured: C_r bias +18.97 %, beta RMS 0.821 deg",
+    ("corner_brake", "default"): "measured: C_f bias -10.99 %, C_r -8.05 %, beta RMS 0.412 deg",
+    ("corner_brake", "heavy"): "measured: C_f bias -6.89 %, beta RMS 0.483 deg",
+    ("banked_corner", "default"): "measured: C_f bias -38.50 %, C_r -40.80 %, C within 3 std 0 %, beta RMS 1.116 deg",
+    ("banked_corner", "heavy"): "measured: C_f bias -45.78 %, C_r -46.53 %, C within 3 std 0 %, beta RMS 1.241 deg",
+    ("track", "default"): "measured: C_f bias +33.83 %, C_r +44.74 %, C within 3 std 44 / 61 %, beta RMS 0.705 deg",
+    ("track", "heavy"): "measured: C_f bias +8.68 %, C_r +33.77 %, C within 3 std 79 / 58 %, beta RMS 0.866 deg",
 }
 
 
