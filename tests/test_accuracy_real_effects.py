@@ -23,7 +23,7 @@ CASES = {
     "track": ("track", {}),
 }
 
-#: (case, vehicle) the current estimator misses, with the figures measured on it at 9371480 (remove when it passes).
+#: (case, vehicle) the current estimator misses, with the figures measured on it at c891648 (remove when it passes).
 #: At 003a105 they were C_f -9.3 % (corner_brake), C -32..-38 % (banked), C_r +15..+19 % (track); since then the
 #: a_y row beside the hubs (840d966) and the hub check's balance (ab25f12) landed (docs/estimator-design.md, session 6)
 FAILING: dict[tuple[str, str], str] = {
