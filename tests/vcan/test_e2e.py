@@ -239,18 +239,22 @@ def test_replay_estimates_finite_and_valid(first_run, record_property):
     assert all(m["MODE"] == 2 for m in status)  # robust, the default
 
 
-#: the output-rate checks inside the TCG VM (issue 12 item 4, not met there): the daemon under canplayer and candump
-#: held 46.4 and 45.2 Hz of 50 with the host near idle (20.6 Hz at load 12-17); natively they are strict
+#: the output-rate checks inside the TCG VM (issue 12 item 4, not yet shown there over 3 runs): with the guest on the
+#: TSC and qemu at nice -10 (tests/vcan/test_vm.py) the replay held 49.2 Hz of 50 (one run, host load ~3.4) and 42.5 Hz
+#: beside the flood; with qemu at the default priority 39.7 Hz at load ~6 (before: hpet, 45.2-46.4 Hz near idle);
+#: natively they are strict
 EMULATED_RATE = pytest.mark.xfail(bool(os.environ.get(EMULATED_ENV)), strict=False,
-                                  reason="TCG VM: the replay held 45.2-46.4 Hz of 50 on an idle host (limit +-5 %)")
+                                  reason="TCG VM: replay 49.2 Hz of 50 at host load ~3.4 (39.7 at ~6), 42.5 "
+                                         "beside the flood; limit +-5 %")
 
 
 @pytest.mark.realtime
 @EMULATED_RATE
-def test_replay_output_rate(first_run):
+def test_replay_output_rate(first_run, record_property):
     start, end = first_run.played
     inside = [f for f in outputs(first_run.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
     rate = len(inside) / (end - start - 1.0)
+    record_property("rate_hz", f"{rate:.2f} of {RATE_HZ:.0f}")
     assert abs(rate / RATE_HZ - 1.0) <= 0.05, rate
 
 
@@ -318,13 +322,15 @@ def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
 
 @pytest.mark.realtime
 @EMULATED_RATE
-def test_flood_keeps_rate(restart):
+def test_flood_keeps_rate(restart, record_property):
     run, _ = restart
     start, end = run.played
     flood = [f for f in run.frames if f.frame_id == 0x7FF and start <= f.t <= end]
-    assert len(flood) >= 0.5 * (end - start) * 1000.0 / FLOOD_GAP_MS, len(flood)  # a real load
     inside = [f for f in outputs(run.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
-    assert abs(len(inside) / (end - start - 1.0) / RATE_HZ - 1.0) <= 0.05
+    rate = len(inside) / (end - start - 1.0)
+    record_property("rate_hz", f"{rate:.2f} of {RATE_HZ:.0f} beside {len(flood) / (end - start):.0f} flood frames/s")
+    assert len(flood) >= 0.5 * (end - start) * 1000.0 / FLOOD_GAP_MS, len(flood)  # a real load
+    assert abs(rate / RATE_HZ - 1.0) <= 0.05, rate
 
 
 @pytest.mark.realtime

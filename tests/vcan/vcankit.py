@@ -24,9 +24,10 @@ OUTPUT_IDS = (0x300, 0x301, 0x302, 0x303)  # EST_STIFFNESS, EST_SIDESLIP, EST_ST
 STIFFNESS_ID, SIDESLIP_ID, STATUS_ID, DIAG_ID = OUTPUT_IDS
 LOG = ROOT / "tests" / "data" / "lane_change_90.log"
 TRUTH = ROOT / "tests" / "data" / "lane_change_90.truth.csv"
-# the daemon's rate: the default 100 Hz natively; 50 Hz inside the emulated (TCG) VM, where a cycle costs ~12 ms of
-# CPU on a loaded host (tests/vcan/profile_cycle.py) and 100 Hz is out of reach (issue 12 item 4: hold what is
-# reachable there, with the same checks against that rate)
+# the daemon's rate: the default 100 Hz natively; 50 Hz inside the emulated (TCG) VM, where a cycle costs 6-9 ms of
+# CPU with the guest on the TSC (tests/vcan/profile_cycle.py, host load ~6: 50.0 Hz held at 50, 57.6 Hz at 100,
+# the jitted step alone 2-3 ms) and 100 Hz is out of reach (issue 12 item 4: hold what is reachable there, with the
+# same checks against that rate)
 RATE_HZ = 50.0 if os.environ.get(EMULATED_ENV) else 100.0
 # how systemd/realtime.conf runs the daemon (SCHED_FIFO 40, its own CPU), so canplayer, candump, cangen and the test
 # process do not delay its cycles; the vcan tests run as root
