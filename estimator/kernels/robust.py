@@ -6,7 +6,8 @@ the accelerometer offset; (2)/(5) drive gamma with the yaw moment of the tire mo
 the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged slip.
 Measurements, one scalar DD1 update each (46)-(50): the gyro (gamma + bias); per axle with hubs
 (ForceSource.HUBS) its summed hub forces; and, unless an axle is held, the IMU a_y predicted from both axles'
-tire forces (beside the hubs an independent sensor of their sum; hub-free, ForceSource.MODEL, the only one).
+tire forces (beside the hubs a second sensor of their sum, biased by an unmodelled body-roll tilt; hub-free,
+ForceSource.MODEL, the only one).
 The IMU a_y noise is measured online from its own first differences. A windowed normalised innovation squared
 (NIS) against its chi-square bound scales beta's process noise and its published std; the tire model's noise
 inflation near the friction limit is matched online to its rows' innovations.
@@ -34,7 +35,7 @@ X_LAT_BIAS = 9  # [m/s^2] b_y: IMU a_y minus the lateral acceleration the kinema
 Y_GYRO = 0  # [rad/s] gyro = gamma + bias
 Y_FRONT = 1  # [N] summed front hub forces (wheel frame)
 Y_REAR = 2  # [N] summed rear hub forces
-Y_LAT_ACCEL = 3  # [m/s^2] IMU a_y = (F_f cos delta + F_x,f sin delta + F_r) / m (hub-free)
+Y_LAT_ACCEL = 3  # [m/s^2] IMU a_y = (F_f cos delta + F_x,f sin delta + F_r) / m (every mode unless held)
 
 CURVATURE_MAX = 2.0  # [-] upper clamp of s (s = 0.22 / mu^2 reaches it at mu 0.33)
 LOAD_SENSITIVITY_MAX = 0.9  # [-] upper clamp of q (C stays positive for any load transfer)
@@ -487,7 +488,7 @@ def robust_update(params, inputs, state, outputs):
     if mem[_ST_HAVE_PREV] == 1.0:
         _track_sensor_noises(mem, lat_accel, fy_front, fy_rear, front_source, rear_source, dt)
         _track_grip(params, mem, lat_accel, inputs[IN.LONG_ACCEL], dt)
-        mid = _midpoint_inputs(mem, inputs, outputs, vx, delta, yaw_moment)
+        mid = _midpoint_inputs(mem, inputs, outputs, vx, delta, lat_accel, yaw_moment, fx_front)
         _time_update(params, mem, mid, dt)
         mem[_ST_SINCE_EXCITATION] = 0.0 if excited else mem[_ST_SINCE_EXCITATION] + dt
         learn = excited and _in_transient(params, x, mid[2], vx)
@@ -501,14 +502,13 @@ def robust_update(params, inputs, state, outputs):
 
 
 @njit(cache=True)
-def _midpoint_inputs(mem, inputs, outputs, vx, delta, yaw_moment):
+def _midpoint_inputs(mem, inputs, outputs, vx, delta, lat_accel, yaw_moment, fx_front):
     """u = (v_x, delta, a_y, a_x, M_z, F_x,f, F_x,r) at the middle of the step (mean of the previous and this
     cycle's): second-order accurate."""
     return (0.5 * (mem[_ST_PREV_VX] + vx), 0.5 * (mem[_ST_PREV_DELTA] + delta),
-            0.5 * (mem[_ST_PREV_LAT_ACCEL] + inputs[IN.LAT_ACCEL]),
+            0.5 * (mem[_ST_PREV_LAT_ACCEL] + lat_accel),
             0.5 * (mem[_ST_PREV_LONG_ACCEL] + inputs[IN.LONG_ACCEL]),
-            0.5 * (mem[_ST_PREV_YAW_MOMENT] + yaw_moment), outputs[OUT.FX_FL] + outputs[OUT.FX_FR],
-            outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
+            0.5 * (mem[_ST_PREV_YAW_MOMENT] + yaw_moment), fx_front, outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
 
 
 @njit(cache=True)
@@ -673,8 +673,8 @@ def _axle_force_std(params, inputs, outputs, mem, predicted, fl, fr, zl, zr, xl,
 
 
 @njit(cache=True)
-def _lat_accel_std(params, inputs, outputs, mem, predicted):
-    """Measurement std of the IMU a_y against the tire model [m/s^2] (hub-free), inflated near the limit (25).
+def _lat_accel_std(params, outputs, mem, predicted):
+    """Measurement std of the IMU a_y against the tire model [m/s^2], inflated near the limit (25).
 
     The sensor noise (online estimate) plus the model's relative force error; the utilisation is each
     axle's predicted force with the observer's F_x against mu times the axle load.
@@ -721,11 +721,12 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
         nis += _inflated_update(params, mem, sqrt_cov, work, Y_REAR, fy_rear, std, inflation, learn_front,
                                 learn_rear, dt)
         rows += 1
-    # the IMU a_y measures the summed tire forces in every mode: beside the hubs it is a second, independent
-    # sensor of that sum (an accelerometer and the hubs' strain gauges share no error), hub-free the only one;
-    # not while an axle is held (its tire model is not being followed)
+    # the IMU a_y measures the summed tire forces in every mode: beside the hubs it is a second sensor of that
+    # sum (an accelerometer and the hubs' strain gauges share no noise; a body-roll tilt of the IMU is not
+    # modelled and biases the row: docs/estimator-design.md, session 6), hub-free the only one; not while an
+    # axle is held (its tire model is not being followed)
     if front_source != _HELD and rear_source != _HELD:
-        std, inflation = _lat_accel_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_LAT_ACCEL))
+        std, inflation = _lat_accel_std(params, outputs, mem, _observation(params, mem, x, Y_LAT_ACCEL))
         nis += _inflated_update(params, mem, sqrt_cov, work, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, inflation,
                                 learn_front, learn_rear, dt)
         rows += 1
