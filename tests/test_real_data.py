@@ -46,7 +46,8 @@ NO_HUBS_TARGETS = {"all": 0.60, "<4": 0.20, ">8": 1.0}  # [deg] issue 11's beta 
 def test_real_run(car, map_name):
     """The issue targets met on this half, with the virtual hub forces (issue 10) and without hubs (issue 11):
     |a_y| < 4 <= 0.20 deg, max |e| <= 2.5 deg with the virtual hubs (3 deg without), valid >= 80 % and the error
-    within 3 BETA_STD in >= 99 % of the valid samples, C off its clamps; without hubs every beta target of issue 11 (0.60 overall, 1.0 at |a_y| > 8)."""
+    within 3 BETA_STD in >= 99 % of the valid samples, C off its clamps; without hubs every beta target of
+    issue 11 (0.60 overall, 1.0 at |a_y| > 8)."""
     report = replay(map_name, car)
     _assert_beats_beta_zero(report)
     beta, bands = report["beta"], report["beta_bands_lat_accel_mps2"]

@@ -8,9 +8,10 @@ of the kernel's docstring: x = [beta, gamma, alpha_f, alpha_r, ln C_f0, ln C_r0,
 The yaw dynamics (2) always take the tire model's axle forces (hubs or not); gamma's random walk is
 inflated with the model's friction utilisation (25). Per axle the measured lateral force comes from its
 hubs (ForceSource.HUBS), from the tire model (MODEL, hub-free) or from nowhere (HELD, stiffness held); the
-IMU a_y, predicted from both axles' tire forces, is a measurement unless an axle is held; the IMU a_y noise and the summed hub force noise are measured online from first
-differences (the hub ones only between two cycles that both used the hubs); a windowed NIS against its
-99 % chi-square bound scales beta's process noise and its published std. The tire curve's s is capped at
+IMU a_y, predicted from both axles' tire forces, is a measurement unless an axle is held; the IMU a_y noise
+and the summed hub force noise are measured online from first differences (the hub ones only between two
+cycles that both used the hubs); a windowed NIS against its 99 % chi-square bound scales beta's process noise
+and its published std. The tire curve's s is capped at
 4 / (27 grip^2), grip the friction the car has shown (decaying max of the low-passed sqrt(a_x^2 + a_y^2) / g).
 The friction-limit inflation is 1 + lambda (u / u_0)^4; lambda moves by the log of a windowed mean of the
 (nu^2 - H P H^T) / R of the force and a_y rows whose std it inflates more than 2x (covariance matching).
