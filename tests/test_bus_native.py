@@ -20,7 +20,7 @@ from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_fram
 
 from estimator.bus import CanLink
 from estimator.codec import load_codec
-from framekit import InputFrames, cornering_values
+from framekit import OUTPUT_ID, InputFrames, cornering_values
 from loopkit import VirtualCar
 
 CODEC = load_codec()
@@ -70,15 +70,16 @@ class LoopbackSocketCan:
 
 
 class NativeLinkCar(VirtualCar):
-    """loopkit's VirtualCar with the daemon on the native link over a LoopbackSocketCan."""
+    """loopkit's VirtualCar with the daemon on the native link over a LoopbackSocketCan, built as `estimator run`
+    builds it: the input IDs and the EST_* IDs (monitor_ids) pass the filters."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.car.shutdown()
         self.link.close()
         self.car = LoopbackSocketCan()
-        self.link = self.daemon.link = CanLink("socketcan", "loopback", CODEC.input_ids, clock=self.clock,
-                                               open_socket=self.car.open_socket)
+        self.link = self.daemon.link = CanLink("socketcan", "loopback", CODEC.input_ids, monitor_ids=CODEC.output_ids,
+                                               clock=self.clock, open_socket=self.car.open_socket)
         self.link.open(required=True)
 
 
@@ -193,11 +194,12 @@ def test_native_and_python_can_links_give_the_daemon_the_same_frames():
     kit = InputFrames()
     traffic = [[can.Message(arbitration_id=fid, data=data, is_extended_id=False)
                 for fid, data in kit.all(cornering_values(25.0, 40.0, k * 0.01))] for k in range(120)]
-    for k in (40, 41):  # FD, error, extended and remote frames among them
+    for k in (40, 41):  # FD, error, extended and remote frames among them, and another sender's EST_STATUS
         traffic[k] += [can.Message(arbitration_id=0x140, data=bytes(8), is_fd=True, is_extended_id=False),
                        can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)),
                        can.Message(arbitration_id=0x140, data=bytes(8), is_extended_id=True),
-                       can.Message(arbitration_id=0x140, is_remote_frame=True, dlc=8, is_extended_id=False)]
+                       can.Message(arbitration_id=0x140, is_remote_frame=True, dlc=8, is_extended_id=False),
+                       can.Message(arbitration_id=OUTPUT_ID["EST_STATUS"], data=bytes(8), is_extended_id=False)]
     runs = []
     for kind in (VirtualCar, NativeLinkCar):
         car = kind(traffic=lambda cycle, t: traffic[cycle] if cycle < len(traffic) else [])
@@ -205,6 +207,7 @@ def test_native_and_python_can_links_give_the_daemon_the_same_frames():
     assert [r.frames for r in runs[0]] == [r.frames for r in runs[1]]
     assert runs[0][-1].status == runs[1][-1].status
     assert runs[1][-1].status["fd_frames"] >= 1 and runs[1][-1].status["bus_off"] == 2
+    assert runs[1][-1].status["foreign_output_frames"] == 2  # the monitored EST_* IDs pass both links' filters
 
 
 def test_a_missing_interface_is_explained_as_before():
