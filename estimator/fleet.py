@@ -7,6 +7,7 @@ output messages and their raw 8-byte payloads) and one summary row, and writes t
 (temporary file in the same directory, fsync, rename). The summary row also travels in the Parquet file's
 metadata, so a rerun reads it back from the finished table instead of replaying the log again. Before the
 first log, every worker is warmed once (:func:`warm_worker`: imports, cached kernels), timed apart from the logs.
+A Dask task runs a few logs one after the other (:func:`task_batches`), each with its own table and row.
 
 A log is *complete* when its table exists and its metadata fingerprint (input size and mtime, the config,
 the downsampling, the estimator sources and DBCs) matches the run's; everything else is redone. A log that
@@ -782,7 +783,9 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
                        f"{max(w['import_s'] for w in warmup):.1f} s, loading the cached kernels "
                        f"{max(w['kernels_s'] for w in warmup):.1f} s)")
             logs_started = time.perf_counter()
-            rows.update(_run_jobs(dask_client, pending, out_dir, every, progress, len(done), submit or {}))
+            submit = submit or {}
+            workers = len(submit.get("workers") or warmup) or 1  # the workers that take the logs
+            rows.update(_run_jobs(dask_client, pending, out_dir, every, progress, len(done), submit, workers))
             logs_s = time.perf_counter() - logs_started
         fsync_dir(out_dir / "logs")  # the workers' renames, once for the run
     ordered = [rows[job.name] for job in jobs]
@@ -795,25 +798,51 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
                        summary_s=summary_s, paths=paths, dashboard=dashboard, warmup=warmup, logs_s=logs_s)
 
 
-def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: bool,
-              skipped: int, submit: dict) -> dict[str, dict]:
-    """Every job as one task (one ``Client.map`` call: one graph sent to the scheduler), rows gathered in batches.
+LOGS_PER_TASK = 4  # logs in one Dask task at most (a task costs ~2-3 ms of Dask's time on a 2-core machine)
 
-    Each batch is what has finished since the last one, fetched with one ``gather``; a batch holding a task
-    that failed (a worker lost for good) is fetched one by one, so only that log becomes a failed row.
+
+def task_batches(jobs: list[LogJob], workers: int, most: int = LOGS_PER_TASK) -> list[list[LogJob]]:
+    """The jobs in tasks of up to ``most`` logs, the last 2 x workers logs one per task.
+
+    Fewer tasks, less of Dask's per-task cost; single logs at the end, so that work stealing can still even out
+    the workers' finishing times.
+    """
+    tail = min(len(jobs), 2 * max(workers, 1))
+    head = len(jobs) - tail
+    return [jobs[i:min(i + most, head)] for i in range(0, head, most)] + [[job] for job in jobs[head:]]
+
+
+def process_logs(jobs: list[LogJob], out_dir: str, every: int = 1) -> list[dict]:
+    """:func:`process_log` of each job in turn (one Dask task): one row per job, each table written atomically."""
+    return [process_log(job, out_dir, every) for job in jobs]
+
+
+def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: bool,
+              skipped: int, submit: dict, workers: int) -> dict[str, dict]:
+    """The jobs in tasks of a few logs (:func:`task_batches`, one ``Client.map`` call: one graph sent to the
+    scheduler), rows gathered in batches of finished tasks.
+
+    Each batch is what has finished since the last one, fetched with one ``gather``; a batch holding a task that
+    failed (Dask gave up on it after its workers died) is fetched one by one. Every log of a failed task is
+    tried again alone, one log at a time: a worker that dies takes every task queued on it down with it
+    (they all count a failure), so only the log that kills a worker on its own becomes a failed row.
     """
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:8]
-    keys = [f"estimator-fleet-{job.name}-{token}" for job in jobs]
-    futures = client.map(process_log, jobs, [str(out_dir)] * len(jobs), [every] * len(jobs), key=keys,
+    tasks = task_batches(jobs, workers)
+    keys = [f"estimator-fleet-{task[0].name}-{len(task)}-{token}" for task in tasks]
+    futures = client.map(process_logs, tasks, [str(out_dir)] * len(tasks), [every] * len(tasks), key=keys,
                          pure=False, retries=0, **submit)
-    by_key = {key: job for key, job in zip(keys, jobs)}
+    by_key = dict(zip(keys, tasks))
+    lost: list[LogJob] = []  # logs of failed tasks, to try again alone
+    alone: set[str] = set()  # keys of those tries
     rows: dict[str, dict] = {}
     bar = _Progress(len(jobs), skipped) if progress else None
     cycles, first = 0, time.perf_counter()
+    finished = as_completed(futures)
     try:
-        for batch in as_completed(futures).batches():
+        for batch in finished.batches():
             try:
                 results = list(zip(batch, client.gather(batch)))
             except Exception:  # noqa: BLE001 - e.g. KilledWorker after Dask's own retries: find which
@@ -822,12 +851,25 @@ def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: b
                     try:
                         results.append((future, future.result()))
                     except Exception as exc:  # noqa: BLE001
-                        results.append((future, failed_row(by_key[future.key], f"worker lost: {_one_line(exc)}")))
-            for future, row in results:
-                rows[by_key[future.key].name] = row
-                cycles += int(row.get("cycles") or 0)
-                if bar is not None:
-                    bar.update(row, cycles / max(time.perf_counter() - first, 1e-9))
+                        if future.key in alone:
+                            results.append((future, [failed_row(by_key[future.key][0],
+                                                                f"worker lost: {_one_line(exc)}")]))
+                        else:
+                            lost.extend(by_key[future.key])
+            for future, task_rows in results:
+                alone.discard(future.key)
+                for row in task_rows:
+                    rows[row["log"]] = row
+                    cycles += int(row.get("cycles") or 0)
+                    if bar is not None:
+                        bar.update(row, cycles / max(time.perf_counter() - first, 1e-9))
+            if lost and not alone:
+                job = lost.pop(0)
+                key = f"estimator-fleet-{job.name}-alone-{token}"
+                by_key[key] = [job]
+                alone.add(key)
+                finished.add(client.submit(process_logs, [job], str(out_dir), every, key=key, pure=False,
+                                           retries=0, **submit))
     finally:
         if bar is not None:
             bar.close()

@@ -279,12 +279,12 @@ def test_an_interrupted_write_leaves_no_table_and_a_stale_temporary_is_not_compl
 
 
 class KillDuringWrite(WorkerPlugin):
-    """Worker plugin: the first time the worker writes the table of TARGET, it writes half of it and SIGKILLs
-    itself (a worker lost in the middle of a log). A marker file makes it happen once across restarts."""
+    """Worker plugin: when the worker writes the table of TARGET, it writes half of it and SIGKILLs itself (a worker
+    lost in the middle of a log). With a marker file it happens once across restarts; without, every time."""
 
     name = "kill-during-write"
 
-    def __init__(self, target: str, marker: str):
+    def __init__(self, target: str, marker: str | None):
         self.target, self.marker = target, marker
 
     def setup(self, worker):
@@ -294,8 +294,9 @@ class KillDuringWrite(WorkerPlugin):
         target, marker = self.target, self.marker
 
         def write_table(table, where, *args, **kwargs):
-            if target in str(where) and not os.path.exists(marker):
-                Path(marker).write_text(str(os.getpid()))
+            if target in str(where) and (marker is None or not os.path.exists(marker)):
+                if marker is not None:
+                    Path(marker).write_text(str(os.getpid()))
                 Path(where).write_bytes(b"PAR1 half a table")
                 os.kill(os.getpid(), signal.SIGKILL)
             return original(table, where, *args, **kwargs)
@@ -303,27 +304,71 @@ class KillDuringWrite(WorkerPlugin):
         parquet.write_table = write_table
 
 
-def test_a_worker_killed_during_a_log_is_retried_and_the_table_is_complete(corpus, reference, cluster, tmp_path):
+def test_logs_share_tasks_and_the_last_two_per_worker_go_one_per_task(corpus):
+    jobs = fleet.plan_jobs([corpus])
+    assert len(jobs) == 8
+    for workers, sizes in ((1, [4, 2, 1, 1]), (2, [4, 1, 1, 1, 1]), (4, [1] * 8)):
+        tasks = fleet.task_batches(jobs, workers)
+        assert [len(task) for task in tasks] == sizes
+        assert [job for task in tasks for job in task] == jobs  # each log once, in order
+    assert fleet.task_batches(jobs[:1], 2) == [jobs[:1]] and fleet.task_batches([], 2) == []
+
+
+@pytest.mark.parametrize("folder, target, shares_a_task", [("carB", "road_change_90", False),
+                                                            ("", "lane_change_90", True)])
+def test_a_worker_killed_during_a_log_is_retried_and_the_table_is_complete(corpus, reference, cluster, tmp_path,
+                                                                           folder, target, shares_a_task):
     import cloudpickle
     from distributed import Client
 
+    inputs = corpus / folder if folder else corpus
+    relative = next(r for r in GOOD if target in r)
+    name = relative if folder else f"corpus/{relative}"
+    tasks = fleet.task_batches(fleet.plan_jobs([inputs]), 2)
+    assert any(len(task) > 1 and name in [job.name for job in task] for task in tasks) == shares_a_task
     cloudpickle.register_pickle_by_value(sys.modules[__name__])
     marker = tmp_path / "killed"
     out = tmp_path / "out"
     with Client(cluster) as client:
-        client.register_plugin(KillDuringWrite("road_change_90", str(marker)))
+        client.register_plugin(KillDuringWrite(target, str(marker)))
         try:
-            result = fleet.run_fleet([corpus / "carB"], out, client=client, plots=False)
+            result = fleet.run_fleet([inputs], out, client=client, plots=False)
         finally:
             client.unregister_worker_plugin(KillDuringWrite.name)
-    assert marker.exists()  # a worker died writing road_change_90's table
+    assert marker.exists()  # a worker died writing the target's table
     killed_pid = marker.read_text()
     rows = {r["log"]: r for r in result.rows}
-    row = rows["carB/road_change_90.log"]
+    row = rows[name]
     assert row["status"] == "ok" and not row["worker"].endswith(f":{killed_pid}")
-    table = pq.read_table(fleet.table_path(out, "carB/road_change_90.log")).to_pydict()
+    assert {r["log"] for r in result.rows if r["status"] == "ok"} == {
+        r if folder else f"corpus/{r}" for r in GOOD if not folder or r.startswith(folder)}
+    table = pq.read_table(fleet.table_path(out, name)).to_pydict()
     got = np.frombuffer(b"".join(table["sideslip_payload"]), dtype=np.uint8).reshape(-1, 8)
-    assert np.array_equal(got, reference["carB/road_change_90.log"][0x301])
+    assert np.array_equal(got, reference[relative][0x301])
     leftovers = [p.name for p in (out / "logs").iterdir() if "tmp-" in p.name]
     assert len(leftovers) <= 1  # the killed attempt's half file, never taken for a table; the next run removes it
-    assert fleet.read_meta(fleet.table_path(out, "carB/road_change_90.log"))["row"]["cycles"] == row["cycles"]
+    assert fleet.read_meta(fleet.table_path(out, name))["row"]["cycles"] == row["cycles"]
+
+
+def test_a_log_that_kills_every_worker_is_one_failed_row_and_the_others_succeed(corpus, reference, tmp_path):
+    """Dask gives up on a task after its worker died allowed_failures + 1 times (here at once), and on every task
+    queued on that worker with it (its first task holds 4 logs); the logs of the lost tasks are tried again alone,
+    one at a time, so only the killing log fails."""
+    import cloudpickle
+    from distributed import Client
+
+    first_task = fleet.task_batches(fleet.plan_jobs([corpus]), 1)[0]
+    assert len(first_task) == 4 and "corpus/carA/lane_change_90.log" in [job.name for job in first_task]
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    out = tmp_path / "out"
+    with fleet.local_cluster(1, 1, dashboard_address=None, scheduler_kwargs={"allowed_failures": 0}) as local, \
+            Client(local) as client:
+        client.register_plugin(KillDuringWrite("lane_change_90", None))
+        result = fleet.run_fleet([corpus], out, client=client, plots=False)
+    rows = {r["log"].removeprefix("corpus/"): r for r in result.rows}
+    assert len(rows) == len(GOOD) + len(BAD)
+    lost = rows.pop("carA/lane_change_90.log")
+    assert lost["status"] == "failed" and lost["error"].startswith("worker lost: ") and "\n" not in lost["error"]
+    assert not fleet.table_path(out, "corpus/carA/lane_change_90.log").exists()
+    assert {r for r, row in rows.items() if row["status"] == "ok"} == set(GOOD) - {"carA/lane_change_90.log"}
+    assert_tables_equal_replay(out, {r: p for r, p in reference.items() if r in rows})
