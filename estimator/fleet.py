@@ -229,11 +229,14 @@ def config_digest(cfg) -> str:
     return hashlib.sha256(json.dumps(_as_dict(cfg), sort_keys=True, default=str).encode()).hexdigest()
 
 
-def fingerprint(job: LogJob, every: int) -> dict:
-    """What a finished table must have been made from to count as complete for this run."""
+def fingerprint(job: LogJob, every: int, config_hash: str | None = None) -> dict:
+    """What a finished table must have been made from to count as complete for this run.
+
+    config_hash: ``config_digest(job.config)``, when the caller has it already (it costs ~0.5 ms).
+    """
     stat = os.stat(job.path)
     return {"version": FORMAT_VERSION, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns,
-            "config": config_digest(job.config), "every": every, "code": code_digest(),
+            "config": config_hash or config_digest(job.config), "every": every, "code": code_digest(),
             "truth": _truth_stamp(job.truth), "vehicle": job.vehicle,
             "signals_map": _truth_stamp(job.signals_map) if job.signals_map else None}
 
@@ -461,8 +464,11 @@ def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def process_log(job: LogJob, out_dir: str, every: int = 1) -> dict:
+def process_log(job: LogJob, out_dir: str, every: int, stamp: dict | None) -> dict:
     """Run one log (in a worker): replay it, write its table atomically, return its summary row.
+
+    stamp: the log's :func:`fingerprint` for the table's metadata, as the client took it before the run
+    (:func:`complete_rows`); None (the client could not stat the log): taken here.
 
     Never raises for a bad log: the row then has status 'failed' and the one-line error. Timing fields [s]:
     started_at (epoch), wall_s (this call), cpu_s (this thread's CPU time), the phases of :data:`PHASES` (replay_s:
@@ -474,7 +480,7 @@ def process_log(job: LogJob, out_dir: str, every: int = 1) -> dict:
     started, cpu = time.perf_counter(), time.thread_time()
     phases: dict[str, float] = {}
     with _quiet():
-        row = _process(job, Path(out_dir), every, phases)
+        row = _process(job, Path(out_dir), every, stamp, phases)
     row.update({k: round(v, 5) for k, v in phases.items()})
     row["started_at"] = started_at
     row["wall_s"] = round(time.perf_counter() - started, 5)
@@ -495,7 +501,7 @@ class _Clock:
         self.last = now
 
 
-def _process(job: LogJob, out_dir: Path, every: int, phases: dict[str, float]) -> dict:
+def _process(job: LogJob, out_dir: Path, every: int, stamp: dict | None, phases: dict[str, float]) -> dict:
     from estimator import metrics
     from estimator.replay import replay, replay_signals
 
@@ -503,7 +509,7 @@ def _process(job: LogJob, out_dir: Path, every: int, phases: dict[str, float]) -
         return failed_row(job, job.error or "no config")
     clock = _Clock(phases)
     try:
-        stamp = fingerprint(job, every)
+        stamp = stamp or fingerprint(job, every)
         if job.signals_map:
             result = replay_signals(job.path, job.signals_map, job.config)
         else:
@@ -573,12 +579,18 @@ class FleetResult:
 
 
 def complete_rows(jobs: list[LogJob], out_dir: Path, every: int, force: bool) -> tuple[dict[str, dict], dict]:
-    """{name: row} of the jobs whose table is complete for this run, and {name: fingerprint} of all others."""
+    """{name: row} of the jobs whose table is complete for this run, and {name: fingerprint} of all others
+    (None where the log cannot be stat'ed or has no config)."""
     done: dict[str, dict] = {}
     todo: dict[str, dict | None] = {}
+    digests: dict[int, str] = {}  # config_digest by config object: the jobs of one vehicle share theirs
     for job in jobs:
         try:
-            stamp = fingerprint(job, every) if job.config is not None else None
+            stamp = None
+            if job.config is not None:
+                if id(job.config) not in digests:
+                    digests[id(job.config)] = config_digest(job.config)
+                stamp = fingerprint(job, every, digests[id(job.config)])
         except OSError:
             stamp = None
         if not force and stamp is not None:
@@ -785,7 +797,7 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
             logs_started = time.perf_counter()
             submit = submit or {}
             workers = len(submit.get("workers") or warmup) or 1  # the workers that take the logs
-            rows.update(_run_jobs(dask_client, pending, out_dir, every, progress, len(done), submit, workers))
+            rows.update(_run_jobs(dask_client, pending, todo, out_dir, every, progress, len(done), submit, workers))
             logs_s = time.perf_counter() - logs_started
         fsync_dir(out_dir / "logs")  # the workers' renames, once for the run
     ordered = [rows[job.name] for job in jobs]
@@ -812,13 +824,13 @@ def task_batches(jobs: list[LogJob], workers: int, most: int = LOGS_PER_TASK) ->
     return [jobs[i:min(i + most, head)] for i in range(0, head, most)] + [[job] for job in jobs[head:]]
 
 
-def process_logs(jobs: list[LogJob], out_dir: str, every: int = 1) -> list[dict]:
+def process_logs(jobs: list[LogJob], out_dir: str, every: int, stamps: list[dict | None]) -> list[dict]:
     """:func:`process_log` of each job in turn (one Dask task): one row per job, each table written atomically."""
-    return [process_log(job, out_dir, every) for job in jobs]
+    return [process_log(job, out_dir, every, stamp) for job, stamp in zip(jobs, stamps)]
 
 
-def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: bool,
-              skipped: int, submit: dict, workers: int) -> dict[str, dict]:
+def _run_jobs(client, jobs: list[LogJob], stamps: dict[str, dict | None], out_dir: Path, every: int,
+              progress: bool, skipped: int, submit: dict, workers: int) -> dict[str, dict]:
     """The jobs in tasks of a few logs (:func:`task_batches`, one ``Client.map`` call: one graph sent to the
     scheduler), rows gathered in batches of finished tasks.
 
@@ -832,8 +844,9 @@ def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: b
     token = uuid.uuid4().hex[:8]
     tasks = task_batches(jobs, workers)
     keys = [f"estimator-fleet-{task[0].name}-{len(task)}-{token}" for task in tasks]
-    futures = client.map(process_logs, tasks, [str(out_dir)] * len(tasks), [every] * len(tasks), key=keys,
-                         pure=False, retries=0, **submit)
+    futures = client.map(process_logs, tasks, [str(out_dir)] * len(tasks), [every] * len(tasks),
+                         [[stamps[job.name] for job in task] for task in tasks], key=keys, pure=False, retries=0,
+                         **submit)
     by_key = dict(zip(keys, tasks))
     lost: list[LogJob] = []  # logs of failed tasks, to try again alone
     alone: set[str] = set()  # keys of those tries
@@ -868,8 +881,8 @@ def _run_jobs(client, jobs: list[LogJob], out_dir: Path, every: int, progress: b
                 key = f"estimator-fleet-{job.name}-alone-{token}"
                 by_key[key] = [job]
                 alone.add(key)
-                finished.add(client.submit(process_logs, [job], str(out_dir), every, key=key, pure=False,
-                                           retries=0, **submit))
+                finished.add(client.submit(process_logs, [job], str(out_dir), every, [stamps[job.name]], key=key,
+                                           pure=False, retries=0, **submit))
     finally:
         if bar is not None:
             bar.close()

@@ -11,8 +11,8 @@ measurements: the 1-worker run submits every log to its first worker only (``wor
 scheduler. Its workers are warmed (``fleet.warm_workers``: imports and cached kernels) before anything is timed;
 the warm-up is reported apart. Then REPEATS interleaved rounds (the machine is shared: neighbours in time see
 the same load), each round timing, on the same logs: ``replay()`` in this process without and with its
-``--output`` log, the fleet's own per-log work (``fleet.process_log``) in this process, and ``run_fleet`` with
-``force`` on 1 and on 2 workers (order reversed every other round). Every ratio is taken inside one round and
+``--output`` log, the fleet's own per-log work (``complete_rows`` + ``process_log``) in this process, and
+``run_fleet`` with ``force`` on 1 and on 2 workers (order reversed every other round). Every ratio is taken inside one round and
 the figure is the median over the rounds. Like with like, per log, both sides read the log, run the same jitted
 pass and compute the truth metrics where a truth file is beside the log; what differs is stated per figure.
 The threads question is measured last, on its own cluster (1 worker process with 2 threads), so that no other
@@ -129,6 +129,15 @@ def _timed(run) -> tuple[float, float]:
     return time.perf_counter() - wall, _cpu_s() - cpu
 
 
+def _in_process(jobs, out_dir: Path) -> list[dict]:
+    """The fleet's own work on every log in this process, as run_fleet's client (the fingerprints) and its workers
+    (``process_log``) do it, without Dask."""
+    from estimator import fleet
+
+    _, stamps = fleet.complete_rows(jobs, out_dir, 1, True)
+    return [fleet.process_log(job, str(out_dir), 1, stamps[job.name]) for job in jobs]
+
+
 def _cluster(workers: int, threads: int, **kwargs):
     from distributed import Client
 
@@ -200,8 +209,7 @@ def run(quick: bool = False) -> dict[str, float]:
                     lambda: [replay(p, cfg, truth=truths[p], progress=False) for p in logs])
                 wall["replay_out"], _ = _timed(lambda: [replay(p, cfg, output=tmp / "replay-out.log",
                                                                truth=truths[p], progress=False) for p in logs])
-                wall["in_process"], cpu["in_process"] = _timed(
-                    lambda: [fleet.process_log(j, str(tmp / "in-process")) for j in jobs])
+                wall["in_process"], cpu["in_process"] = _timed(lambda: _in_process(jobs, tmp / "in-process"))
                 for shape in (("1w", "2w") if k % 2 == 0 else ("2w", "1w")):
                     client_cpu, workers_cpu = _cpu_s(), _workers_cpu_s(client)
                     result = fleet.run_fleet(corpus, tmp / f"out-{shape}", config=cfg, client=client, plots=False,
