@@ -22,6 +22,7 @@ from enum import IntEnum, unique
 
 import numpy as np
 from numba import njit, typeof
+from numba.typed import List
 
 from estimator import codec as codec_module
 from estimator import ingest, kernelcache
@@ -141,6 +142,21 @@ def log_kernel(period, frames, input_layout, output_layout, tracking, model, cyc
     return masks
 
 
+@njit(cache=True)
+def hold_arguments(frames, input_layout, output_layout, tracking, model, cycle_state, out_data):
+    """cycle_kernel's arguments other than t and the frame range, held natively in a one-item typed List."""
+    held = List()
+    held.append((frames, input_layout, output_layout, tracking, model, cycle_state, out_data))
+    return held
+
+
+@njit(cache=True)
+def held_cycle_kernel(t, end, held):
+    """cycle_kernel at t [s] over queued frames 0 .. end-1, with the arguments hold_arguments keeps in held."""
+    frames, input_layout, output_layout, tracking, model, cycle_state, out_data = held[0]
+    return cycle_kernel(t, frames, 0, end, input_layout, output_layout, tracking, model, cycle_state, out_data)
+
+
 kernelcache.refresh_estimator_caches()  # numba tracks only each function's own file
 
 
@@ -212,16 +228,12 @@ class Estimator:
         self._last_valid = {"front": None, "rear": None}  # (C [N/rad], variance [(N/rad)^2]) when last valid
         self._prior: tuple[float, float, float, float] | None = None
         self._check_kernel_boundary()
-        # numba types a named-tuple argument in Python on every call (measured: 5.6 us for 15 arrays, 1.9 us
-        # as plain arguments); these arrays never change, so the compiled cycle is looked up (or loaded from
-        # the cache) once, for exactly the types just checked, and called directly
-        self._cycle_entry = cycle_kernel.compile(tuple(typeof(arg) for arg in self._cycle_arguments(0.0, 0)))
-        self._arguments = list(self._cycle_arguments(0.0, 0))  # the cycle sets t and the frame count in place
-
-    def _cycle_arguments(self, t: float, n: int) -> tuple:
-        """cycle_kernel's arguments for one cycle at t [s] over the first n queued frames."""
-        return (t, self._queue, 0, n, self._input_layout, self._output_layout, self._tracking, self._model,
-                self._cycle_state, self._out_data)
+        # a call unboxes every array argument (~36 here: 2.0 us hot, ~6 us more than one typed List after a
+        # 10 ms sleep, measured in the 100 Hz loop): the arrays never change, so they are handed over once, held
+        # in a typed List, and the compiled cycle for exactly its type is looked up (or loaded) once
+        self._held = hold_arguments(self._queue, self._input_layout, self._output_layout, self._tracking,
+                                    self._model, self._cycle_state, self._out_data)
+        self._cycle_entry = held_cycle_kernel.compile((typeof(0.0), typeof(0), typeof(self._held)))
 
     def _check_kernel_boundary(self) -> None:
         """Check once, at start-up, every array the kernels will index (numba does no bounds checks: a short
@@ -367,12 +379,9 @@ class Estimator:
     def cycle(self, t: float) -> None:
         """One cycle at time t [s] over the queued frames; its EST_* frames are in ``out_frames`` (rewritten in
         place by the next cycle: the loop sends them before it)."""
-        arguments = self._arguments
-        arguments[0] = t
-        arguments[3] = self._queued
-        self._queued = 0
+        queued, self._queued = self._queued, 0
         self._timeout_mask, self._invalid_mask, self._intrusion_mask, self._intrusion_output_mask = \
-            self._cycle_entry(*arguments)
+            self._cycle_entry(t, queued, self._held)
         self._remember_valid()
 
     def run_cycle(self, t: float) -> list[tuple[int, bytes]]:

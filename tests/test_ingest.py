@@ -100,12 +100,12 @@ def test_ingest_is_in_the_cache_digest():
 _SECOND_PROCESS = """
 import json, numpy as np
 from estimator import config
-from estimator.core import Estimator, cycle_kernel, log_kernel
+from estimator.core import Estimator, held_cycle_kernel, hold_arguments, log_kernel
 e = Estimator(config.default())
 e.run_cycle(0.0)
 e.run_log(np.array([0.0, 0.02]), np.array([0x555, 0x555]), np.array([8, 8]), np.zeros((2, 8), dtype=np.uint8))
 print(json.dumps({f.__name__: [sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values())]
-                  for f in (cycle_kernel, log_kernel)}))
+                  for f in (hold_arguments, held_cycle_kernel, log_kernel)}))
 """
 
 
@@ -117,7 +117,7 @@ def test_a_second_process_loads_the_named_tuple_kernels_from_the_cache():
                             env=os.environ.copy())
     assert second.returncode == 0, second.stderr
     stats = json.loads(second.stdout.strip().splitlines()[-1])
-    assert stats == {"cycle_kernel": [1, 0], "log_kernel": [1, 0]}, stats
+    assert stats == {"hold_arguments": [1, 0], "held_cycle_kernel": [1, 0], "log_kernel": [1, 0]}, stats
 
 
 # ------------------------------------------------------------------ input-intrusion checks, on the ingest directly
