@@ -123,6 +123,7 @@ class TuningConfig:
     hub_check_stuck_s: float = 0.2
     hub_check_hold_s: float = 1.0
     robust_slip_offset_std_rad: float = 0.0035
+    robust_stiffness_load_exponent: float = 0.0
 
 
 # TuningConfig field -> params slot (values are SI already).
@@ -173,6 +174,7 @@ _TUNING_SLOTS: dict[str, P] = {
     "hub_check_stuck_s": P.HUB_CHECK_STUCK,
     "hub_check_hold_s": P.HUB_CHECK_HOLD,
     "robust_slip_offset_std_rad": P.ROBUST_SLIP_OFFSET_STD,
+    "robust_stiffness_load_exponent": P.ROBUST_STIFFNESS_LOAD_EXPONENT,
 }
 
 _VEHICLE_SLOTS: dict[str, P] = {
@@ -283,9 +285,10 @@ def _check_section(name: str, cls: type, values: Any) -> Any:
 
 def _zero_means_off(key: str) -> bool:
     """Keys where 0 switches a mechanism off: random-walk densities, excitation gates, the (51) low-pass, the
-    intrusion rate check, the sideslip offset's std."""
+    intrusion rate check, the sideslip offset's std, the stiffness's load exponent."""
     return (key.endswith("_per_sqrt_s") or key.startswith("gate_")
-            or key in ("beta_lpf_time_constant_s", "intrusion_rate_factor", "robust_slip_offset_std_rad"))
+            or key in ("beta_lpf_time_constant_s", "intrusion_rate_factor", "robust_slip_offset_std_rad",
+                       "robust_stiffness_load_exponent"))
 
 
 def _check_data_id_lists(where: str, value: Any) -> tuple[tuple[str, tuple[int, ...]], ...]:
@@ -335,6 +338,9 @@ def _check_ranges(cfg: Config) -> None:
                           f"stiffness_max_n_per_rad], got {tun.stiffness_init_n_per_rad!r}")
     if not tun.hub_check_time_constant_s > 0.0:
         raise ConfigError(f"[tuning] hub_check_time_constant_s: expected > 0 s, got {tun.hub_check_time_constant_s!r}")
+    if tun.robust_stiffness_load_exponent > 1.0:
+        raise ConfigError("[tuning] robust_stiffness_load_exponent: expected 0 .. 1 (a tire's stiffness grows at most "
+                          f"in proportion to its load), got {tun.robust_stiffness_load_exponent!r}")
     if veh.steering_ratio < 1.0:
         raise ConfigError(f"[vehicle] steering_ratio: expected >= 1, got {veh.steering_ratio!r}")
     if est.intrusion_rate_factor != 0.0 and est.intrusion_rate_factor <= 1.0:

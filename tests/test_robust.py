@@ -31,8 +31,12 @@ def robust_config(**vehicle):
 def linear_vehicle_run(params, *, speed_mps, front_stiffness, rear_stiffness, duration_s=12.0,
                        steer_amplitude_rad=0.04, steer_start_s=3.0, steer_period_s=2.5, gyro_bias=0.0,
                        force_noise_rel=0.0, force_noise_abs=0.0, gyro_noise=0.0, steer_noise=0.0,
-                       stiffness_step_time_s=None, stiffness_step_factor=1.0, seed=0):
-    """Simulate the exact linear model; return (inputs[n, N_INPUTS], outputs[n, N_OUTPUTS], truth dict)."""
+                       stiffness_step_time_s=None, stiffness_step_factor=1.0, load_step_time_s=None,
+                       load_step_factors=(1.0, 1.0), load_exponent=0.0, seed=0):
+    """Simulate the exact linear model; return (inputs[n, N_INPUTS], outputs[n, N_OUTPUTS], truth dict).
+
+    From load_step_time_s the front and rear axle loads are load_step_factors times the static ones (a pitch
+    load transfer), and each axle's stiffness is load_factor^load_exponent times its own."""
     rng = np.random.default_rng(seed)
     m, lf, lr, iz = params[P.MASS], params[P.LF], params[P.LR], params[P.YAW_INERTIA]
     sigma = params[P.RELAXATION_LENGTH]
@@ -51,9 +55,14 @@ def linear_vehicle_run(params, *, speed_mps, front_stiffness, rear_stiffness, du
             return steer_amplitude_rad * math.sin(2.0 * math.pi * cycles)
         return 0.0
 
+    def load_factors(t):
+        return load_step_factors if (load_step_time_s is not None and t >= load_step_time_s) else (1.0, 1.0)
+
     def stiffness(t):
         factor = stiffness_step_factor if (stiffness_step_time_s is not None and t >= stiffness_step_time_s) else 1.0
-        return front_stiffness * factor, rear_stiffness * factor
+        front_load, rear_load = load_factors(t)
+        return (front_stiffness * factor * front_load ** load_exponent,
+                rear_stiffness * factor * rear_load ** load_exponent)
 
     def deriv(t, x):
         beta, gamma, ff, fr = x
@@ -90,7 +99,8 @@ def linear_vehicle_run(params, *, speed_mps, front_stiffness, rear_stiffness, du
             force = (ff if name[0] == "F" else fr) / 2.0
             noise = force_noise_rel * abs(force) + force_noise_abs
             row[IN[f"FY_{name}"]] = force + noise * rng.standard_normal()
-            row[IN[f"FZ_{name}"]] = m * params[P.GRAVITY] * (lr if name[0] == "F" else lf) / (lf + lr) / 2.0
+            load = load_factors(t)[0 if name[0] == "F" else 1]
+            row[IN[f"FZ_{name}"]] = load * m * params[P.GRAVITY] * (lr if name[0] == "F" else lf) / (lf + lr) / 2.0
             row[IN[f"TIRE_{name}_OK"]] = 1.0
             row[IN[f"MOTOR_{name}_OK"]] = 1.0
         row[IN.YAW_RATE] = gamma + gyro_bias + gyro_noise * rng.standard_normal()
@@ -204,6 +214,26 @@ def test_tracks_a_stiffness_drop(params):
     after = second_truth["t"] > 3.0 + 1.0  # 1 s after steering resumes
     assert np.max(np.abs(result[after, OUT.CF] / 48000.0 - 1.0)) < 0.10
     assert np.max(np.abs(result[after, OUT.CR] / 64000.0 - 1.0)) < 0.10
+
+
+@pytest.mark.parametrize("load_exponent", [0.0, 0.6, 1.0])
+def test_published_stiffness_follows_the_axle_load(load_exponent):
+    """Braking mid-corner moves 25 % of the front's static load onto it and off the rear: each tire's stiffness
+    follows its load as (F_z / F_z,static)^p, and the published C (at the current load) follows at once; the
+    state, C at the static load, need not move. Without the load factor (p = 0) C lags the change by ~14 %."""
+    params = robust_config().with_values("tuning", robust_stiffness_load_exponent=load_exponent).to_params()
+    truth_exponent = 0.6
+    inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
+                                                rear_stiffness=80000.0, load_step_time_s=6.5,
+                                                load_step_factors=(1.25, 0.75), load_exponent=truth_exponent)
+    result = run_filter(params, inputs, outputs)
+    after = (truth["t"] >= 6.5) & (truth["t"] < 7.0)
+    worst = max(np.max(np.abs(result[after, slot] / truth[key][after] - 1.0))
+                for slot, key in ((OUT.CF, "cf"), (OUT.CR, "cr")))
+    if load_exponent == truth_exponent:
+        assert worst < 0.03
+    else:  # the wrong law (or none) publishes the wrong stiffness after the step: the check can fail
+        assert worst > 0.05
 
 
 def _front_hub_lost_halfway(params):

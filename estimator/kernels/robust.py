@@ -3,7 +3,8 @@
 State x = [beta, gamma, alpha_f_lag, alpha_r_lag, ln C_f0, ln C_r0, gyro_bias, s, q, b_y]: the kinematics of
 (1)/(4) drive beta with the IMU a_y less b_y, a random walk that takes the road bank, the body-roll tilt and
 the accelerometer offset; (2)/(5) drive gamma with the yaw moment of the tire model's axle forces; the slips follow (23);
-the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged slip.
+the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged slip, C at the
+axle's current load (an optional growth with the load, [tuning] robust_stiffness_load_exponent).
 Measurements, one scalar DD1 update each (46)-(50): the gyro (gamma + bias); per axle with hubs
 (ForceSource.HUBS) its summed hub forces; and, unless an axle is held, the IMU a_y predicted from both axles'
 tire forces (beside the hubs a second sensor of their sum, biased by an unmodelled body-roll tilt; hub-free,
@@ -25,7 +26,7 @@ X_BETA = 0  # [rad] sideslip at the CG
 X_YAW_RATE = 1  # [rad/s]
 X_ALPHA_F = 2  # [rad] lagged front slip angle (23)
 X_ALPHA_R = 3  # [rad] lagged rear slip angle (23)
-X_LN_CF = 4  # [-] ln(C_f,0 / (1 N/rad)), the stiffness at equal left/right loads
+X_LN_CF = 4  # [-] ln(C_f,0 / (1 N/rad)), the stiffness at the static axle load and equal left/right loads
 X_LN_CR = 5  # [-] ln(C_r,0 / (1 N/rad))
 X_GYRO_BIAS = 6  # [rad/s] yaw-rate sensor bias
 X_CURVATURE = 7  # [-] s: the tire curve's peak is F_z,axle sqrt(4 / (27 s)) (see _tire_curve), both axles
@@ -83,7 +84,9 @@ _ST_PLANAR_ACCEL = _ST_REAR_NOISE_VAR + 1  # [m/s^2] low-passed horizontal accel
 _ST_GRIP_USED = _ST_PLANAR_ACCEL + 1  # [-] the friction the car has shown it has: decaying max of that / g
 _ST_LIMIT_NIS = _ST_GRIP_USED + 1  # [-] windowed (nu^2 - H P H^T) / R of the rows mostly inflated near the limit
 _ST_LIMIT_SCALE = _ST_LIMIT_NIS + 1  # [-] lambda of the inflation 1 + lambda (u / u_0)^4, matched to that ratio
-_ST_END = _ST_LIMIT_SCALE + 1
+_ST_LOAD_FACTOR_FRONT = _ST_LIMIT_SCALE + 1  # [-] (F_z,axle / F_z,axle,static)^p of this cycle: C's load factor
+_ST_LOAD_FACTOR_REAR = _ST_LOAD_FACTOR_FRONT + 1  # [-]
+_ST_END = _ST_LOAD_FACTOR_REAR + 1
 # scratch (contents do not matter between cycles)
 _W_A = _ST_END  # [N_X * (N_X + 1)] matrix to triangularise
 _W_SYX = _W_A + N_X * (N_X + 1)  # [N_X] divided differences of one scalar g (48)
@@ -140,13 +143,14 @@ def _triangularise_into_sqrt_cov(work, sqrt_cov):
 
 
 @njit(cache=True)
-def _axle_stiffness(log_stiffness, load_sensitivity, load_transfer2):
-    """Mean per-tire stiffness of an axle [N/rad] at its current left/right load split.
+def _axle_stiffness(log_stiffness, load_sensitivity, load_transfer2, load_factor):
+    """Mean per-tire stiffness of an axle [N/rad] at its current load and left/right load split.
 
-    A concave C(F_z) loses stiffness on the axle average as the load moves to one side:
-    C = C_0 (1 - q r^2), the second-order term of any smooth C(F_z) (r = load-transfer ratio).
+    A tire's stiffness grows with its load, less than in proportion: C = C_0 (F_z / F_z,static)^p (load_factor,
+    the longitudinal load transfer), and a concave C(F_z) loses stiffness on the axle average as the load moves to
+    one side: (1 - q r^2), the second-order term of any smooth C(F_z) (r = lateral load-transfer ratio).
     """
-    return math.exp(log_stiffness) * (1.0 - load_sensitivity * load_transfer2)
+    return math.exp(log_stiffness) * load_factor * (1.0 - load_sensitivity * load_transfer2)
 
 
 @njit(cache=True)
@@ -197,8 +201,8 @@ def _axle_forces(mem, x):
     grip = max(mem[_ST_GRIP_USED], 1.0e-3)
     curvature = min(x[X_CURVATURE], CUBIC_PEAK_SHARE / (grip * grip))
     sensitivity = x[X_LOAD_SENSITIVITY]
-    front_c = _axle_stiffness(x[X_LN_CF], sensitivity, mem[_ST_R2_FRONT])
-    rear_c = _axle_stiffness(x[X_LN_CR], sensitivity, mem[_ST_R2_REAR])
+    front_c = _axle_stiffness(x[X_LN_CF], sensitivity, mem[_ST_R2_FRONT], mem[_ST_LOAD_FACTOR_FRONT])
+    rear_c = _axle_stiffness(x[X_LN_CR], sensitivity, mem[_ST_R2_REAR], mem[_ST_LOAD_FACTOR_REAR])
     front = _tire_curve(front_c, x[X_ALPHA_F], curvature, mem[_ST_FZ_FRONT])
     rear = _tire_curve(rear_c, x[X_ALPHA_R], curvature, mem[_ST_FZ_REAR])
     return front, rear
@@ -285,6 +289,8 @@ def robust_reset(params, state):
     mem[_ST_NIS] = 1.0
     mem[_ST_LIMIT_NIS] = 1.0
     mem[_ST_LIMIT_SCALE] = 1.0
+    mem[_ST_LOAD_FACTOR_FRONT] = 1.0
+    mem[_ST_LOAD_FACTOR_REAR] = 1.0
 
 
 @njit(cache=True)
@@ -302,11 +308,13 @@ def _variance(sqrt_cov, i):
 
 
 @njit(cache=True)
-def _axle_output(mem, sqrt_cov, log_index, load_transfer2):
-    """Published stiffness [N/rad] of an axle and its relative std (first order in ln C_0 and q)."""
+def _axle_output(params, mem, sqrt_cov, log_index, load_transfer2, load_factor):
+    """Published stiffness [N/rad] of an axle at its current load, within the configured clamps, and its relative
+    std (first order in ln C_0 and q)."""
     x = _estimate(mem)
     sensitivity = x[X_LOAD_SENSITIVITY]
-    value = _axle_stiffness(x[log_index], sensitivity, load_transfer2)
+    value = _axle_stiffness(x[log_index], sensitivity, load_transfer2, load_factor)
+    value = min(max(value, params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
     dq = -load_transfer2 / (1.0 - sensitivity * load_transfer2)  # d ln C / d q
     rel_var = _variance(sqrt_cov, log_index) + 2.0 * dq * _covariance(sqrt_cov, log_index, X_LOAD_SENSITIVITY) + \
         dq * dq * _variance(sqrt_cov, X_LOAD_SENSITIVITY)
@@ -325,8 +333,8 @@ def _nis_scale(params, mem):
 def _write_outputs(params, mem, outputs, front_source, rear_source, moving):
     """CF, CR, their std and validity; BETA_RAW, BETA_STD, BETA_VALID; the axles' force sources."""
     sqrt_cov = _sqrt_cov(mem)
-    front, front_rel_std = _axle_output(mem, sqrt_cov, X_LN_CF, mem[_ST_R2_FRONT])
-    rear, rear_rel_std = _axle_output(mem, sqrt_cov, X_LN_CR, mem[_ST_R2_REAR])
+    front, front_rel_std = _axle_output(params, mem, sqrt_cov, X_LN_CF, mem[_ST_R2_FRONT], mem[_ST_LOAD_FACTOR_FRONT])
+    rear, rear_rel_std = _axle_output(params, mem, sqrt_cov, X_LN_CR, mem[_ST_R2_REAR], mem[_ST_LOAD_FACTOR_REAR])
     # the filter's std holds for slips that are zero at zero lateral force; no sensor here shows the axles' offset
     # from that (toe, ply steer) or the IMU's yaw misalignment, so its std is added to the published one
     beta_std = math.sqrt(_variance(sqrt_cov, X_BETA) * _nis_scale(params, mem) + params[P.ROBUST_SLIP_OFFSET_STD] ** 2)
@@ -371,30 +379,43 @@ def _force_source(params, axle_hubs_ok):
 
 
 @njit(cache=True)
+def _load_factor(params, axle_load, static_load):
+    """(F_z,axle / F_z,axle,static)^p [-]: a tire's stiffness grows with its load, less than in proportion (the
+    magic formula's K_y(F_z) near the nominal load); braking moves load, and so stiffness, to the front."""
+    return (axle_load / static_load) ** params[P.ROBUST_STIFFNESS_LOAD_EXPONENT]
+
+
+@njit(cache=True)
 def _set_axle_loads(params, inputs, mem, front_source, rear_source, excited):
-    """This cycle's axle loads and load-transfer ratios: the hubs' F_z, or the rigid-body estimate hub-free."""
+    """This cycle's axle loads, load-transfer ratios and stiffness load factors: the hubs' F_z, or the rigid-body
+    estimate hub-free (a held axle keeps its last)."""
     mass = params[P.MASS]
     wheelbase = params[P.LF] + params[P.LR]
-    height = params[P.CG_HEIGHT]
-    longitudinal = mass * inputs[IN.LONG_ACCEL] * height / wheelbase
+    static_front = mass * params[P.GRAVITY] * params[P.LR] / wheelbase
+    static_rear = mass * params[P.GRAVITY] * params[P.LF] / wheelbase
+    longitudinal = mass * inputs[IN.LONG_ACCEL] * params[P.CG_HEIGHT] / wheelbase
     # left minus right load of the whole car, 2 m a_y h / d (each side gains or loses m a_y h / d)
-    lateral = 2.0 * mass * abs(inputs[IN.LAT_ACCEL]) * height / params[P.TRACK] if excited else 0.0
+    lateral = 2.0 * mass * abs(inputs[IN.LAT_ACCEL]) * params[P.CG_HEIGHT] / params[P.TRACK] if excited else 0.0
     if front_source == _HUBS:
         mem[_ST_FZ_FRONT] = max(inputs[IN.FZ_FL] + inputs[IN.FZ_FR], AXLE_LOAD_FLOOR)
         mem[_ST_R2_FRONT] = _load_transfer2(inputs[IN.FZ_FL], inputs[IN.FZ_FR]) if excited else 0.0
     elif front_source == _MODEL:
-        load = max(mass * params[P.GRAVITY] * params[P.LR] / wheelbase - longitudinal, AXLE_LOAD_FLOOR)
+        load = max(static_front - longitudinal, AXLE_LOAD_FLOOR)
         ratio = min(lateral * params[P.LR] / wheelbase / load, 1.0)
         mem[_ST_FZ_FRONT] = load
         mem[_ST_R2_FRONT] = ratio * ratio
+    if front_source != _HELD:
+        mem[_ST_LOAD_FACTOR_FRONT] = _load_factor(params, mem[_ST_FZ_FRONT], static_front)
     if rear_source == _HUBS:
         mem[_ST_FZ_REAR] = max(inputs[IN.FZ_RL] + inputs[IN.FZ_RR], AXLE_LOAD_FLOOR)
         mem[_ST_R2_REAR] = _load_transfer2(inputs[IN.FZ_RL], inputs[IN.FZ_RR]) if excited else 0.0
     elif rear_source == _MODEL:
-        load = max(mass * params[P.GRAVITY] * params[P.LF] / wheelbase + longitudinal, AXLE_LOAD_FLOOR)
+        load = max(static_rear + longitudinal, AXLE_LOAD_FLOOR)
         ratio = min(lateral * params[P.LF] / wheelbase / load, 1.0)
         mem[_ST_FZ_REAR] = load
         mem[_ST_R2_REAR] = ratio * ratio
+    if rear_source != _HELD:
+        mem[_ST_LOAD_FACTOR_REAR] = _load_factor(params, mem[_ST_FZ_REAR], static_rear)
 
 
 @njit(cache=True)

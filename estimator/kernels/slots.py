@@ -104,6 +104,7 @@ class P(IntEnum):
     HUB_CHECK_STUCK = 56  # [s] a live tire's F_y bit-identical this long while its partner's changes: stuck
     HUB_CHECK_HOLD = 57  # [s] a flagged tire is cleared after passing every check this long
     ROBUST_SLIP_OFFSET_STD = 58  # [rad] std of the unobservable sideslip offset (toe, ply steer, IMU yaw alignment)
+    ROBUST_STIFFNESS_LOAD_EXPONENT = 59  # [-] p of C = C_0 (F_z,axle / F_z,axle,static)^p (longitudinal load transfer)
 
 
 N_PARAMS = len(P)

@@ -100,6 +100,7 @@ class RobustReference:
         self.since_excitation = 1.0e9
         self.axle_load = np.array([AXLE_LOAD_FLOOR, AXLE_LOAD_FLOOR])
         self.transfer2 = np.zeros(2)
+        self.load_factor = np.ones(2)  # (F_z,axle / F_z,axle,static)^p per axle
         self.delta = 0.0  # this cycle's road-wheel angle and front F_x, for the a_y observation
         self.fx_front = 0.0
         self.lat_noise_var = p[P.ROBUST_R_LAT_ACCEL] ** 2  # online a_y noise variance
@@ -118,7 +119,8 @@ class RobustReference:
         # the curve bends no more than lets its peak F_z sqrt(4 / (27 s)) reach the shown friction
         curvature = min(x[CURVATURE], CUBIC_PEAK_SHARE / max(self.grip, GRIP_FLOOR) ** 2)
         for axle, log_c, alpha in ((FRONT, LN_CF, ALPHA_F), (REAR, LN_CR, ALPHA_R)):
-            c = math.exp(x[log_c]) * (1.0 - x[LOAD_SENS] * self.transfer2[axle])  # C = C_0 (1 - q r^2)
+            # C = C_0 (F_z / F_z,static)^p (1 - q r^2)
+            c = math.exp(x[log_c]) * self.load_factor[axle] * (1.0 - x[LOAD_SENS] * self.transfer2[axle])
             forces[axle] = tire_curve(c, x[alpha], curvature, self.axle_load[axle])
         return forces
 
@@ -168,7 +170,7 @@ class RobustReference:
         return HELD if sensors == HubSensors.REQUIRED else MODEL
 
     def _axle_loads(self, inputs, sources, excited):
-        """F_z per axle and r^2 = ((F_z,l - F_z,r) / F_z)^2: the hubs, or hub-free from a_x, a_y and h."""
+        """F_z per axle, r^2 = ((F_z,l - F_z,r) / F_z)^2 and C's load factor: the hubs, or hub-free from a_x, a_y, h."""
         p = self.p
         mass, wheelbase, height = p[P.MASS], p[P.LF] + p[P.LR], p[P.CG_HEIGHT]
         static = mass * p[P.GRAVITY] * np.array([p[P.LR], p[P.LF]]) / wheelbase
@@ -184,6 +186,8 @@ class RobustReference:
             elif sources[axle] == MODEL:
                 self.axle_load[axle] = max(static[axle] + pitch[axle], AXLE_LOAD_FLOOR)
                 self.transfer2[axle] = min(roll[axle] / self.axle_load[axle], 1.0) ** 2
+            if sources[axle] != HELD:
+                self.load_factor[axle] = (self.axle_load[axle] / static[axle]) ** p[P.ROBUST_STIFFNESS_LOAD_EXPONENT]
 
     # ---- one cycle
     def update(self, inputs: np.ndarray, outputs: np.ndarray) -> np.ndarray:
@@ -345,7 +349,8 @@ class RobustReference:
         for axle, log_c, c_slot, std_slot, valid_slot in ((FRONT, LN_CF, OUT.CF, OUT.CF_STD, OUT.CF_VALID),
                                                           (REAR, LN_CR, OUT.CR, OUT.CR_STD, OUT.CR_VALID)):
             r2 = self.transfer2[axle]
-            value = math.exp(self.x[log_c]) * (1.0 - self.x[LOAD_SENS] * r2)
+            value = math.exp(self.x[log_c]) * self.load_factor[axle] * (1.0 - self.x[LOAD_SENS] * r2)
+            value = min(max(value, p[P.STIFFNESS_MIN]), p[P.STIFFNESS_MAX])
             grad = np.zeros(N)
             grad[log_c] = 1.0
             grad[LOAD_SENS] = -r2 / (1.0 - self.x[LOAD_SENS] * r2)
