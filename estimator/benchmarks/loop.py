@@ -113,7 +113,8 @@ class _Bench(_Car):
         super().__init__(self.codec)
         self.now = 0.0
         clock = {"clock": lambda: self.now} if simulated else {}
-        self.link = CanLink("virtual", self.channel, self.codec.input_ids, **clock)
+        self.link = CanLink("virtual", self.channel, self.codec.input_ids, monitor_ids=self.codec.output_ids,
+                            **clock)  # as `estimator run` builds it
         self.link.open(required=True)
         self.estimator = Estimator(self.cfg, self.codec)
         self.daemon = Daemon(self.cfg, self.estimator, self.link, Notifier({}))
