@@ -692,12 +692,18 @@ LIGHT_CLUSTER = {
 }
 
 
-def local_cluster(workers: int, threads: int = 1, **kwargs):
-    """An embedded LocalCluster of worker processes that takes every task up front, with light housekeeping.
+WORKER_SATURATION = 2.0  # tasks a worker holds per thread: the running one and the next
 
-    worker-saturation inf: each worker is sent its share of the logs at once instead of one at a time (Dask's
-    default queues root tasks on the scheduler), so a worker never waits for a scheduler round trip between
-    two logs; a killed worker's logs are still rescheduled, work stealing rebalances the end of the run.
+
+def local_cluster(workers: int, threads: int = 1, **kwargs):
+    """An embedded LocalCluster of worker processes, each holding one task beyond its threads, with light
+    housekeeping.
+
+    worker-saturation 2 (:data:`WORKER_SATURATION`): a 1-thread worker holds its running task and the next one, so
+    it never waits for a scheduler round trip between two tasks; the other tasks wait on the scheduler and go to
+    whichever worker frees a slot first, so the workers finish together. (With inf, each worker was sent a
+    contiguous share of the tasks up front and work stealing did not even it out: 2 workers / 1 was 1.76x with
+    the slower worker's last log ending 0.31 s after the other's, against 1.98x and 0.12 s.)
     :data:`LIGHT_CLUSTER`: the profiler off and the periodic monitors slower, because on a small machine the
     client, the scheduler and the nannies share the cores with the workers.
     """
@@ -707,7 +713,7 @@ def local_cluster(workers: int, threads: int = 1, **kwargs):
     import distributed  # noqa: F401 - registers the distributed config defaults
 
     quiet_dask()
-    with dask.config.set({"distributed.scheduler.worker-saturation": "inf", **LIGHT_CLUSTER}):
+    with dask.config.set({"distributed.scheduler.worker-saturation": WORKER_SATURATION, **LIGHT_CLUSTER}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
                                silence_logs=logging.ERROR, **kwargs)
     quiet_dask()
