@@ -689,6 +689,10 @@ LIGHT_CLUSTER = {
     "distributed.admin.tick.interval": "1s",  # every server's event-loop watchdog: 20 ms
     "distributed.admin.system-monitor.interval": "5s",  # psutil samples for the dashboard: 500 ms
     "distributed.worker.memory.monitor-interval": "1s",  # the nannies' and workers' memory checks: 100 ms
+    # glibc's malloc as it comes, not Dask's MALLOC_TRIM_THRESHOLD_=65536 (which also stops glibc from raising its
+    # mmap threshold, so every large array is a fresh mmap): the same replays in a worker 36.5 -> 35.3 ms/log,
+    # lower in 6 of 6 interleaved rounds, as fast as in the client process (35.7), load 0.9
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
 }
 
 
@@ -705,7 +709,7 @@ def local_cluster(workers: int, threads: int = 1, **kwargs):
     contiguous share of the tasks up front and work stealing did not even it out: 2 workers / 1 was 1.76x with
     the slower worker's last log ending 0.31 s after the other's, against 1.98x and 0.12 s.)
     :data:`LIGHT_CLUSTER`: the profiler off and the periodic monitors slower, because on a small machine the
-    client, the scheduler and the nannies share the cores with the workers.
+    client, the scheduler and the nannies share the cores with the workers; the workers' malloc untuned.
     """
     import dask
     from distributed import LocalCluster
