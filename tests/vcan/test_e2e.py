@@ -239,17 +239,10 @@ def test_replay_estimates_finite_and_valid(first_run, record_property):
     assert all(m["MODE"] == 2 for m in status)  # robust, the default
 
 
-#: the output-rate checks inside the TCG VM (issue 12 item 4, not yet shown there over 3 runs): with the guest on the
-#: TSC and qemu at nice -10 (tests/vcan/test_vm.py) the replay held 49.2 Hz of 50 (one run, host load ~3.4) and 42.5 Hz
-#: beside the flood; with qemu at the default priority 39.7 Hz at load ~6 (before: hpet, 45.2-46.4 Hz near idle);
-#: natively they are strict
-EMULATED_RATE = pytest.mark.xfail(bool(os.environ.get(EMULATED_ENV)), strict=False,
-                                  reason="TCG VM: replay 49.2 Hz of 50 at host load ~3.4 (39.7 at ~6), 42.5 "
-                                         "beside the flood; limit +-5 %")
-
-
+# the output-rate checks hold inside the TCG VM too (issue 12 item 4: three whole VM runs near idle with the guest on
+# the TSC and qemu at nice -10: replay 49.88 / 49.78 / 49.98 Hz of 50, beside the flood 50.08 / 49.96 / 50.04 Hz);
+# under host load they do not (42.5 Hz beside the flood at load ~3.4, 39.7 in the replay at ~6 with qemu at nice 0)
 @pytest.mark.realtime
-@EMULATED_RATE
 def test_replay_output_rate(first_run, record_property):
     start, end = first_run.played
     inside = [f for f in outputs(first_run.frames, STIFFNESS_ID) if start + 0.5 <= f.t <= end - 0.5]
@@ -321,7 +314,6 @@ def test_kernel_filters_keep_a_flood_of_unrelated_ids_away(restart):
 
 
 @pytest.mark.realtime
-@EMULATED_RATE
 def test_flood_keeps_rate(restart, record_property):
     run, _ = restart
     start, end = run.played
