@@ -12,9 +12,10 @@ scheduler. Its workers are warmed (``fleet.warm_workers``: imports and cached ke
 the warm-up is reported apart. Then REPEATS interleaved rounds (the machine is shared: neighbours in time see
 the same load), each round timing, on the same logs: ``replay()`` in this process without and with its
 ``--output`` log, the fleet's own per-log work (``complete_rows`` + ``process_log``) in this process, and
-``run_fleet`` with ``force`` on 1 and on 2 workers (order reversed every other round). Every ratio is taken inside one round and
-the figure is the median over the rounds. Like with like, per log, both sides read the log, run the same jitted
-pass and compute the truth metrics where a truth file is beside the log; what differs is stated per figure.
+``run_fleet`` with ``force`` on 1 and on 2 workers (order reversed every other round). Every ratio is taken
+inside one round and the figure is the median over the rounds. Like with like, per log, both sides read the log,
+run the same jitted pass and compute the truth metrics where a truth file is beside the log; what differs is
+stated per figure.
 The threads question is measured last, on its own cluster (1 worker process with 2 threads), so that no other
 cluster is alive meanwhile: the same worker runs the logs one at a time (each task holds both of its 2
 ``slot`` resources) and two at a time (one slot each).
