@@ -2,9 +2,9 @@
 
 State x = [beta, gamma, alpha_f_lag, alpha_r_lag, ln C_f0, ln C_r0, gyro_bias, s, q, b_y]: the kinematics of
 (1)/(4) drive beta with the IMU a_y less b_y, a random walk that takes the road bank, the body-roll tilt and
-the accelerometer offset; (2)/(5) drive gamma with the yaw moment of the tire model's axle forces; the slips follow (23);
-the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged slip, C at the
-axle's current load (an optional growth with the load, [tuning] robust_stiffness_load_exponent).
+the accelerometer offset; (2)/(5) drive gamma with the yaw moment of the tire model's axle forces; the slips
+follow (23); the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged
+slip, C at the axle's current load (an optional growth with the load, [tuning] robust_stiffness_load_exponent).
 Measurements, one scalar DD1 update each (46)-(50): the gyro (gamma + bias); per axle with hubs
 (ForceSource.HUBS) its summed hub forces; and, unless an axle is held, the IMU a_y predicted from both axles'
 tire forces (beside the hubs a second sensor of their sum, biased by an unmodelled body-roll tilt; hub-free,
@@ -194,18 +194,30 @@ def _tire_curve(stiffness, slip, curvature, axle_load):
 
 
 @njit(cache=True)
-def _axle_forces(mem, x):
-    """The tire model's front and rear axle lateral forces [N] at the state x (wheel frame)."""
+def _axle_force(mem, x, front):
+    """The tire model's lateral force [N] of the front (front = True) or rear axle at the state x (wheel frame)."""
     # the curve may bend no more than lets it reach the friction the car has shown (a tire at its limit
     # gives the force it gives: a model peak below it would leave no slip that explains the force)
     grip = max(mem[_ST_GRIP_USED], 1.0e-3)
     curvature = min(x[X_CURVATURE], CUBIC_PEAK_SHARE / (grip * grip))
-    sensitivity = x[X_LOAD_SENSITIVITY]
-    front_c = _axle_stiffness(x[X_LN_CF], sensitivity, mem[_ST_R2_FRONT], mem[_ST_LOAD_FACTOR_FRONT])
-    rear_c = _axle_stiffness(x[X_LN_CR], sensitivity, mem[_ST_R2_REAR], mem[_ST_LOAD_FACTOR_REAR])
-    front = _tire_curve(front_c, x[X_ALPHA_F], curvature, mem[_ST_FZ_FRONT])
-    rear = _tire_curve(rear_c, x[X_ALPHA_R], curvature, mem[_ST_FZ_REAR])
-    return front, rear
+    if front:
+        stiffness = _axle_stiffness(x[X_LN_CF], x[X_LOAD_SENSITIVITY], mem[_ST_R2_FRONT], mem[_ST_LOAD_FACTOR_FRONT])
+        return _tire_curve(stiffness, x[X_ALPHA_F], curvature, mem[_ST_FZ_FRONT])
+    stiffness = _axle_stiffness(x[X_LN_CR], x[X_LOAD_SENSITIVITY], mem[_ST_R2_REAR], mem[_ST_LOAD_FACTOR_REAR])
+    return _tire_curve(stiffness, x[X_ALPHA_R], curvature, mem[_ST_FZ_REAR])
+
+
+@njit(cache=True)
+def _axle_forces(mem, x):
+    """The tire model's front and rear axle lateral forces [N] at the state x (wheel frame)."""
+    return _axle_force(mem, x, True), _axle_force(mem, x, False)
+
+
+@njit(cache=True)
+def _lat_accel_of(params, mem, front, rear):
+    """The IMU a_y [m/s^2] the axle forces [N] (wheel frame) and this cycle's front F_x give: sum F_y / m."""
+    delta = mem[_ST_DELTA]
+    return (front * math.cos(delta) + mem[_ST_FX_FRONT] * math.sin(delta) + rear) / params[P.MASS]
 
 
 @njit(cache=True)
@@ -246,13 +258,19 @@ def _observation(params, mem, x, which):
     """One row of g(x) (32): the gyro [rad/s], an axle's tire force [N] or the IMU a_y [m/s^2]."""
     if which == Y_GYRO:
         return x[X_YAW_RATE] + x[X_GYRO_BIAS]
-    front, rear = _axle_forces(mem, x)
     if which == Y_FRONT:
-        return front
+        return _axle_force(mem, x, True)
     if which == Y_REAR:
-        return rear
-    delta = mem[_ST_DELTA]
-    return (front * math.cos(delta) + mem[_ST_FX_FRONT] * math.sin(delta) + rear) / params[P.MASS]
+        return _axle_force(mem, x, False)
+    front, rear = _axle_forces(mem, x)
+    return _lat_accel_of(params, mem, front, rear)
+
+
+@njit(cache=True)
+def _last_observed_state(which):
+    """The highest state index that row `which` of g (32) reads: the gyro gamma + bias, every force row the tire
+    states up to q (none reads b_y)."""
+    return X_GYRO_BIAS if which == Y_GYRO else X_LOAD_SENSITIVITY
 
 
 @njit(cache=True)
@@ -694,14 +712,14 @@ def _axle_force_std(params, inputs, outputs, mem, predicted, fl, fr, zl, zr, xl,
 
 
 @njit(cache=True)
-def _lat_accel_std(params, outputs, mem, predicted):
+def _lat_accel_std(params, outputs, mem, predicted, front, rear):
     """Measurement std of the IMU a_y against the tire model [m/s^2], inflated near the limit (25).
 
     The sensor noise (online estimate) plus the model's relative force error; the utilisation is each
-    axle's predicted force with the observer's F_x against mu times the axle load.
+    axle's predicted force [N] (front, rear) with the observer's F_x against mu times the axle load.
     """
-    use = _model_utilisation(params, mem, outputs[OUT.FX_FL] + outputs[OUT.FX_FR],
-                             outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
+    use = _utilisation(params, mem, front, rear, outputs[OUT.FX_FL] + outputs[OUT.FX_FR],
+                       outputs[OUT.FX_RL] + outputs[OUT.FX_RR])
     model = params[P.ROBUST_R_FORCE_REL] * abs(predicted)
     noise = _lat_accel_noise(params, mem)
     return math.sqrt(noise * noise + model * model), _utilisation_inflation(params, mem, use)
@@ -711,6 +729,12 @@ def _lat_accel_std(params, outputs, mem, predicted):
 def _model_utilisation(params, mem, fx_front, fx_rear):
     """Friction utilisation (25) of the tire model's axle forces with the observer's F_x [-], the larger axle."""
     front, rear = _axle_forces(mem, _estimate(mem))
+    return _utilisation(params, mem, front, rear, fx_front, fx_rear)
+
+
+@njit(cache=True)
+def _utilisation(params, mem, front, rear, fx_front, fx_rear):
+    """Friction utilisation (25) of the axle forces front, rear [N] with the observer's F_x [-], the larger axle."""
     mu = params[P.FRICTION_COEFFICIENT]
     use_front = math.hypot(front, fx_front) / (mu * mem[_ST_FZ_FRONT])
     use_rear = math.hypot(rear, fx_rear) / (mu * mem[_ST_FZ_REAR])
@@ -725,31 +749,36 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
     work = _work_matrix(mem, N_X + 1)
     learn_front = learn and front_source != _HELD
     learn_rear = learn and rear_source != _HELD
-    _scalar_update(params, mem, sqrt_cov, work, Y_GYRO, gyro, params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
+    _scalar_update(params, mem, sqrt_cov, work, Y_GYRO, gyro, _observation(params, mem, x, Y_GYRO),
+                   params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
     nis = 0.0
     rows = 0
     if front_source == _HUBS:
-        std, inflation = _axle_force_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_FRONT),
+        predicted = _observation(params, mem, x, Y_FRONT)
+        std, inflation = _axle_force_std(params, inputs, outputs, mem, predicted,
                                          IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR,
                                          mem[_ST_FRONT_NOISE_VAR])
-        nis += _inflated_update(params, mem, sqrt_cov, work, Y_FRONT, fy_front, std, inflation, learn_front,
-                                learn_rear, dt)
+        nis += _inflated_update(params, mem, sqrt_cov, work, Y_FRONT, fy_front, predicted, std, inflation,
+                                learn_front, learn_rear, dt)
         rows += 1
     if rear_source == _HUBS:
-        std, inflation = _axle_force_std(params, inputs, outputs, mem, _observation(params, mem, x, Y_REAR),
+        predicted = _observation(params, mem, x, Y_REAR)
+        std, inflation = _axle_force_std(params, inputs, outputs, mem, predicted,
                                          IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR,
                                          mem[_ST_REAR_NOISE_VAR])
-        nis += _inflated_update(params, mem, sqrt_cov, work, Y_REAR, fy_rear, std, inflation, learn_front,
-                                learn_rear, dt)
+        nis += _inflated_update(params, mem, sqrt_cov, work, Y_REAR, fy_rear, predicted, std, inflation,
+                                learn_front, learn_rear, dt)
         rows += 1
     # the IMU a_y measures the summed tire forces in every mode: beside the hubs it is a second sensor of that
     # sum (an accelerometer and the hubs' strain gauges share no noise; a body-roll tilt of the IMU is not
     # modelled and biases the row: docs/estimator-design.md, session 6), hub-free the only one; not while an
     # axle is held (its tire model is not being followed)
     if front_source != _HELD and rear_source != _HELD:
-        std, inflation = _lat_accel_std(params, outputs, mem, _observation(params, mem, x, Y_LAT_ACCEL))
-        nis += _inflated_update(params, mem, sqrt_cov, work, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], std, inflation,
-                                learn_front, learn_rear, dt)
+        front, rear = _axle_forces(mem, x)
+        predicted = _lat_accel_of(params, mem, front, rear)
+        std, inflation = _lat_accel_std(params, outputs, mem, predicted, front, rear)
+        nis += _inflated_update(params, mem, sqrt_cov, work, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], predicted, std,
+                                inflation, learn_front, learn_rear, dt)
         rows += 1
     if rows > 0:
         mem[_ST_NIS] += min(dt / NIS_WINDOW, 1.0) * (nis / rows - mem[_ST_NIS])
@@ -757,9 +786,11 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
 
 
 @njit(cache=True)
-def _inflated_update(params, mem, sqrt_cov, work, which, measured, std, inflation, learn_front, learn_rear, dt):
+def _inflated_update(params, mem, sqrt_cov, work, which, measured, predicted, std, inflation, learn_front, learn_rear,
+                     dt):
     """One force / a_y row with its std x the near-limit inflation, then lambda's matching; returns its NIS."""
-    nis, excess = _scalar_update(params, mem, sqrt_cov, work, which, measured, std * inflation, learn_front, learn_rear)
+    nis, excess = _scalar_update(params, mem, sqrt_cov, work, which, measured, predicted, std * inflation, learn_front,
+                                 learn_rear)
     _match_limit_inflation(mem, excess, inflation, dt)
     return nis
 
@@ -777,9 +808,11 @@ def _clamp_state(params, mem):
 
 
 @njit(cache=True)
-def _scalar_update(params, mem, sqrt_cov, work, which, measured, std, update_front_stiffness,
+def _scalar_update(params, mem, sqrt_cov, work, which, measured, predicted, std, update_front_stiffness,
                    update_rear_stiffness):
     """DD1 measurement step (46)-(50), (34), (35), (40) of one scalar row in square-root Joseph form.
+
+    predicted is the row's g(x_bar) (the caller has it already: the row's std scales with it).
 
     The stiffness (and tire-shape) rows of the gain are zeroed outside the excitation gate. Returns the
     normalised innovation squared nu^2 / P_y and the excess (nu^2 - H P H^T) / R of _match_limit_inflation [-].
@@ -788,8 +821,12 @@ def _scalar_update(params, mem, sqrt_cov, work, which, measured, std, update_fro
     point = _work_vector(mem, _W_XP)
     syx = _work_vector(mem, _W_SYX)
     gain = _work_vector(mem, _W_K)
-    innovation = measured - _observation(params, mem, x, which)  # (46)
+    innovation = measured - predicted  # (46)
+    last = _last_observed_state(which)
     for j in range(N_X):  # (48), both evaluations at the a priori x_bar (erratum of (48))
+        if j > last:  # S is lower triangular: column j moves only states >= j, which this row does not read
+            syx[j] = 0.0
+            continue
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
         plus = _observation(params, mem, point, which)
         sigma_point(x, sqrt_cov, j, -INTERVAL, point)
