@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from estimator import config
 from estimator.kernels import state_layout as L
-from estimator.kernels import robust, step
+from estimator.kernels import model, robust, step
 from estimator.kernels.slots import IN, N_INPUTS, N_OUTPUTS, OUT, ROBUST_STATE_OFFSET, Mode, P
 
 DT = 0.01
@@ -119,6 +119,48 @@ def test_preprocessing_speed_steer_force_and_yaw_moment():
     for _ in range(50):
         step.cycle_step(params, row, state, out)
     assert out[OUT.FX_FL] == pytest.approx(math.sqrt(4000.0**2 - 3600.0**2), rel=1e-12)
+
+
+def test_without_hub_data_the_friction_circle_comes_from_the_planar_motion():
+    """(25) hub-free: F_z from the static load and the load transfer, F_y at the car's utilisation a_y / g; stale
+    hub forces of a timed-out tire are not used."""
+    params = config.default_params(Mode.PAPER)
+    m, lf, lr, h, d, g, r = (params[P.MASS], params[P.LF], params[P.LR], params[P.CG_HEIGHT], params[P.TRACK],
+                             params[P.GRAVITY], params[P.WHEEL_RADIUS])
+    state = step.new_state(params)
+    row = np.zeros(N_INPUTS)
+    row[IN.DT] = DT
+    row[IN.MOTOR_FL_OK:IN.TORQUE_OK_RR + 1] = 1.0
+    row[IN.TIRE_FL_OK:IN.TIRE_RR_OK + 1] = 0.0  # no fresh hub frame
+    row[IN.FY_FL:IN.FY_RR + 1] = 5000.0  # stale hub values: would leave no room at all
+    row[IN.FZ_FL:IN.FZ_RR + 1] = 5000.0
+    row[IN.WHEEL_SPEED_FL:IN.WHEEL_SPEED_RR + 1] = 60.0
+    lat_accel = 0.6 * g  # turning left: the right tires gain load
+    row[IN.LAT_ACCEL] = lat_accel
+    row[IN.MOTOR_TORQUE_FL:IN.MOTOR_TORQUE_RR + 1] = 20000.0 * r  # asks for far more than any tire has
+    out = np.zeros(N_OUTPUTS)
+    for _ in range(50):
+        step.cycle_step(params, row, state, out)
+    lateral_transfer = {"front": m * lat_accel * h / d * lr / (lf + lr), "rear": m * lat_accel * h / d * lf / (lf + lr)}
+    static = {"front": m * g * lr / (lf + lr) / 2, "rear": m * g * lf / (lf + lr) / 2}
+    for slot, axle, side in ((OUT.FX_FL, "front", -1), (OUT.FX_FR, "front", 1), (OUT.FX_RL, "rear", -1),
+                             (OUT.FX_RR, "rear", 1)):
+        load = static[axle] + side * lateral_transfer[axle]
+        assert out[slot] == pytest.approx(load * math.sqrt(1.0 - 0.6 ** 2), rel=1e-9), slot  # mu = 1
+
+
+def test_rigid_body_tire_forces_carry_the_weight_and_the_lateral_force():
+    params = config.default_params(Mode.ROBUST)
+    m, g = params[P.MASS], params[P.GRAVITY]
+    rng = np.random.default_rng(3)
+    for lat_accel, long_accel in rng.uniform(-4.0, 4.0, size=(20, 2)):
+        forces = [model.rigid_body_tire_forces(params, w, lat_accel, long_accel) for w in range(4)]
+        assert sum(f[1] for f in forces) == pytest.approx(m * g, rel=1e-12)
+        assert sum(f[0] for f in forces) == pytest.approx(m * lat_accel, rel=1e-12)
+        front, rear = forces[0][1] + forces[1][1], forces[2][1] + forces[3][1]
+        moment = params[P.LF] * front - params[P.LR] * rear  # about the CG: the pitch balance m a_x h
+        assert moment == pytest.approx(-m * long_accel * params[P.CG_HEIGHT], abs=1e-6)
+        assert (forces[1][1] > forces[0][1]) == (lat_accel > 0.0)  # a left turn loads the right tires
 
 
 @pytest.mark.parametrize("mode", [Mode.PAPER, Mode.COUPLED])

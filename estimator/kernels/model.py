@@ -52,6 +52,24 @@ def front_wheel_forces(front_stiffness, beta, yaw_rate, steer, speed, lf, track)
 
 
 @njit(cache=True)
+def rigid_body_tire_forces(params, wheel, lat_accel, long_accel):
+    """(F_y, F_z) [N] of one tire (0 FL, 1 FR, 2 RL, 3 RR) from the car's planar accelerations [m/s^2], for a tire
+    without hub data: the static load, plus the longitudinal transfer m a_x h / l (half per tire) and the lateral
+    transfer m a_y h / d shared as the static loads are (as the robust filter's hub-free axle loads); F_y the same
+    share of m a_y as F_z is of m g (every tire at the car's lateral utilisation a_y / g)."""
+    mass = params[P.MASS]
+    wheelbase = params[P.LF] + params[P.LR]
+    front = wheel < 2
+    share = (params[P.LR] if front else params[P.LF]) / wheelbase  # the axle's share of the static weight
+    longitudinal = 0.5 * mass * long_accel * params[P.CG_HEIGHT] / wheelbase
+    lateral = mass * lat_accel * params[P.CG_HEIGHT] / params[P.TRACK] * share  # ISO: a_y > 0 loads the right
+    load = 0.5 * mass * params[P.GRAVITY] * share + (-longitudinal if front else longitudinal) + \
+        (lateral if wheel % 2 == 1 else -lateral)
+    load = max(load, 0.0)
+    return lat_accel * load / params[P.GRAVITY], load
+
+
+@njit(cache=True)
 def yaw_moment(fx_fl, fx_fr, fx_rl, fx_rr, steer, track):
     """(3) yaw moment of the longitudinal forces [N m]: d/2 (F_rr - F_rl) + d/2 (F_fr - F_fl) cos delta_f."""
     return 0.5 * track * (fx_rr - fx_rl) + 0.5 * track * (fx_fr - fx_fl) * math.cos(steer)

@@ -23,7 +23,7 @@ from numba import njit
 from estimator.kernels import state_layout as L
 from estimator.kernels.dd1 import dd1_step
 from estimator.kernels.hubcheck import hub_check
-from estimator.kernels.model import VEHICLE_MODEL, yaw_moment
+from estimator.kernels.model import VEHICLE_MODEL, rigid_body_tire_forces, yaw_moment
 from estimator.kernels.observers import (force_observer_prime, force_observer_step, friction_circle_clamp,
                                          lowpass51)
 from estimator.kernels.rls import coupled_regressors, paper_regressors, rls_pair_update, rls_scalar_update
@@ -206,8 +206,11 @@ def _preprocess(params, inputs, state, outputs, dt):
         state[L.OBSERVER_PRIMED + w] = 1.0 if motor_ok else 0.0
         force = force_observer_step(observer, w, torque, inputs[_IN_SPEED + w], radius,
                                     params[P.WHEEL_INERTIA], cutoff, dt)
-        outputs[_OUT_FX + w] = friction_circle_clamp(force, inputs[_IN_FY + w], inputs[_IN_FZ + w],
-                                                     params[P.FRICTION_COEFFICIENT])  # (25)
+        if inputs[_IN_TIRE_OK + w] > 0.5:
+            lateral, vertical = inputs[_IN_FY + w], inputs[_IN_FZ + w]
+        else:  # no (fresh) hub data: the friction circle from the planar motion, not from stale or absent forces
+            lateral, vertical = rigid_body_tire_forces(params, w, inputs[IN.LAT_ACCEL], inputs[IN.LONG_ACCEL])
+        outputs[_OUT_FX + w] = friction_circle_clamp(force, lateral, vertical, params[P.FRICTION_COEFFICIENT])  # (25)
     outputs[OUT.YAW_MOMENT] = yaw_moment(outputs[OUT.FX_FL], outputs[OUT.FX_FR], outputs[OUT.FX_RL],
                                          outputs[OUT.FX_RR], steer, params[P.TRACK])
     return n_speed > 0
