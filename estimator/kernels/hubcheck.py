@@ -146,24 +146,10 @@ def _common_gain(front_gain, front_variance, rear_gain, rear_variance, relative_
         kappa = 0.0
     return min(max(kappa, -relative_tolerance), relative_tolerance)
 
-
 @njit(cache=True)
-def hub_check(params, inputs, state, outputs):
-    """One cycle of the hub fault check (outputs VX, STEER_ANGLE, FX_*, YAW_MOMENT already filled)."""
-    nominal_dt = params[P.DT]
-    dt = min(max(inputs[IN.DT], 0.1 * nominal_dt), 10.0 * nominal_dt)
-    tau = params[P.HUB_CHECK_TIME_CONSTANT]
-    smoothing = min(dt / tau, 1.0)  # gain of each first-order stage
-    stuck_time = params[P.HUB_CHECK_STUCK]
-    force_tolerance = params[P.HUB_CHECK_FORCE_TOLERANCE]
-    relative_tolerance = params[P.HUB_CHECK_RELATIVE_TOLERANCE]
-    noise_memory = min(dt / NOISE_WINDOW, 1.0)
-    learn_memory = min(dt / LEARN_WINDOW, 1.0)
-    # the two-stage residual's samples are correlated over ~2 tau: one sample carries dt / (2 tau) of the
-    # information a white one would
-    correlation = 2.0 * tau / dt
-
-    # gamma' from the gyro's first difference (its noise is low-passed with the residual below)
+def _yaw_acceleration(inputs, state, dt, noise_memory):
+    """(balance possible, gamma' [rad/s^2]) from the gyro's first difference (its noise is low-passed with the
+    residual); updates the gyro's history and its noise variance from the second differences."""
     gyro = inputs[IN.YAW_RATE]
     reference_ok = inputs[IN.IMU_OK] > 0.5 and inputs[IN.STEERING_OK] > 0.5
     samples = state[L.HUB_GYRO_SAMPLES]
@@ -175,8 +161,16 @@ def hub_check(params, inputs, state, outputs):
     state[L.HUB_PREV_GYRO2] = state[L.HUB_PREV_GYRO]
     state[L.HUB_PREV_GYRO] = gyro
     state[L.HUB_GYRO_SAMPLES] = min(samples + 1.0, 2.0) if reference_ok else 0.0
+    return balance_possible, yaw_accel
 
-    unstuck = (False, False)  # per axle: a tire's stuck value moved again this cycle
+
+@njit(cache=True)
+def _update_unchanged_times(params, inputs, state, dt):
+    """(front, rear) unstuck: per axle, whether a tire whose F_y had been unchanged for P.HUB_CHECK_STUCK [s]
+    moved again this cycle; updates each tire's unchanged time [s], last valid F_y and ever-valid mark."""
+    stuck_time = params[P.HUB_CHECK_STUCK]
+    front_unstuck = False
+    rear_unstuck = False
     for w in range(L.N_WHEELS):
         force = inputs[_IN_FY + w]
         if inputs[_IN_TIRE_OK + w] > 0.5:
@@ -184,121 +178,187 @@ def hub_check(params, inputs, state, outputs):
                 state[L.HUB_UNCHANGED_TIME + w] += dt
             else:
                 if state[L.HUB_UNCHANGED_TIME + w] >= stuck_time:
-                    unstuck = (True, unstuck[1]) if w < 2 else (unstuck[0], True)
+                    if w < 2:
+                        front_unstuck = True
+                    else:
+                        rear_unstuck = True
                 state[L.HUB_UNCHANGED_TIME + w] = 0.0
             state[L.HUB_EVER_VALID + w] = 1.0
             state[L.HUB_PREV_FY + w] = force
         else:
             state[L.HUB_UNCHANGED_TIME + w] = 0.0
+    return front_unstuck, rear_unstuck
 
-    white_gain, difference_gain = _two_stage_gains(smoothing)
+
+@njit(cache=True)
+def _axle_live(inputs, axle):
+    """Whether both tires of the axle (0 front, 1 rear) sent a valid frame this cycle."""
+    left_ok = inputs[_IN_TIRE_OK + 2 * axle]
+    right_ok = inputs[_IN_TIRE_OK + 2 * axle + 1]
+    return left_ok > 0.5 and right_ok > 0.5
+
+
+@njit(cache=True)
+def _all_hubs_healthy(inputs, state):
+    """Whether every hub is live and no tire is flagged (the condition for learning the gains and skews)."""
     any_flagged = False
     for w in range(L.N_WHEELS):
         any_flagged = any_flagged or state[L.HUB_FLAGGED + w] > 0.5
     all_live = True
     for w in range(L.N_WHEELS):
         all_live = all_live and inputs[_IN_TIRE_OK + w] > 0.5
-    cos_delta = math.cos(outputs[OUT.STEER_ANGLE])
+    return all_live and not any_flagged
 
-    # --- both stages of each axle's residual and of each tire's force; the force rates [N/s]
-    front_rate = 0.0
-    rear_rate = 0.0
-    front_balanced = False
-    rear_balanced = False
+
+@njit(cache=True)
+def _low_pass_hub_forces(inputs, state, axle, dt, smoothing):
+    """Both low-pass stages of the axle's live tire forces [N]; returns the rate [N/s] of their second-stage sum."""
+    rate = 0.0
+    for w in (2 * axle, 2 * axle + 1):
+        if inputs[_IN_TIRE_OK + w] > 0.5:
+            first = state[L.HUB_FORCE + w] + smoothing * (inputs[_IN_FY + w] - state[L.HUB_FORCE + w])
+            second = state[L.HUB_FORCE2 + w] + smoothing * (first - state[L.HUB_FORCE2 + w])
+            rate += (second - state[L.HUB_FORCE2 + w]) / dt
+            state[L.HUB_FORCE + w] = first
+            state[L.HUB_FORCE2 + w] = second
+    return rate
+
+
+@njit(cache=True)
+def _low_pass_residual(inputs, state, axle, raw, gyro_free, smoothing, noise_memory):
+    """Both low-pass stages of the axle's balance residual [N] and its partner difference [N], and the noise
+    variance [N^2] of its gyro-free residual from the first differences."""
+    noise = L.HUB_RAW_NOISE + 3 * axle  # [have previous, previous gyro-free residual, its variance]
+    if state[noise] > 0.5:
+        step = gyro_free - state[noise + 1]
+        state[noise + 2] += noise_memory * (0.5 * step * step - state[noise + 2])
+    state[noise] = 1.0
+    state[noise + 1] = gyro_free
+    state[L.HUB_RESIDUAL + axle] += smoothing * (raw - state[L.HUB_RESIDUAL + axle])
+    state[L.HUB_RESIDUAL2 + axle] += smoothing * (state[L.HUB_RESIDUAL + axle]
+                                                  - state[L.HUB_RESIDUAL2 + axle])
+    state[L.HUB_PARTNER_DIFF + axle] += smoothing * (
+        inputs[_IN_FY + 2 * axle] - inputs[_IN_FY + 2 * axle + 1] - state[L.HUB_PARTNER_DIFF + axle])
+
+
+@njit(cache=True)
+def _reset_residual(state, axle):
+    """Restarts the axle's residual, partner difference and noise measurement (while it is not balanced)."""
+    state[L.HUB_RAW_NOISE + 3 * axle] = 0.0
+    state[L.HUB_RESIDUAL + axle] = 0.0
+    state[L.HUB_RESIDUAL2 + axle] = 0.0
+    state[L.HUB_PARTNER_DIFF + axle] = 0.0
+
+
+@njit(cache=True)
+def _axle_fails(params, state, axle, dt, rate, kappa, lag, lag_std, floor):
+    """Whether a balanced axle fails its force balance, or in straight driving its partner difference.
+
+    rate [N/s] of the axle's hub sum, kappa [-] the common gain, lag [s] and lag_std [s] the learned sampling
+    skew, floor [N] the balance's noise floor (_learned_gain_and_lag).
+    """
+    tau = params[P.HUB_CHECK_TIME_CONSTANT]
+    force_tolerance = params[P.HUB_CHECK_FORCE_TOLERANCE]
+    relative_tolerance = params[P.HUB_CHECK_RELATIVE_TOLERANCE]
+    left = 2 * axle
+    right = left + 1
+    hub_sum = state[L.HUB_FORCE2 + left] + state[L.HUB_FORCE2 + right]
+    without_common = state[L.HUB_RESIDUAL2 + axle] - kappa * hub_sum
+    residual = without_common - lag * rate
+    balance_force = hub_sum - residual  # the inversion's
+    # straight: the axle's force is small and stays so over the partner difference's memory (as the force
+    # of a lane change's axle sweeps through zero the tires still differ by their load transfer)
+    straight = abs(balance_force) + 2.0 * tau * abs(rate) <= force_tolerance
+    implied = min(abs((1.0 - kappa) * state[L.HUB_FORCE2 + left] - residual),
+                  abs((1.0 - kappa) * state[L.HUB_FORCE2 + right] - residual))
+    skew = max(SKEW_UNCERTAINTY * dt, 3.0 * lag_std) * rate  # what the learned lag may have missed
+    threshold = max(math.hypot(floor, skew),
+                    min(force_tolerance, relative_tolerance * implied))
+    partner_difference = abs(state[L.HUB_PARTNER_DIFF + axle])
+    # The balance sees only the axle sum: a residual r is explained as well by an offset r on either tire
+    # as by a gain F_w / (F_w - r) on either, so it flags both. Nor can the partner comparison pick one:
+    # load-sensitive tires at the same slip do not share F_y / F_z (the lightly loaded inner tire's is
+    # up to 47 % higher at a_y 6 m/s^2 on the default car), so F_y / F_z differs far beyond 10 % when healthy.
+    return abs(residual) > threshold or (straight and partner_difference > force_tolerance)
+
+
+@njit(cache=True)
+def _flag_axle_tires(params, inputs, state, axle, dt, balanced, axle_fails):
+    """Flags the axle's tires that are silent, stuck or on a failing axle, and clears a flag after
+    P.HUB_CHECK_HOLD [s] of balanced passes; returns the axle's bits of the fault mask."""
+    stuck_time = params[P.HUB_CHECK_STUCK]
+    left = 2 * axle
+    right = left + 1
+    mask = 0
+    for side in range(2):
+        w = left + side
+        partner = right - side
+        live = inputs[_IN_TIRE_OK + w] > 0.5
+        silent = not live and state[L.HUB_EVER_VALID + w] > 0.5
+        stuck = (live and state[L.HUB_UNCHANGED_TIME + w] >= stuck_time
+                 and inputs[_IN_TIRE_OK + partner] > 0.5 and state[L.HUB_UNCHANGED_TIME + partner] < stuck_time)
+        if silent or stuck or axle_fails:
+            state[L.HUB_FLAGGED + w] = 1.0
+            state[L.HUB_PASS_TIME + w] = 0.0
+        elif balanced:
+            state[L.HUB_PASS_TIME + w] += dt
+            if state[L.HUB_PASS_TIME + w] >= params[P.HUB_CHECK_HOLD]:
+                state[L.HUB_FLAGGED + w] = 0.0
+        if state[L.HUB_FLAGGED + w] > 0.5:
+            mask |= 1 << w
+    return mask
+
+
+@njit(cache=True)
+def hub_check(params, inputs, state, outputs):
+    """One cycle of the hub fault check (outputs VX, STEER_ANGLE, FX_*, YAW_MOMENT already filled)."""
+    nominal_dt = params[P.DT]
+    dt = min(max(inputs[IN.DT], 0.1 * nominal_dt), 10.0 * nominal_dt)
+    tau = params[P.HUB_CHECK_TIME_CONSTANT]
+    smoothing = min(dt / tau, 1.0)  # gain of each first-order stage
+    noise_memory = min(dt / NOISE_WINDOW, 1.0)
+    learn_memory = min(dt / LEARN_WINDOW, 1.0)
+    # the two-stage residual's samples are correlated over ~2 tau: one sample carries dt / (2 tau) of the
+    # information a white one would
+    correlation = 2.0 * tau / dt
+
+    balance_possible, yaw_accel = _yaw_acceleration(inputs, state, dt, noise_memory)
+    front_unstuck, rear_unstuck = _update_unchanged_times(params, inputs, state, dt)
+
+    # --- both stages of each axle's residual and of each tire's force; the force rates [N/s]. Restart the
+    # residual as the balance comes back or a stuck tire moves again: the memories of the frozen value, or of
+    # a time without balance, would judge the new data
+    front_balanced = _axle_live(inputs, 0) and balance_possible and not front_unstuck
+    rear_balanced = _axle_live(inputs, 1) and balance_possible and not rear_unstuck
+    front_rate = _low_pass_hub_forces(inputs, state, 0, dt, smoothing)
+    rear_rate = _low_pass_hub_forces(inputs, state, 1, dt, smoothing)
+    cos_delta = math.cos(outputs[OUT.STEER_ANGLE])
     for axle in range(2):
-        left = 2 * axle
-        right = left + 1
-        axle_live = inputs[_IN_TIRE_OK + left] > 0.5 and inputs[_IN_TIRE_OK + right] > 0.5
-        # restart the residual (below) as the balance comes back or a stuck tire moves again: the memories of
-        # the frozen value, or of a time without balance, would judge the new data
-        balanced = axle_live and balance_possible and not unstuck[axle]
-        noise = L.HUB_RAW_NOISE + 3 * axle
-        rate = 0.0
-        for w in (left, right):
-            if inputs[_IN_TIRE_OK + w] > 0.5:
-                first = state[L.HUB_FORCE + w] + smoothing * (inputs[_IN_FY + w] - state[L.HUB_FORCE + w])
-                second = state[L.HUB_FORCE2 + w] + smoothing * (first - state[L.HUB_FORCE2 + w])
-                rate += (second - state[L.HUB_FORCE2 + w]) / dt
-                state[L.HUB_FORCE + w] = first
-                state[L.HUB_FORCE2 + w] = second
-        if balanced:
+        axle_balanced = front_balanced if axle == 0 else rear_balanced
+        if axle_balanced:
             raw = _axle_balance_residual(params, inputs, outputs, axle, yaw_accel)
             # the residual without its gyro term: white sensor noise only, measured from first differences
             gyro_free = raw + (params[P.YAW_INERTIA] * yaw_accel / (params[P.LF] + params[P.LR])
                                * (1.0 / cos_delta if axle == 0 else -1.0))
-            if state[noise] > 0.5:
-                step = gyro_free - state[noise + 1]
-                state[noise + 2] += noise_memory * (0.5 * step * step - state[noise + 2])
-            state[noise] = 1.0
-            state[noise + 1] = gyro_free
-            state[L.HUB_RESIDUAL + axle] += smoothing * (raw - state[L.HUB_RESIDUAL + axle])
-            state[L.HUB_RESIDUAL2 + axle] += smoothing * (state[L.HUB_RESIDUAL + axle]
-                                                          - state[L.HUB_RESIDUAL2 + axle])
-            state[L.HUB_PARTNER_DIFF + axle] += smoothing * (
-                inputs[_IN_FY + left] - inputs[_IN_FY + right] - state[L.HUB_PARTNER_DIFF + axle])
+            _low_pass_residual(inputs, state, axle, raw, gyro_free, smoothing, noise_memory)
         else:
-            state[noise] = 0.0
-            state[L.HUB_RESIDUAL + axle] = 0.0
-            state[L.HUB_RESIDUAL2 + axle] = 0.0
-            state[L.HUB_PARTNER_DIFF + axle] = 0.0
-        if axle == 0:
-            front_rate = rate
-            front_balanced = balanced
-        else:
-            rear_rate = rate
-            rear_balanced = balanced
+            _reset_residual(state, axle)
 
     # --- per axle, the weighted least squares of the residual on [hub sum, its rate]: the axle's apparent gain
     # and sampling skew, learned while every hub is live and no tire is flagged
-    learning = front_balanced and rear_balanced and all_live and not any_flagged
-    front = _learned_gain_and_lag(params, state, 0, dt, front_rate, learning, learn_memory, correlation,
-                                  white_gain, difference_gain)
-    rear = _learned_gain_and_lag(params, state, 1, dt, rear_rate, learning, learn_memory, correlation,
-                                 white_gain, difference_gain)
-    kappa = _common_gain(front[0], front[1], rear[0], rear[1], relative_tolerance)
-    lags = (front[2], rear[2])
-    lag_stds = (front[3], rear[3])
-    floors = (front[4], rear[4])
+    white_gain, difference_gain = _two_stage_gains(smoothing)
+    learning = front_balanced and rear_balanced and _all_hubs_healthy(inputs, state)
+    front_gain, front_variance, front_lag, front_lag_std, front_floor = _learned_gain_and_lag(
+        params, state, 0, dt, front_rate, learning, learn_memory, correlation, white_gain, difference_gain)
+    rear_gain, rear_variance, rear_lag, rear_lag_std, rear_floor = _learned_gain_and_lag(
+        params, state, 1, dt, rear_rate, learning, learn_memory, correlation, white_gain, difference_gain)
+    kappa = _common_gain(front_gain, front_variance, rear_gain, rear_variance,
+                         params[P.HUB_CHECK_RELATIVE_TOLERANCE])
 
-    mask = 0
-    for axle in range(2):
-        left = 2 * axle
-        right = left + 1
-        balanced = front_balanced if axle == 0 else rear_balanced
-        rate = front_rate if axle == 0 else rear_rate
-        hub_sum = state[L.HUB_FORCE2 + left] + state[L.HUB_FORCE2 + right]
-        lag = lags[axle]
-        without_common = state[L.HUB_RESIDUAL2 + axle] - kappa * hub_sum
-        residual = without_common - lag * rate
-        balance_force = hub_sum - residual  # the inversion's
-        # straight: the axle's force is small and stays so over the partner difference's memory (as the force
-        # of a lane change's axle sweeps through zero the tires still differ by their load transfer)
-        straight = abs(balance_force) + 2.0 * tau * abs(rate) <= force_tolerance
-        implied = min(abs((1.0 - kappa) * state[L.HUB_FORCE2 + left] - residual),
-                      abs((1.0 - kappa) * state[L.HUB_FORCE2 + right] - residual))
-        skew = max(SKEW_UNCERTAINTY * dt, 3.0 * lag_stds[axle]) * rate  # what the learned lag may have missed
-        threshold = max(math.hypot(floors[axle], skew),
-                        min(force_tolerance, relative_tolerance * implied))
-        # The balance sees only the axle sum: a residual r is explained as well by an offset r on either tire
-        # as by a gain F_w / (F_w - r) on either, so it flags both. Nor can the partner comparison pick one:
-        # load-sensitive tires at the same slip do not share F_y / F_z (the lightly loaded inner tire's is
-        # up to 47 % higher at a_y 6 m/s^2 on the default car), so F_y / F_z differs far beyond 10 % when healthy.
-        axle_fails = balanced and (abs(residual) > threshold
-                                   or (straight and abs(state[L.HUB_PARTNER_DIFF + axle]) > force_tolerance))
-        for side in range(2):
-            w = left + side
-            partner = right - side
-            live = inputs[_IN_TIRE_OK + w] > 0.5
-            silent = not live and state[L.HUB_EVER_VALID + w] > 0.5
-            stuck = (live and state[L.HUB_UNCHANGED_TIME + w] >= stuck_time
-                     and inputs[_IN_TIRE_OK + partner] > 0.5 and state[L.HUB_UNCHANGED_TIME + partner] < stuck_time)
-            if silent or stuck or axle_fails:
-                state[L.HUB_FLAGGED + w] = 1.0
-                state[L.HUB_PASS_TIME + w] = 0.0
-            elif balanced:
-                state[L.HUB_PASS_TIME + w] += dt
-                if state[L.HUB_PASS_TIME + w] >= params[P.HUB_CHECK_HOLD]:
-                    state[L.HUB_FLAGGED + w] = 0.0
-            if state[L.HUB_FLAGGED + w] > 0.5:
-                mask |= 1 << w
+    front_fails = front_balanced and _axle_fails(params, state, 0, dt, front_rate, kappa, front_lag,
+                                                 front_lag_std, front_floor)
+    mask = _flag_axle_tires(params, inputs, state, 0, dt, front_balanced, front_fails)
+    rear_fails = rear_balanced and _axle_fails(params, state, 1, dt, rear_rate, kappa, rear_lag,
+                                               rear_lag_std, rear_floor)
+    mask |= _flag_axle_tires(params, inputs, state, 1, dt, rear_balanced, rear_fails)
     outputs[OUT.HUB_FAULTS] = float(mask)
