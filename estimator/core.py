@@ -45,8 +45,8 @@ QUEUE_CAPACITY = 4096  # frames per cycle; more are dropped and counted (a CAN b
 # STATUS= words for an axle's ForceSource (EST_DIAG FRONT_FORCE_SOURCE / REAR_FORCE_SOURCE)
 SOURCE_WORDS = {ForceSource.HELD: "held", ForceSource.HUBS: "hubs", ForceSource.MODEL: "model"}
 # slots read by Python every cycle, as plain ints (an IntEnum member costs ~0.2 us to look up and to index with)
-_CF, _CF_STD, _CF_VALID = int(OUT.CF), int(OUT.CF_STD), int(OUT.CF_VALID)
-_CR, _CR_STD, _CR_VALID = int(OUT.CR), int(OUT.CR_STD), int(OUT.CR_VALID)
+_CF, _CF_STD, _CF_VALID, _CF_NOMINAL = int(OUT.CF), int(OUT.CF_STD), int(OUT.CF_VALID), int(OUT.CF_NOMINAL)
+_CR, _CR_STD, _CR_VALID, _CR_NOMINAL = int(OUT.CR), int(OUT.CR_STD), int(OUT.CR_VALID), int(OUT.CR_NOMINAL)
 _DROPPED_FRAMES, _BUS_FAULT = int(CNT.DROPPED_FRAMES), int(CNT.BUS_FAULT)
 _BUS_FAULT_SOURCE = N_OUTPUTS + int(STATUS.BUS_FAULT)
 # one queued frame: t [s], id, dlc [byte], flags (FLAG bits), the first 8 data bytes (shorter data zero-padded)
@@ -225,7 +225,7 @@ class Estimator:
         self._invalid_mask = 0
         self._intrusion_mask = 0
         self._intrusion_output_mask = 0
-        self._last_valid = {"front": None, "rear": None}  # (C [N/rad], variance [(N/rad)^2]) when last valid
+        self._last_valid = {"front": None, "rear": None}  # (nominal C [N/rad], variance [(N/rad)^2]) when last valid
         self._prior: tuple[float, float, float, float] | None = None
         self._check_kernel_boundary()
         # a call unboxes every array argument (~36 here: 2.0 us hot, ~6 us more than one typed List after a
@@ -474,18 +474,21 @@ class Estimator:
 
     # ---------------------------------------------------------------- persistence
     def _remember_valid(self) -> None:
+        """The last valid stiffness per axle as it is persisted: the nominal C (at the static load, the prior a
+        restart needs) with the published relative std."""
         o = self.outputs
         if o[_CF_VALID]:
-            cf, cf_std = float(o[_CF]), float(o[_CF_STD])
-            if math.isfinite(cf) and math.isfinite(cf_std):
-                self._last_valid["front"] = (cf, cf_std ** 2)
+            cf, cf_std, nominal = float(o[_CF]), float(o[_CF_STD]), float(o[_CF_NOMINAL])
+            if math.isfinite(cf_std) and cf > 0.0 and nominal > 0.0:
+                self._last_valid["front"] = (nominal, (cf_std * nominal / cf) ** 2)
         if o[_CR_VALID]:
-            cr, cr_std = float(o[_CR]), float(o[_CR_STD])
-            if math.isfinite(cr) and math.isfinite(cr_std):
-                self._last_valid["rear"] = (cr, cr_std ** 2)
+            cr, cr_std, nominal = float(o[_CR]), float(o[_CR_STD]), float(o[_CR_NOMINAL])
+            if math.isfinite(cr_std) and cr > 0.0 and nominal > 0.0:
+                self._last_valid["rear"] = (nominal, (cr_std * nominal / cr) ** 2)
 
     def learned_stiffness(self) -> tuple[float, float, float, float] | None:
-        """(C_f, C_r [N/rad], var C_f, var C_r [(N/rad)^2]) as last valid, None if never.
+        """(C_f, C_r [N/rad], var C_f, var C_r [(N/rad)^2]) as last valid, at the static axle loads (OUT.CF_NOMINAL,
+        the prior a restart takes), None if never.
 
         An axle without a valid estimate in this run gives the restored prior as it was saved (its variance
         not inflated), so restarts without excitation never widen the saved prior.

@@ -236,6 +236,22 @@ def test_published_stiffness_follows_the_axle_load(load_exponent):
         assert worst > 0.05
 
 
+def test_the_nominal_stiffness_is_the_static_load_one_a_restart_needs():
+    """OUT.CF_NOMINAL / CR_NOMINAL (what the daemon persists and robust_restore takes as C_0) stay at the static-load
+    stiffness while the published C follows a +-25 % load step: a state saved while braking restores unbiased."""
+    params = robust_config().with_values("tuning", robust_stiffness_load_exponent=0.6).to_params()
+    inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
+                                                rear_stiffness=80000.0, load_step_time_s=6.5,
+                                                load_step_factors=(1.25, 0.75), load_exponent=0.6)
+    result = run_filter(params, inputs, outputs)
+    after = (truth["t"] >= 6.5) & (truth["t"] < 7.0)
+    for nominal, published, static, factor in ((OUT.CF_NOMINAL, OUT.CF, 50000.0, 1.25),
+                                                (OUT.CR_NOMINAL, OUT.CR, 80000.0, 0.75)):
+        assert np.max(np.abs(result[after, nominal] / static - 1.0)) < 0.03
+        # the published value is at the current load, 1.25^0.6 = +14 % / 0.75^0.6 = -16 % away from it
+        assert np.min(np.abs(result[after, published] / static - 1.0)) > 0.9 * abs(factor ** 0.6 - 1.0) - 0.03
+
+
 def _front_hub_lost_halfway(params):
     """A linear-car run whose front-left hub goes silent at 6 s; returns (outputs after the loss, truth after)."""
     inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
@@ -338,8 +354,8 @@ def test_kernel_equals_numpy_reference(hub_force_sensors):
         np.testing.assert_allclose(np.diag(cov), np.diag(cov_ref), rtol=1e-9, err_msg=f"P diagonal, step {k}")
         scale = np.sqrt(np.outer(np.diag(cov_ref), np.diag(cov_ref)))  # compare correlations off the diagonal
         np.testing.assert_allclose(cov / scale, cov_ref / scale, rtol=0.0, atol=1e-9, err_msg=f"P, step {k}")
-        for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.CF_VALID, OUT.CR_VALID, OUT.BETA_RAW,
-                     OUT.BETA_STD, OUT.BETA_VALID, OUT.FRONT_SOURCE, OUT.REAR_SOURCE):
+        for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.CF_VALID, OUT.CR_VALID, OUT.CF_NOMINAL,
+                     OUT.CR_NOMINAL, OUT.BETA_RAW, OUT.BETA_STD, OUT.BETA_VALID, OUT.FRONT_SOURCE, OUT.REAR_SOURCE):
             np.testing.assert_allclose(got[slot], want[slot], rtol=1e-9, atol=1e-12, err_msg=f"{OUT(slot).name} {k}")
         sources[k] = got[OUT.FRONT_SOURCE], got[OUT.REAR_SOURCE]
     # the scenario reached the paths it is meant to compare

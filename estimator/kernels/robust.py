@@ -358,6 +358,9 @@ def _write_outputs(params, mem, outputs, front_source, rear_source, moving):
     beta_std = math.sqrt(_variance(sqrt_cov, X_BETA) * _nis_scale(params, mem) + params[P.ROBUST_SLIP_OFFSET_STD] ** 2)
     outputs[OUT.CF] = front
     outputs[OUT.CR] = rear
+    x = _estimate(mem)  # C_0: the stiffness at the static load, as a restart's prior must be (robust_restore)
+    outputs[OUT.CF_NOMINAL] = min(max(math.exp(x[X_LN_CF]), params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
+    outputs[OUT.CR_NOMINAL] = min(max(math.exp(x[X_LN_CR]), params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
     outputs[OUT.CF_STD] = front * front_rel_std
     outputs[OUT.CR_STD] = rear * rear_rel_std
     excited = mem[_ST_SINCE_EXCITATION] <= params[P.VALID_EXCITATION_HOLD]

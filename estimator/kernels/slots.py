@@ -193,6 +193,8 @@ class OUT(IntEnum):
     FRONT_SOURCE = 19  # [-] ForceSource of the front axle
     REAR_SOURCE = 20  # [-] ForceSource of the rear axle
     HUB_FAULTS = 21  # [-] bit w set: hub of wheel w (FL, FR, RL, RR) flagged by the force-balance check
+    CF_NOMINAL = 22  # [N/rad] CF at the static axle load, equal left/right loads (robust: C_0): what is persisted
+    CR_NOMINAL = 23  # [N/rad]
 
 
 N_OUTPUTS = len(OUT)

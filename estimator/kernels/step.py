@@ -402,7 +402,8 @@ def _step(params, inputs, state, outputs):
             outputs[OUT.CF_VALID] = 0.0
             outputs[OUT.CR_VALID] = 0.0
             outputs[OUT.BETA_VALID] = 0.0
-            for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.BETA_RAW, OUT.BETA_STD):
+            for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.CF_NOMINAL, OUT.CR_NOMINAL, OUT.BETA_RAW,
+                         OUT.BETA_STD):
                 outputs[slot] = held[slot]
             outputs[OUT.FRONT_SOURCE] = _FORCE_HELD  # this cycle's sources, not the last cycle's
             outputs[OUT.REAR_SOURCE] = _FORCE_HELD
@@ -417,6 +418,9 @@ def _step(params, inputs, state, outputs):
     # every mode: published stiffness within the configured physical bounds [C_min, C_max]
     for slot in (OUT.CF, OUT.CR):
         outputs[slot] = min(max(outputs[slot], params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
+    if mode != _ROBUST:  # the paper's filters have no load model: their stiffness is the nominal one
+        outputs[OUT.CF_NOMINAL] = outputs[OUT.CF]
+        outputs[OUT.CR_NOMINAL] = outputs[OUT.CR]
     # (51) on the raw sideslip; an invalid beta holds, except while the robust filter runs on some lateral-force
     # source: its BETA_RAW is then its own best estimate with its std, and a stale hold would be worse
     robust_runs = mode == _ROBUST and speed_measured and (outputs[OUT.FRONT_SOURCE] != _FORCE_HELD or

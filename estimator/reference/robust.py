@@ -357,6 +357,8 @@ class RobustReference:
             rel_std = math.sqrt(max(grad @ cov @ grad, 0.0))
             out[c_slot] = value
             out[std_slot] = value * rel_std
+            out[OUT.CF_NOMINAL if axle == FRONT else OUT.CR_NOMINAL] = min(max(math.exp(self.x[log_c]),
+                                                                             p[P.STIFFNESS_MIN]), p[P.STIFFNESS_MAX])
             out[valid_slot] = float(moving and sources[axle] != HELD
                                     and self.since_excitation <= p[P.VALID_EXCITATION_HOLD]
                                     and rel_std < p[P.VALID_STIFFNESS_REL_STD])
