@@ -123,7 +123,7 @@ class TuningConfig:
     hub_check_stuck_s: float = 0.2
     hub_check_hold_s: float = 1.0
     robust_slip_offset_std_rad: float = 0.0035
-    robust_stiffness_load_exponent: float = 0.0
+    robust_stiffness_load_exponent: float = 0.6
 
 
 # TuningConfig field -> params slot (values are SI already).

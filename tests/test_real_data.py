@@ -39,24 +39,24 @@ def _assert_beats_beta_zero(report):
 
 
 NO_HUBS_TARGETS = {"all": 0.60, "<4": 0.20, ">8": 1.0}  # [deg] issue 11's beta RMSE targets on the real run
+HUBS_TARGETS = {"all": 0.45, "<4": 0.20, ">8": 0.70}  # [deg] issue 10's, with the virtual hub forces
 
 
 @pytest.mark.parametrize("map_name", ["stanford_map.toml", "stanford_map_nohubs.toml"],
                          ids=["virtual-hub-forces", "no-hub-sensors"])
 def test_real_run(car, map_name):
     """The issue targets met on this half, with the virtual hub forces (issue 10) and without hubs (issue 11):
-    |a_y| < 4 <= 0.20 deg, max |e| <= 2.5 deg with the virtual hubs (3 deg without), valid >= 80 % and the error
-    within 3 BETA_STD in >= 99 % of the valid samples, C off its clamps; without hubs every beta target of
-    issue 11 (0.60 overall, 1.0 at |a_y| > 8)."""
+    every beta RMSE target of the issue (virtual hubs 0.45 overall, 0.20 at |a_y| < 4, 0.70 at |a_y| > 8; without
+    hubs 0.60, 0.20, 1.0), max |e| <= 2.5 deg with the virtual hubs (3 deg without), valid >= 80 % and the error
+    within 3 BETA_STD in >= 99 % of the valid samples, C off its clamps."""
     report = replay(map_name, car)
     _assert_beats_beta_zero(report)
     beta, bands = report["beta"], report["beta_bands_lat_accel_mps2"]
     assert beta["rmse_deg"] < AUTHORS_KF_RMSE, beta
-    assert bands["<4"]["rmse_deg"] <= 0.20, bands
-    if map_name == "stanford_map_nohubs.toml":
-        for band, limit in NO_HUBS_TARGETS.items():
-            got = beta if band == "all" else bands[band]
-            assert got["rmse_deg"] <= limit, (band, got)
+    targets = NO_HUBS_TARGETS if map_name == "stanford_map_nohubs.toml" else HUBS_TARGETS
+    for band, limit in targets.items():
+        got = beta if band == "all" else bands[band]
+        assert got["rmse_deg"] <= limit, (band, got)
     # max |e|: issue 10's 2.5 deg with the virtual hub forces, issue 11's 3 deg without hubs
     assert beta["max_abs_deg"] <= (3.0 if map_name == "stanford_map_nohubs.toml" else 2.5), beta
     assert beta["valid_fraction"] >= 0.80, beta
