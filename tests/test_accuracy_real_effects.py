@@ -23,16 +23,17 @@ CASES = {
     "track": ("track", {}),
 }
 
-#: (case, vehicle) the current estimator misses, with the figures measured on it at c891648 (remove when it passes).
-#: At 003a105 they were C_f -9.3 % (corner_brake), C -32..-38 % (banked), C_r +15..+19 % (track); since then the
-#: a_y row beside the hubs (840d966) and the hub check's balance (ab25f12) landed (docs/estimator-design.md, session 6)
+#: (case, vehicle) the current estimator misses, with the figures measured on it at 87432f7 (remove when it passes).
+#: At c891648 (before the load exponent was on and the hub-free friction circle) they were C_f -11.0 / C_r -8.1 %
+#: (corner_brake, default car), C_f -6.9 % (heavy), C -38.5 / -40.8 and -45.8 / -46.5 % (banked), C +33.8 / +44.7 and
+#: +8.7 / +33.8 % (track); docs/estimator-design.md, sessions 6-8
 FAILING: dict[tuple[str, str], str] = {
-    ("corner_brake", "default"): "measured: C_f bias -10.99 %, C_r -8.05 %, beta RMS 0.412 deg",
-    ("corner_brake", "heavy"): "measured: C_f bias -6.89 %, beta RMS 0.483 deg",
-    ("banked_corner", "default"): "measured: C_f bias -38.50 %, C_r -40.80 %, C within 3 std 0 %, beta RMS 1.116 deg",
-    ("banked_corner", "heavy"): "measured: C_f bias -45.78 %, C_r -46.53 %, C within 3 std 0 %, beta RMS 1.241 deg",
-    ("track", "default"): "measured: C_f bias +33.83 %, C_r +44.74 %, C within 3 std 44 / 61 %, beta RMS 0.705 deg",
-    ("track", "heavy"): "measured: C_f bias +8.68 %, C_r +33.77 %, C within 3 std 79 / 58 %, beta RMS 0.866 deg",
+    ("corner_brake", "default"): "measured: C_f bias -7.43 %, beta RMS 0.405 deg",
+    ("corner_brake", "heavy"): "measured: C_f bias -15.03 %, beta RMS 0.485 deg",
+    ("banked_corner", "default"): "measured: C_f bias -38.59 %, C_r -41.27 %, C within 3 std 0 %, beta RMS 1.037 deg",
+    ("banked_corner", "heavy"): "measured: C_f bias -46.21 %, C_r -47.11 %, C within 3 std 0 %, beta RMS 1.179 deg",
+    ("track", "default"): "measured: C_f bias +34.57 %, C_r +46.43 %, C within 3 std 42 / 62 %, beta RMS 0.735 deg",
+    ("track", "heavy"): "measured: C_r bias +16.58 %, C_f within 3 std 91 %, beta RMS 0.738 deg",
 }
 
 
