@@ -4,7 +4,7 @@ State x = [beta, gamma, alpha_f_lag, alpha_r_lag, ln C_f0, ln C_r0, gyro_bias, s
 (1)/(4) drive beta with the IMU a_y less b_y, a random walk that takes the road bank, the body-roll tilt and
 the accelerometer offset; (2)/(5) drive gamma with the yaw moment of the tire model's axle forces; the slips
 follow (23); the axle force is the tire curve (the magic formula's shape, slope C, peak set by s) of the lagged
-slip, C at the axle's current load (an optional growth with the load, [tuning] robust_stiffness_load_exponent).
+slip, C at the axle's current load (it grows with the load: [tuning] robust_stiffness_load_exponent).
 Measurements, one scalar DD1 update each (46)-(50): the gyro (gamma + bias); per axle with hubs
 (ForceSource.HUBS) its summed hub forces; and, unless an axle is held, the IMU a_y predicted from both axles'
 tire forces (beside the hubs a second sensor of their sum, biased by an unmodelled body-roll tilt; hub-free,
