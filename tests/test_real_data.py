@@ -39,7 +39,9 @@ def _assert_beats_beta_zero(report):
 
 
 NO_HUBS_TARGETS = {"all": 0.60, "<4": 0.20, ">8": 1.0}  # [deg] issue 11's beta RMSE targets on the real run
-HUBS_TARGETS = {"all": 0.45, "<4": 0.20, ">8": 0.70}  # [deg] issue 10's, with the virtual hub forces
+# [deg] issue 10's, with the virtual hub forces; met with thin margins on this half (0.444 overall, 0.692 at > 8
+# when they were first asserted, 87432f7): a change that loses them must say so, not loosen them
+HUBS_TARGETS = {"all": 0.45, "<4": 0.20, ">8": 0.70}
 
 
 @pytest.mark.parametrize("map_name", ["stanford_map.toml", "stanford_map_nohubs.toml"],

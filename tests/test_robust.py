@@ -236,9 +236,29 @@ def test_published_stiffness_follows_the_axle_load(load_exponent):
         assert worst > 0.05
 
 
+def test_no_row_of_g_reads_a_state_past_its_last_observed_index():
+    """(48) skips the columns of the lower-triangular S past robust._last_observed_state(row): those columns move
+    only later states, so no row of g (32) may read them (else the skip would drop a real divided difference)."""
+    from estimator.kernels import robust
+    params = robust_config().to_params()
+    inputs, outputs, _ = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
+                                            rear_stiffness=80000.0, duration_s=3.0)
+    state = np.zeros(N_STATE)
+    robust_reset(params, state)
+    run_filter(params, inputs, outputs, state)
+    mem = robust._memory(state)
+    x = robust._estimate(mem).copy()
+    for which in (robust.Y_GYRO, robust.Y_FRONT, robust.Y_REAR, robust.Y_LAT_ACCEL):
+        base = robust._observation(params, mem, x, which)
+        for i in range(robust._last_observed_state(which) + 1, robust.N_X):
+            moved = x.copy()
+            moved[i] += 0.1 * (abs(moved[i]) + 1.0)
+            assert robust._observation(params, mem, moved, which) == base, (which, i)
+
+
 def test_the_nominal_stiffness_is_the_static_load_one_a_restart_needs():
     """OUT.CF_NOMINAL / CR_NOMINAL (what the daemon persists and robust_restore takes as C_0) stay at the static-load
-    stiffness while the published C follows a +-25 % load step: a state saved while braking restores unbiased."""
+    stiffness while the published C follows a +-25 % load step, so the value saved while braking is the static one."""
     params = robust_config().with_values("tuning", robust_stiffness_load_exponent=0.6).to_params()
     inputs, outputs, truth = linear_vehicle_run(params, speed_mps=25.0, front_stiffness=50000.0,
                                                 rear_stiffness=80000.0, load_step_time_s=6.5,

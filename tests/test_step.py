@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from estimator import config
 from estimator.kernels import state_layout as L
 from estimator.kernels import model, robust, step
+from estimator.kernels.observers import friction_circle_clamp
 from estimator.kernels.slots import IN, N_INPUTS, N_OUTPUTS, OUT, ROBUST_STATE_OFFSET, Mode, P
 
 DT = 0.01
@@ -146,10 +147,14 @@ def test_without_hub_data_the_friction_circle_comes_from_the_planar_motion():
     for slot, axle, side in ((OUT.FX_FL, "front", -1), (OUT.FX_FR, "front", 1), (OUT.FX_RL, "rear", -1),
                              (OUT.FX_RR, "rear", 1)):
         load = static[axle] + side * lateral_transfer[axle]
-        assert out[slot] == pytest.approx(load * math.sqrt(1.0 - 0.6 ** 2), rel=1e-9), slot  # mu = 1
+        mu = params[P.FRICTION_COEFFICIENT]
+        assert out[slot] == pytest.approx(load * math.sqrt(mu ** 2 - 0.6 ** 2), rel=1e-9), slot
 
 
 def test_rigid_body_tire_forces_carry_the_weight_and_the_lateral_force():
+    """The hub-free tire forces of (25): sum F_z = m g, sum F_y = m a_y, the pitch balance m a_x h about the CG, a
+    left turn loads both right tires; a tire the transfer lifts keeps a small positive load, so that (25) takes its
+    F_x away instead of reading "no load data"."""
     params = config.default_params(Mode.ROBUST)
     m, g = params[P.MASS], params[P.GRAVITY]
     rng = np.random.default_rng(3)
@@ -161,6 +166,10 @@ def test_rigid_body_tire_forces_carry_the_weight_and_the_lateral_force():
         moment = params[P.LF] * front - params[P.LR] * rear  # about the CG: the pitch balance m a_x h
         assert moment == pytest.approx(-m * long_accel * params[P.CG_HEIGHT], abs=1e-6)
         assert (forces[1][1] > forces[0][1]) == (lat_accel > 0.0)  # a left turn loads the right tires
+        assert (forces[3][1] > forces[2][1]) == (lat_accel > 0.0)
+    lifted = model.rigid_body_tire_forces(params, 2, 1.5 * g, -1.1 * g)  # rear left: braking hard, turning left
+    assert 0.0 < lifted[1] <= model.WHEEL_LIFT_LOAD
+    assert abs(friction_circle_clamp(5000.0, lifted[0], lifted[1], params[P.FRICTION_COEFFICIENT])) <= 1.0
 
 
 @pytest.mark.parametrize("mode", [Mode.PAPER, Mode.COUPLED])

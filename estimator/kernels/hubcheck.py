@@ -146,6 +146,7 @@ def _common_gain(front_gain, front_variance, rear_gain, rear_variance, relative_
         kappa = 0.0
     return min(max(kappa, -relative_tolerance), relative_tolerance)
 
+
 @njit(cache=True)
 def _yaw_acceleration(inputs, state, dt, noise_memory):
     """(balance possible, gamma' [rad/s^2]) from the gyro's first difference (its noise is low-passed with the

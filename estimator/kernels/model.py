@@ -24,6 +24,7 @@ LINEAR_MODEL = 1
 
 # Longest integration sub-step of (31) [s]; the loop period is split into equal sub-steps no longer than this.
 MAX_SUBSTEP = 0.01
+WHEEL_LIFT_LOAD = 1.0  # [N] the rigid-body load of a lifted tire (rigid_body_tire_forces): positive, so (25) clamps
 
 
 # ---------------------------------------------------------------- linear tire / single-track relations
@@ -56,7 +57,8 @@ def rigid_body_tire_forces(params, wheel, lat_accel, long_accel):
     """(F_y, F_z) [N] of one tire (0 FL, 1 FR, 2 RL, 3 RR) from the car's planar accelerations [m/s^2], for a tire
     without hub data: the static load, plus the longitudinal transfer m a_x h / l (half per tire) and the lateral
     transfer m a_y h / d shared as the static loads are (as the robust filter's hub-free axle loads); F_y the same
-    share of m a_y as F_z is of m g (every tire at the car's lateral utilisation a_y / g)."""
+    share of m a_y as F_z is of m g (every tire at the car's lateral utilisation a_y / g). A tire the transfer
+    lifts keeps WHEEL_LIFT_LOAD, so that (25) leaves it (almost) no F_x, where F_z <= 0 would mean "no load data"."""
     mass = params[P.MASS]
     wheelbase = params[P.LF] + params[P.LR]
     front = wheel < 2
@@ -65,7 +67,7 @@ def rigid_body_tire_forces(params, wheel, lat_accel, long_accel):
     lateral = mass * lat_accel * params[P.CG_HEIGHT] / params[P.TRACK] * share  # ISO: a_y > 0 loads the right
     load = 0.5 * mass * params[P.GRAVITY] * share + (-longitudinal if front else longitudinal) + \
         (lateral if wheel % 2 == 1 else -lateral)
-    load = max(load, 0.0)
+    load = max(load, WHEEL_LIFT_LOAD)
     return lat_accel * load / params[P.GRAVITY], load
 
 

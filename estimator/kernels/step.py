@@ -113,6 +113,8 @@ def reset_state(params, state):
     held = state[L.HELD:L.HELD + N_OUTPUTS]
     held[OUT.CF] = params[P.STIFFNESS_INIT]
     held[OUT.CR] = params[P.STIFFNESS_INIT]
+    held[OUT.CF_NOMINAL] = params[P.STIFFNESS_INIT]
+    held[OUT.CR_NOMINAL] = params[P.STIFFNESS_INIT]
     held[OUT.CF_STD] = math.sqrt(params[P.RLS_P0])
     held[OUT.CR_STD] = math.sqrt(params[P.RLS_P0])
     held[OUT.BETA_STD] = params[P.DD1_P0_BETA]
@@ -163,6 +165,8 @@ def restore_prior(params, state, front_stiffness, rear_stiffness, front_variance
     held = state[L.HELD:L.HELD + N_OUTPUTS]
     held[OUT.CF] = cf
     held[OUT.CR] = cr
+    held[OUT.CF_NOMINAL] = cf
+    held[OUT.CR_NOMINAL] = cr
     held[OUT.CF_STD] = math.sqrt(vf)
     held[OUT.CR_STD] = math.sqrt(vr)
     if int(params[P.MODE]) == _ROBUST:
