@@ -326,17 +326,24 @@ def _variance(sqrt_cov, i):
 
 
 @njit(cache=True)
+def _within_clamps(params, stiffness):
+    """The stiffness [N/rad] within the configured [stiffness_min, stiffness_max]."""
+    return min(max(stiffness, params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
+
+
+@njit(cache=True)
 def _axle_output(params, mem, sqrt_cov, log_index, load_transfer2, load_factor):
-    """Published stiffness [N/rad] of an axle at its current load, within the configured clamps, and its relative
-    std (first order in ln C_0 and q)."""
+    """Published stiffness [N/rad] of an axle at its current load, its nominal C_0 [N/rad] (at the static load and
+    equal left/right loads: what a restart's prior must be, robust_restore), both within the configured clamps, and
+    the published value's relative std (first order in ln C_0 and q)."""
     x = _estimate(mem)
     sensitivity = x[X_LOAD_SENSITIVITY]
-    value = _axle_stiffness(x[log_index], sensitivity, load_transfer2, load_factor)
-    value = min(max(value, params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
+    value = _within_clamps(params, _axle_stiffness(x[log_index], sensitivity, load_transfer2, load_factor))
+    nominal = _within_clamps(params, math.exp(x[log_index]))
     dq = -load_transfer2 / (1.0 - sensitivity * load_transfer2)  # d ln C / d q
     rel_var = _variance(sqrt_cov, log_index) + 2.0 * dq * _covariance(sqrt_cov, log_index, X_LOAD_SENSITIVITY) + \
         dq * dq * _variance(sqrt_cov, X_LOAD_SENSITIVITY)
-    return value, math.sqrt(max(rel_var, 0.0))
+    return value, nominal, math.sqrt(max(rel_var, 0.0))
 
 
 @njit(cache=True)
@@ -351,16 +358,17 @@ def _nis_scale(params, mem):
 def _write_outputs(params, mem, outputs, front_source, rear_source, moving):
     """CF, CR, their std and validity; BETA_RAW, BETA_STD, BETA_VALID; the axles' force sources."""
     sqrt_cov = _sqrt_cov(mem)
-    front, front_rel_std = _axle_output(params, mem, sqrt_cov, X_LN_CF, mem[_ST_R2_FRONT], mem[_ST_LOAD_FACTOR_FRONT])
-    rear, rear_rel_std = _axle_output(params, mem, sqrt_cov, X_LN_CR, mem[_ST_R2_REAR], mem[_ST_LOAD_FACTOR_REAR])
+    front, front_nominal, front_rel_std = _axle_output(params, mem, sqrt_cov, X_LN_CF, mem[_ST_R2_FRONT],
+                                                       mem[_ST_LOAD_FACTOR_FRONT])
+    rear, rear_nominal, rear_rel_std = _axle_output(params, mem, sqrt_cov, X_LN_CR, mem[_ST_R2_REAR],
+                                                    mem[_ST_LOAD_FACTOR_REAR])
     # the filter's std holds for slips that are zero at zero lateral force; no sensor here shows the axles' offset
     # from that (toe, ply steer) or the IMU's yaw misalignment, so its std is added to the published one
     beta_std = math.sqrt(_variance(sqrt_cov, X_BETA) * _nis_scale(params, mem) + params[P.ROBUST_SLIP_OFFSET_STD] ** 2)
     outputs[OUT.CF] = front
     outputs[OUT.CR] = rear
-    x = _estimate(mem)  # C_0: the stiffness at the static load, as a restart's prior must be (robust_restore)
-    outputs[OUT.CF_NOMINAL] = min(max(math.exp(x[X_LN_CF]), params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
-    outputs[OUT.CR_NOMINAL] = min(max(math.exp(x[X_LN_CR]), params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
+    outputs[OUT.CF_NOMINAL] = front_nominal
+    outputs[OUT.CR_NOMINAL] = rear_nominal
     outputs[OUT.CF_STD] = front * front_rel_std
     outputs[OUT.CR_STD] = rear * rear_rel_std
     excited = mem[_ST_SINCE_EXCITATION] <= params[P.VALID_EXCITATION_HOLD]
@@ -872,8 +880,6 @@ def robust_restore(params, state, front_stiffness, rear_stiffness, front_varianc
     x = _estimate(mem)
     if mem[_ST_INITIALISED] != 1.0:
         robust_reset(params, state)
-    low = params[P.STIFFNESS_MIN]
-    high = params[P.STIFFNESS_MAX]
     cap = params[P.ROBUST_P0_STIFFNESS_REL]
     front = math.exp(x[X_LN_CF])
     rear = math.exp(x[X_LN_CR])
@@ -881,10 +887,10 @@ def robust_restore(params, state, front_stiffness, rear_stiffness, front_varianc
     front_rel = math.sqrt(_variance(sqrt_cov, X_LN_CF))
     rear_rel = math.sqrt(_variance(sqrt_cov, X_LN_CR))
     if math.isfinite(front_stiffness) and math.isfinite(front_variance) and front_variance >= 0.0:
-        front = min(max(front_stiffness, low), high)
+        front = _within_clamps(params, front_stiffness)
         front_rel = min(math.sqrt(front_variance) / front, cap)
     if math.isfinite(rear_stiffness) and math.isfinite(rear_variance) and rear_variance >= 0.0:
-        rear = min(max(rear_stiffness, low), high)
+        rear = _within_clamps(params, rear_stiffness)
         rear_rel = min(math.sqrt(rear_variance) / rear, cap)
     stds = (math.sqrt(_variance(sqrt_cov, X_BETA)), math.sqrt(_variance(sqrt_cov, X_YAW_RATE)),
             math.sqrt(_variance(sqrt_cov, X_ALPHA_F)), math.sqrt(_variance(sqrt_cov, X_ALPHA_R)), front_rel, rear_rel,
