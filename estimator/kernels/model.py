@@ -53,21 +53,33 @@ def front_wheel_forces(front_stiffness, beta, yaw_rate, steer, speed, lf, track)
 
 
 @njit(cache=True)
+def static_axle_loads(params):
+    """The axle loads at rest [N]: m g l_r / l (front), m g l_f / l (rear)."""
+    mass = params[P.MASS]
+    wheelbase = params[P.LF] + params[P.LR]
+    return mass * params[P.GRAVITY] * params[P.LR] / wheelbase, mass * params[P.GRAVITY] * params[P.LF] / wheelbase
+
+
+@njit(cache=True)
+def longitudinal_load_transfer(params, long_accel):
+    """m a_x h / l [N]: the load the longitudinal acceleration [m/s^2] moves off the front axle onto the rear."""
+    return params[P.MASS] * long_accel * params[P.CG_HEIGHT] / (params[P.LF] + params[P.LR])
+
+
+@njit(cache=True)
 def rigid_body_tire_forces(params, wheel, lat_accel, long_accel):
     """(F_y, F_z) [N] of one tire (0 FL, 1 FR, 2 RL, 3 RR) from the car's planar accelerations [m/s^2], for a tire
     without hub data: the static load, plus the longitudinal transfer m a_x h / l (half per tire) and the lateral
     transfer m a_y h / d shared as the static loads are (as the robust filter's hub-free axle loads); F_y the same
     share of m a_y as F_z is of m g (every tire at the car's lateral utilisation a_y / g). A tire the transfer
     lifts keeps WHEEL_LIFT_LOAD, so that (25) leaves it (almost) no F_x, where F_z <= 0 would mean "no load data"."""
-    mass = params[P.MASS]
-    wheelbase = params[P.LF] + params[P.LR]
     front = wheel < 2
-    share = (params[P.LR] if front else params[P.LF]) / wheelbase  # the axle's share of the static weight
-    longitudinal = 0.5 * mass * long_accel * params[P.CG_HEIGHT] / wheelbase
-    lateral = mass * lat_accel * params[P.CG_HEIGHT] / params[P.TRACK] * share  # ISO: a_y > 0 loads the right
-    load = 0.5 * mass * params[P.GRAVITY] * share + (-longitudinal if front else longitudinal) + \
-        (lateral if wheel % 2 == 1 else -lateral)
-    load = max(load, WHEEL_LIFT_LOAD)
+    static_front, static_rear = static_axle_loads(params)
+    transfer = longitudinal_load_transfer(params, long_accel)
+    axle = static_front - transfer if front else static_rear + transfer
+    share = (params[P.LR] if front else params[P.LF]) / (params[P.LF] + params[P.LR])  # of the static weight
+    lateral = params[P.MASS] * lat_accel * params[P.CG_HEIGHT] / params[P.TRACK] * share  # a_y > 0 loads the right
+    load = max(0.5 * axle + (lateral if wheel % 2 == 1 else -lateral), WHEEL_LIFT_LOAD)
     return lat_accel * load / params[P.GRAVITY], load
 
 

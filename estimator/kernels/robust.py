@@ -18,6 +18,7 @@ import math
 from numba import njit
 
 from estimator.kernels.dd1 import INTERVAL, divided_difference, sigma_point, triangularise
+from estimator.kernels.model import longitudinal_load_transfer, static_axle_loads
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, ForceSource, HubSensors
 
 
@@ -420,9 +421,8 @@ def _set_axle_loads(params, inputs, mem, front_source, rear_source, excited):
     estimate hub-free (a held axle keeps its last)."""
     mass = params[P.MASS]
     wheelbase = params[P.LF] + params[P.LR]
-    static_front = mass * params[P.GRAVITY] * params[P.LR] / wheelbase
-    static_rear = mass * params[P.GRAVITY] * params[P.LF] / wheelbase
-    longitudinal = mass * inputs[IN.LONG_ACCEL] * params[P.CG_HEIGHT] / wheelbase
+    static_front, static_rear = static_axle_loads(params)
+    longitudinal = longitudinal_load_transfer(params, inputs[IN.LONG_ACCEL])
     # left minus right load of the whole car, 2 m a_y h / d (each side gains or loses m a_y h / d)
     lateral = 2.0 * mass * abs(inputs[IN.LAT_ACCEL]) * params[P.CG_HEIGHT] / params[P.TRACK] if excited else 0.0
     if front_source == _HUBS:
