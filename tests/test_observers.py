@@ -79,7 +79,9 @@ def test_friction_circle_limits_the_resultant_and_keeps_the_sign():
             assert clamped == fx
         else:
             assert clamped**2 + fy**2 == pytest.approx((mu * fz) ** 2, rel=1e-12)
-    assert friction_circle_clamp(1234.0, 100.0, 0.0, mu) == 1234.0  # no load data: no clamp
+    for unloaded in (0.0, -50.0):  # a lifted tire (a hub reading no load): no friction, so no F_x
+        assert friction_circle_clamp(1234.0, 100.0, unloaded, mu) == 0.0
+        assert friction_circle_clamp(-1234.0, 0.0, unloaded, mu) == 0.0
 
 
 def test_lowpass51_step_response_and_dc_gain():

@@ -153,8 +153,7 @@ def test_without_hub_data_the_friction_circle_comes_from_the_planar_motion():
 
 def test_rigid_body_tire_forces_carry_the_weight_and_the_lateral_force():
     """The hub-free tire forces of (25): sum F_z = m g, sum F_y = m a_y, the pitch balance m a_x h about the CG, a
-    left turn loads both right tires; a tire the transfer lifts keeps a small positive load, so that (25) takes its
-    F_x away instead of reading "no load data"."""
+    left turn loads both right tires; a tire the transfer lifts has no load, and (25) takes its F_x away."""
     params = config.default_params(Mode.ROBUST)
     m, g = params[P.MASS], params[P.GRAVITY]
     rng = np.random.default_rng(3)
@@ -168,8 +167,8 @@ def test_rigid_body_tire_forces_carry_the_weight_and_the_lateral_force():
         assert (forces[1][1] > forces[0][1]) == (lat_accel > 0.0)  # a left turn loads the right tires
         assert (forces[3][1] > forces[2][1]) == (lat_accel > 0.0)
     lifted = model.rigid_body_tire_forces(params, 2, 1.5 * g, -1.1 * g)  # rear left: braking hard, turning left
-    assert 0.0 < lifted[1] <= model.WHEEL_LIFT_LOAD
-    assert abs(friction_circle_clamp(5000.0, lifted[0], lifted[1], params[P.FRICTION_COEFFICIENT])) <= 1.0
+    assert lifted[1] == 0.0
+    assert friction_circle_clamp(5000.0, lifted[0], lifted[1], params[P.FRICTION_COEFFICIENT]) == 0.0
 
 
 @pytest.mark.parametrize("mode", [Mode.PAPER, Mode.COUPLED])

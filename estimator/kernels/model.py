@@ -24,7 +24,6 @@ LINEAR_MODEL = 1
 
 # Longest integration sub-step of (31) [s]; the loop period is split into equal sub-steps no longer than this.
 MAX_SUBSTEP = 0.01
-WHEEL_LIFT_LOAD = 1.0  # [N] the rigid-body load of a lifted tire (rigid_body_tire_forces): positive, so (25) clamps
 
 
 # ---------------------------------------------------------------- linear tire / single-track relations
@@ -72,14 +71,14 @@ def rigid_body_tire_forces(params, wheel, lat_accel, long_accel):
     without hub data: the static load, plus the longitudinal transfer m a_x h / l (half per tire) and the lateral
     transfer m a_y h / d shared as the static loads are (as the robust filter's hub-free axle loads); F_y the same
     share of m a_y as F_z is of m g (every tire at the car's lateral utilisation a_y / g). A tire the transfer
-    lifts keeps WHEEL_LIFT_LOAD, so that (25) leaves it (almost) no F_x, where F_z <= 0 would mean "no load data"."""
+    lifts has no load (and so, by (25), no F_x)."""
     front = wheel < 2
     static_front, static_rear = static_axle_loads(params)
     transfer = longitudinal_load_transfer(params, long_accel)
     axle = static_front - transfer if front else static_rear + transfer
     share = (params[P.LR] if front else params[P.LF]) / (params[P.LF] + params[P.LR])  # of the static weight
     lateral = params[P.MASS] * lat_accel * params[P.CG_HEIGHT] / params[P.TRACK] * share  # a_y > 0 loads the right
-    load = max(0.5 * axle + (lateral if wheel % 2 == 1 else -lateral), WHEEL_LIFT_LOAD)
+    load = max(0.5 * axle + (lateral if wheel % 2 == 1 else -lateral), 0.0)
     return lat_accel * load / params[P.GRAVITY], load
 
 

@@ -59,10 +59,8 @@ def force_observer_step(memory, wheel, torque, wheel_speed, radius, wheel_inerti
 
 @njit(cache=True)
 def friction_circle_clamp(longitudinal_force, lateral_force, vertical_force, friction_coefficient):
-    """Clamp F_x so that F_x^2 + F_y^2 <= (mu F_z)^2 (25) [N]. A non-positive F_z (no load data) leaves F_x."""
-    if vertical_force <= 0.0:
-        return longitudinal_force
-    limit = friction_coefficient * vertical_force
+    """Clamp F_x so that F_x^2 + F_y^2 <= (mu F_z)^2 (25) [N]. A tire without load (F_z <= 0: lifted) has no F_x."""
+    limit = friction_coefficient * max(vertical_force, 0.0)
     room = limit * limit - lateral_force * lateral_force
     if room <= 0.0:
         return 0.0
