@@ -241,107 +241,118 @@ def _filters_finite(state):
 
 
 @njit(cache=True)
-def _paper_filters(params, inputs, state, outputs, dt, usable):
-    """RLS (paper pair or coupled) and DD1 on (31)/(32); writes CF.., BETA_RAW, BETA_STD and the valid flags."""
-    mode = int(params[P.MODE])
-    held = state[L.HELD:L.HELD + N_OUTPUTS]
+def _paper_rls(params, state, front_excited, rear_excited, steer, yaw_rate, speed, front_force, rear_force):
+    """PAPER: the two scalar RLS (18)-(21) on (13) F_f = 2 C_f delta_f and (14) F_r = 2 l C_r gamma / v_x.
+
+    steer delta_f [rad], yaw_rate gamma [rad/s], speed v_x [m/s], axle forces F_f, F_r [N]; each RLS runs only
+    on its own excitation. Returns (C_f [N/rad], var C_f [(N/rad)^2], C_r, var C_r).
+    """
     lo = params[P.STIFFNESS_MIN]
     hi = params[P.STIFFNESS_MAX]
     p0 = params[P.RLS_P0]
     lam = params[P.RLS_FORGETTING]
-    lf = params[P.LF]
-    lr = params[P.LR]
-    wheelbase = lf + lr
-    track = params[P.TRACK]
+    wheelbase = params[P.LF] + params[P.LR]
     sigma_force = params[P.DD1_R_FORCE]
-    speed = outputs[OUT.VX]
-    steer = outputs[OUT.STEER_ANGLE]
-    yaw_rate = inputs[IN.YAW_RATE]
-    front_left = inputs[IN.FY_FL]
-    front_right = inputs[IN.FY_FR]
-    front_force = front_left + front_right
-    rear_force = inputs[IN.FY_RL] + inputs[IN.FY_RR]
-    lateral = abs(inputs[IN.LAT_ACCEL]) > params[P.GATE_LAT_ACCEL]
-    steer_excited = abs(steer) > params[P.GATE_STEER]
-    yaw_excited = abs(yaw_rate) > params[P.GATE_YAW_RATE]
-    # excitation gates (ERRATA: the paper's 0.001 dead zone is below sensor noise)
-    front_excited = usable and lateral and steer_excited
-    rear_excited = usable and lateral and yaw_excited
-    if mode == _COUPLED:
-        theta = state[L.RLS_COUPLED:L.RLS_COUPLED + 2]
-        cov = state[L.RLS_COUPLED + 2:L.RLS_COUPLED + 6]
-        front_excited = usable and lateral and (steer_excited or yaw_excited)
-        rear_excited = front_excited
-        if front_excited:
-            y9, a9, b9, y12, b12 = coupled_regressors(steer, yaw_rate, speed, front_force, rear_force,
-                                                      front_left, front_right, wheelbase, track)
-            max_ratio_var = p0 / (params[P.STIFFNESS_INIT] ** 2)
-            rls_pair_update(theta, cov, a9, b9, y9, sigma_force, lam, max_ratio_var, p0)  # (9)
-            if steer_excited and yaw_excited:  # (12) corrected: only informative with d gamma delta != 0
-                rls_pair_update(theta, cov, 0.0, b12, y12, sigma_force * speed, 1.0, max_ratio_var, p0)
-            theta[0] = min(max(theta[0], lo / hi), hi / lo)
-            theta[1] = min(max(theta[1], lo), hi)
-        front_stiffness = theta[1]
-        front_variance = cov[3]
-        rear_stiffness = min(max(theta[1] / theta[0], lo), hi)
-        # delta method: C_r = theta1 / theta0
-        g0 = -theta[1] / (theta[0] * theta[0])
-        g1 = 1.0 / theta[0]
-        rear_variance = g0 * g0 * cov[0] + 2.0 * g0 * g1 * cov[1] + g1 * g1 * cov[3]
-    else:
-        phi_front, phi_rear = paper_regressors(steer, yaw_rate, max(speed, params[P.MIN_SPEED]), wheelbase)
-        if front_excited:
-            rls_scalar_update(state[L.RLS_FRONT:L.RLS_FRONT + 2], phi_front, front_force, sigma_force, lam,
-                              lo, hi, p0)  # (13)
-        if rear_excited:
-            rls_scalar_update(state[L.RLS_REAR:L.RLS_REAR + 2], phi_rear, rear_force, sigma_force, lam,
-                              lo, hi, p0)  # (14)
-        front_stiffness = state[L.RLS_FRONT]
-        front_variance = state[L.RLS_FRONT + 1]
-        rear_stiffness = state[L.RLS_REAR]
-        rear_variance = state[L.RLS_REAR + 1]
-    state[L.FRONT_EXCITATION_AGE] = 0.0 if front_excited else state[L.FRONT_EXCITATION_AGE] + dt
-    state[L.REAR_EXCITATION_AGE] = 0.0 if rear_excited else state[L.REAR_EXCITATION_AGE] + dt
+    phi_front, phi_rear = paper_regressors(steer, yaw_rate, max(speed, params[P.MIN_SPEED]), wheelbase)
+    if front_excited:
+        rls_scalar_update(state[L.RLS_FRONT:L.RLS_FRONT + 2], phi_front, front_force, sigma_force, lam,
+                          lo, hi, p0)  # (13)
+    if rear_excited:
+        rls_scalar_update(state[L.RLS_REAR:L.RLS_REAR + 2], phi_rear, rear_force, sigma_force, lam,
+                          lo, hi, p0)  # (14)
+    return state[L.RLS_FRONT], state[L.RLS_FRONT + 1], state[L.RLS_REAR], state[L.RLS_REAR + 1]
 
+
+@njit(cache=True)
+def _coupled_rls(params, state, excited, informative_12, steer, yaw_rate, speed, front_left, front_right,
+                 front_force, rear_force):
+    """COUPLED: the 2-parameter RLS (18)-(21), theta = [C_f / C_r, C_f], on (9) and the corrected (12).
+
+    steer delta_f [rad], yaw_rate gamma [rad/s], speed v_x [m/s], wheel and axle lateral forces [N]; (12) only
+    when informative_12 (d gamma delta_f != 0). Returns (C_f [N/rad], var C_f [(N/rad)^2], C_r, var C_r), C_r's
+    variance by the delta method.
+    """
+    lo = params[P.STIFFNESS_MIN]
+    hi = params[P.STIFFNESS_MAX]
+    p0 = params[P.RLS_P0]
+    sigma_force = params[P.DD1_R_FORCE]
+    theta = state[L.RLS_COUPLED:L.RLS_COUPLED + 2]
+    cov = state[L.RLS_COUPLED + 2:L.RLS_COUPLED + 6]
+    if excited:
+        y9, a9, b9, y12, b12 = coupled_regressors(steer, yaw_rate, speed, front_force, rear_force,
+                                                  front_left, front_right, params[P.LF] + params[P.LR],
+                                                  params[P.TRACK])
+        max_ratio_var = p0 / (params[P.STIFFNESS_INIT] ** 2)
+        rls_pair_update(theta, cov, a9, b9, y9, sigma_force, params[P.RLS_FORGETTING], max_ratio_var, p0)  # (9)
+        if informative_12:  # (12) corrected: only informative with d gamma delta != 0
+            rls_pair_update(theta, cov, 0.0, b12, y12, sigma_force * speed, 1.0, max_ratio_var, p0)
+        theta[0] = min(max(theta[0], lo / hi), hi / lo)
+        theta[1] = min(max(theta[1], lo), hi)
+    rear_stiffness = min(max(theta[1] / theta[0], lo), hi)
+    # delta method: C_r = theta1 / theta0
+    g0 = -theta[1] / (theta[0] * theta[0])
+    g1 = 1.0 / theta[0]
+    rear_variance = g0 * g0 * cov[0] + 2.0 * g0 * g1 * cov[1] + g1 * g1 * cov[3]
+    return theta[1], cov[3], rear_stiffness, rear_variance
+
+
+@njit(cache=True)
+def _dd1_noise_roots(params, state, dt):
+    """The diagonal square roots S_v (per sqrt(s) of dt [s]) and S_w of (41), into their state blocks.
+
+    DD1 initialisation (6.4) corrected: P0 and Q are 6x6 (one entry per state), R is 5x5 (one per
+    measurement); the paper printed 7, 6 and 5 entries. Units: beta [rad], gamma [rad/s], forces [N], C [N/rad].
+    """
+    sq = state[L.DD1_SQ:L.DD1_SQ + _NX]
+    root_dt = math.sqrt(dt)
+    sq[0] = params[P.DD1_Q_BETA] * root_dt
+    sq[1] = params[P.DD1_Q_YAW_RATE] * root_dt
+    sq[2] = params[P.DD1_Q_FORCE] * root_dt
+    sq[3] = sq[2]
+    sq[4] = params[P.DD1_Q_STIFFNESS] * root_dt
+    sq[5] = sq[4]
+    sr = state[L.DD1_SR:L.DD1_SR + _NY]
+    sr[0] = params[P.DD1_R_YAW_RATE]
+    sr[1] = params[P.DD1_R_FORCE]
+    sr[2] = params[P.DD1_R_FORCE]
+    sr[3] = params[P.DD1_R_STIFFNESS]
+    sr[4] = params[P.DD1_R_STIFFNESS]
+    return sq, sr
+
+
+@njit(cache=True)
+def _dd1_sideslip(params, state, outputs, dt, yaw_rate, front_force, rear_force, front_stiffness, rear_stiffness):
+    """One DD1 step on (31)/(32) over dt [s], inputs (29) from outputs[VX : FX_RR + 1], in place in ``state``.
+
+    y = [gamma [rad/s], F_f [N], F_r [N], C_f [N/rad], C_r [N/rad]]: the RLS stiffness as pseudo-measurements
+    y4, y5.
+    """
     x, sqrt_cov = _dd1_views(state)
-    if usable:
-        y = state[L.DD1_Y:L.DD1_Y + _NY]
-        y[0] = yaw_rate
-        y[1] = front_force
-        y[2] = rear_force
-        y[3] = front_stiffness  # pseudo-measurements y4, y5: C_f, C_r from RLS
-        y[4] = rear_stiffness
-        # DD1 initialisation (6.4) corrected: P0 and Q are 6x6 (one entry per state), R is 5x5 (one per
-        # measurement); the paper printed 7, 6 and 5 entries. Diagonal square roots S_v, S_w of (41).
-        sq = state[L.DD1_SQ:L.DD1_SQ + _NX]
-        root_dt = math.sqrt(dt)
-        sq[0] = params[P.DD1_Q_BETA] * root_dt
-        sq[1] = params[P.DD1_Q_YAW_RATE] * root_dt
-        sq[2] = params[P.DD1_Q_FORCE] * root_dt
-        sq[3] = sq[2]
-        sq[4] = params[P.DD1_Q_STIFFNESS] * root_dt
-        sq[5] = sq[4]
-        sr = state[L.DD1_SR:L.DD1_SR + _NY]
-        sr[0] = params[P.DD1_R_YAW_RATE]
-        sr[1] = params[P.DD1_R_FORCE]
-        sr[2] = params[P.DD1_R_FORCE]
-        sr[3] = params[P.DD1_R_STIFFNESS]
-        sr[4] = params[P.DD1_R_STIFFNESS]
-        dd1_step(VEHICLE_MODEL, params, outputs[_MODEL_INPUTS:_MODEL_INPUTS_END], dt, y, x, sqrt_cov, sq, sr,
-                 state[L.DD1_COMPOUND:L.DD1_COMPOUND + _NX * 2 * _NX].reshape((_NX, 2 * _NX)),
-                 state[L.DD1_SYX:L.DD1_SYX + _NY * _NX].reshape((_NY, _NX)),
-                 state[L.DD1_GAIN:L.DD1_GAIN + _NX * _NY].reshape((_NX, _NY)),
-                 state[L.DD1_POINT:L.DD1_POINT + _NX], state[L.DD1_VALUE:L.DD1_VALUE + _NX],
-                 state[L.DD1_INNOVATION:L.DD1_INNOVATION + _NY])
-    if not _filters_finite(state):
-        _reset_filters(params, state)
-        state[L.RESETS] += 1.0
-        usable = False
-        front_stiffness = held[OUT.CF]
-        rear_stiffness = held[OUT.CR]
-        front_variance = params[P.RLS_P0]
-        rear_variance = params[P.RLS_P0]
+    y = state[L.DD1_Y:L.DD1_Y + _NY]
+    y[0] = yaw_rate
+    y[1] = front_force
+    y[2] = rear_force
+    y[3] = front_stiffness  # pseudo-measurements y4, y5: C_f, C_r from RLS
+    y[4] = rear_stiffness
+    sq, sr = _dd1_noise_roots(params, state, dt)
+    dd1_step(VEHICLE_MODEL, params, outputs[_MODEL_INPUTS:_MODEL_INPUTS_END], dt, y, x, sqrt_cov, sq, sr,
+             state[L.DD1_COMPOUND:L.DD1_COMPOUND + _NX * 2 * _NX].reshape((_NX, 2 * _NX)),
+             state[L.DD1_SYX:L.DD1_SYX + _NY * _NX].reshape((_NY, _NX)),
+             state[L.DD1_GAIN:L.DD1_GAIN + _NX * _NY].reshape((_NX, _NY)),
+             state[L.DD1_POINT:L.DD1_POINT + _NX], state[L.DD1_VALUE:L.DD1_VALUE + _NX],
+             state[L.DD1_INNOVATION:L.DD1_INNOVATION + _NY])
 
+
+@njit(cache=True)
+def _publish_paper(params, state, outputs, usable, front_stiffness, front_variance, rear_stiffness,
+                   rear_variance):
+    """CF, CR [N/rad] with their std, BETA_RAW [rad] = DD1's x[0] with its std, and the valid flags.
+
+    A C is valid while usable, excited within VALID_EXCITATION_HOLD [s] and its relative std small; beta once
+    both have been valid and its std [rad] is below VALID_BETA_STD. Invalid values hold the last published ones.
+    """
+    held = state[L.HELD:L.HELD + N_OUTPUTS]
+    x, sqrt_cov = _dd1_views(state)
     beta_var = 0.0
     for j in range(_NX):
         beta_var += sqrt_cov[0, j] * sqrt_cov[0, j]
@@ -368,6 +379,52 @@ def _paper_filters(params, inputs, state, outputs, dt, usable):
     outputs[OUT.BETA_RAW] = x[0] if beta_valid else held[OUT.BETA_RAW]
     outputs[OUT.BETA_STD] = beta_std
     outputs[OUT.BETA_VALID] = 1.0 if beta_valid else 0.0
+
+
+@njit(cache=True)
+def _paper_filters(params, inputs, state, outputs, dt, usable):
+    """RLS (paper pair or coupled) and DD1 on (31)/(32); writes CF.., BETA_RAW, BETA_STD and the valid flags.
+
+    dt [s]; usable: v_x measured and >= MIN_SPEED [m/s], steering, IMU and tire forces fresh. A non-finite
+    filter memory cold-starts the filters and counts a reset.
+    """
+    held = state[L.HELD:L.HELD + N_OUTPUTS]
+    speed = outputs[OUT.VX]
+    steer = outputs[OUT.STEER_ANGLE]
+    yaw_rate = inputs[IN.YAW_RATE]
+    front_left = inputs[IN.FY_FL]
+    front_right = inputs[IN.FY_FR]
+    front_force = front_left + front_right
+    rear_force = inputs[IN.FY_RL] + inputs[IN.FY_RR]
+    # excitation gates (ERRATA: the paper's 0.001 dead zone is below sensor noise)
+    lateral = abs(inputs[IN.LAT_ACCEL]) > params[P.GATE_LAT_ACCEL]
+    steer_excited = abs(steer) > params[P.GATE_STEER]
+    yaw_excited = abs(yaw_rate) > params[P.GATE_YAW_RATE]
+    if int(params[P.MODE]) == _COUPLED:
+        front_excited = usable and lateral and (steer_excited or yaw_excited)
+        rear_excited = front_excited
+        front_stiffness, front_variance, rear_stiffness, rear_variance = _coupled_rls(
+            params, state, front_excited, steer_excited and yaw_excited, steer, yaw_rate, speed, front_left,
+            front_right, front_force, rear_force)
+    else:
+        front_excited = usable and lateral and steer_excited
+        rear_excited = usable and lateral and yaw_excited
+        front_stiffness, front_variance, rear_stiffness, rear_variance = _paper_rls(
+            params, state, front_excited, rear_excited, steer, yaw_rate, speed, front_force, rear_force)
+    state[L.FRONT_EXCITATION_AGE] = 0.0 if front_excited else state[L.FRONT_EXCITATION_AGE] + dt
+    state[L.REAR_EXCITATION_AGE] = 0.0 if rear_excited else state[L.REAR_EXCITATION_AGE] + dt
+    if usable:
+        _dd1_sideslip(params, state, outputs, dt, yaw_rate, front_force, rear_force, front_stiffness,
+                      rear_stiffness)
+    if not _filters_finite(state):
+        _reset_filters(params, state)
+        state[L.RESETS] += 1.0
+        usable = False
+        front_stiffness = held[OUT.CF]
+        rear_stiffness = held[OUT.CR]
+        front_variance = params[P.RLS_P0]
+        rear_variance = params[P.RLS_P0]
+    _publish_paper(params, state, outputs, usable, front_stiffness, front_variance, rear_stiffness, rear_variance)
 
 
 @njit(cache=True)
