@@ -16,6 +16,7 @@ One step, from (x_hat, S_hat) at k-1 to (x_hat, S_hat) at k:
                    K = P_xy (S_y S_y^T)^-1                                                 (35)
                    x_hat = x_bar + K (y - y_bar)                                           (34)
                    S_hat = tri([S_bar - K S_yx   K S_w])                                   (40), square-root form
+dd1_step runs time_update (42)-(45), innovation_factor (46)-(49), kalman_gain (50), (35) and correct (34), (40).
 """
 import math
 
@@ -74,18 +75,13 @@ def divided_difference(plus, minus):
 
 
 @njit(cache=True)
-def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
-             compound, syx, gain, point, value, innovation):
-    """One DD1 step (time update with u over dt, then measurement update with y), in place.
+def time_update(model, model_params, model_inputs, dt, x, sqrt_cov, sq, compound, point, value):
+    """(42)-(45) in place: x_hat -> x_bar = f(x_hat, u), S_hat -> S_bar = tri([S_xx  S_v]) (units of x).
 
-    x[n] estimate, sqrt_cov[n, n] lower-triangular S with P = S S^T; sq[n], sr[m] diagonal square roots of
-    Q and R; y[m]. Work: compound[n, >= 2n], syx[m, n], gain[n, m], point[n], value[n], innovation[m].
-    Needs m <= n.
+    model_inputs u over dt [s]; sq[n] the diagonal of S_v. Work: compound[n, >= 2n], point[n], value[n].
     """
     n = x.shape[0]
-    m = y.shape[0]
     h = INTERVAL
-    # ---- time update (42)-(45)
     for j in range(n):  # (44)
         sigma_point(x, sqrt_cov, j, h, point)
         transition(model, model_params, model_inputs, dt, point, value)
@@ -106,7 +102,17 @@ def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
     for i in range(n):
         for j in range(n):
             sqrt_cov[i, j] = compound[i, j]
-    # ---- measurement update (46)-(50), (34), (35), (40)
+
+
+@njit(cache=True)
+def innovation_factor(model, model_params, y, x, sqrt_cov, sr, compound, syx, point, value, innovation):
+    """(46)-(49) at x_bar: S_yx into syx[m, n], y - y_bar into innovation[m], S_y into compound[:m, :m].
+
+    y[m] in the measurement's units, sr[m] the diagonal of S_w. Work: point[n], value[n].
+    """
+    n = x.shape[0]
+    m = y.shape[0]
+    h = INTERVAL
     for j in range(n):
         sigma_point(x, sqrt_cov, j, h, point)
         measurement(model, model_params, point, value[:m])
@@ -126,7 +132,14 @@ def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
             compound[i, n + j] = 0.0
         compound[i, n + i] = sr[i]
     triangularise(compound, m, n + m)  # (47): S_y = compound[:m, :m]
-    # gain rows: P_xy = S_bar S_yx^T (50); solve K S_y S_y^T = P_xy (35) by two triangular solves
+
+
+@njit(cache=True)
+def kalman_gain(sqrt_cov, syx, compound, gain, n, m):
+    """K[n, m] into gain: P_xy = S_bar S_yx^T (50), then K S_y S_y^T = P_xy (35) by two triangular solves.
+
+    sqrt_cov S_bar[n, n], syx S_yx[m, n], compound[:m, :m] S_y (from innovation_factor).
+    """
     for k in range(n):
         for i in range(m):
             acc = 0.0
@@ -143,6 +156,15 @@ def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
             for j in range(i + 1, m):
                 acc -= compound[j, i] * gain[k, j]
             gain[k, i] = acc / compound[i, i]
+
+
+@njit(cache=True)
+def correct(x, sqrt_cov, sr, compound, syx, gain, innovation, m):
+    """x_hat = x_bar + K (y - y_bar) (34); S_hat = tri([S_bar - K S_yx   K S_w]) (40), lower-triangular.
+
+    In place on x[n] and sqrt_cov[n, n]; sr[m] the diagonal of S_w. Work: compound[n, >= n + m].
+    """
+    n = x.shape[0]
     for k in range(n):  # (34)
         acc = 0.0
         for i in range(m):
@@ -160,4 +182,22 @@ def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
     for i in range(n):
         for j in range(n):
             sqrt_cov[i, j] = compound[i, j] if j <= i else 0.0
+
+
+@njit(cache=True)
+def dd1_step(model, model_params, model_inputs, dt, y, x, sqrt_cov, sq, sr,
+             compound, syx, gain, point, value, innovation):
+    """One DD1 step (time update with u over dt, then measurement update with y), in place.
+
+    x[n] estimate, sqrt_cov[n, n] lower-triangular S with P = S S^T; sq[n], sr[m] diagonal square roots of
+    Q and R; y[m]. Work: compound[n, >= 2n], syx[m, n], gain[n, m], point[n], value[n], innovation[m].
+    Needs m <= n.
+    """
+    n = x.shape[0]
+    m = y.shape[0]
+    time_update(model, model_params, model_inputs, dt, x, sqrt_cov, sq, compound, point, value)  # (42)-(45)
+    # measurement update (46)-(50), (34), (35), (40)
+    innovation_factor(model, model_params, y, x, sqrt_cov, sr, compound, syx, point, value, innovation)
+    kalman_gain(sqrt_cov, syx, compound, gain, n, m)
+    correct(x, sqrt_cov, sr, compound, syx, gain, innovation, m)
     constrain(model, model_params, x)
