@@ -39,6 +39,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from estimator.errors import ConfigError, EstimatorError
 
@@ -282,29 +283,103 @@ def output_layout() -> list[tuple[int, str, list[tuple[str, int, int, bool, floa
     return layout
 
 
+@dataclass(frozen=True)
+class DecodePlan:
+    """:func:`output_layout` as :func:`decode_kernel`'s arrays, and the table's columns in order."""
+
+    frame_ids: np.ndarray  # [m] int64, one per EST_* message in layout order
+    shorts: tuple[str, ...]  # [m] short message names
+    signals: tuple[np.ndarray, ...]  # decode_kernel's per-signal arrays, message .. offset, one entry per signal
+    columns: tuple[tuple[str, str, int], ...]  # (name, "int" | "float" | "payload", row of ints / floats, or m)
+    ints: int  # int64 columns (integer scale and offset)
+    floats: int  # float64 columns
+
+
+SIGNAL_ARRAYS = (("message", np.int64), ("start", np.uint64), ("mask", np.uint64), ("sign_bit", np.int64),
+                 ("integral", np.bool_), ("row", np.int64), ("int_scale", np.int64), ("int_offset", np.int64),
+                 ("scale", np.float64), ("offset", np.float64))
+
+
+@lru_cache(maxsize=1)
+def decode_plan() -> DecodePlan:
+    """Every EST_* signal of the DBC as one entry of each of :data:`SIGNAL_ARRAYS`."""
+    layout = output_layout()
+    entries, columns, rows = [], [], {"int": 0, "float": 0}
+    for m, (_, short, signals) in enumerate(layout):
+        for name, start, length, signed, scale, offset in signals:
+            integral = scale == int(scale) and offset == int(offset)
+            kind = "int" if integral else "float"
+            entries.append((m, start, (1 << length) - 1, 1 << (length - 1) if signed else 0, integral,
+                            rows[kind], int(scale) if integral else 0, int(offset) if integral else 0, scale, offset))
+            columns.append((f"{short}_{name.lower()}", kind, rows[kind]))
+            rows[kind] += 1
+        columns.append((f"{short}_payload", "payload", m))
+    arrays = tuple(np.array([entry[k] for entry in entries], dtype=dtype) for k, (_, dtype) in enumerate(SIGNAL_ARRAYS))
+    return DecodePlan(np.array([frame_id for frame_id, _, _ in layout], dtype=np.int64),
+                      tuple(short for _, short, _ in layout), arrays, tuple(columns), rows["int"], rows["float"])
+
+
+@njit(cache=True)
+def decode_kernel(ids, words, per_cycle, slots, frame_ids, message, start, mask, sign_bit, integral, row, int_scale,
+                  int_offset, scale, offset, ints, floats, payloads):
+    """Every EST_* signal of every cycle as cantools decodes it: raw * scale + offset, raw two's complement when
+    signed (the arrays of :data:`SIGNAL_ARRAYS`, one entry per signal).
+
+    ids, words: the output frames' IDs and payloads (little-endian uint64), per_cycle frames per cycle; message m
+    is frame slots[m] of each cycle. Writes ints[row, cycle] (integral signals), floats[row, cycle] (the others)
+    and payloads[m, cycle]; returns the first m whose frame ID is not at its slot in some cycle, else -1.
+    """
+    cycles = payloads.shape[1]
+    for m in range(slots.size):
+        for c in range(cycles):
+            j = c * per_cycle + slots[m]
+            if ids[j] != frame_ids[m]:
+                return m
+            payloads[m, c] = words[j]
+    for k in range(message.size):  # one signal at a time: contiguous loops over the cycles
+        source, shift, bits, sign = payloads[message[k]], start[k], mask[k], sign_bit[k]
+        if integral[k]:
+            target, int_factor, int_shift = ints[row[k]], int_scale[k], int_offset[k]
+            for c in range(cycles):
+                raw = np.int64((source[c] >> shift) & bits)
+                target[c] = (raw - 2 * sign if sign != 0 and raw >= sign else raw) * int_factor + int_shift
+        else:
+            values, factor, bias = floats[row[k]], scale[k], offset[k]
+            for c in range(cycles):
+                raw = np.int64((source[c] >> shift) & bits)
+                values[c] = (raw - 2 * sign if sign != 0 and raw >= sign else raw) * factor + bias
+    return -1
+
+
 def decode_outputs(cycle_times: np.ndarray, out_ids: np.ndarray, out_data: np.ndarray) -> dict[str, np.ndarray]:
-    """EST_* frames (four per cycle, in the order of out_ids) -> one column per signal and per payload."""
+    """EST_* frames (the same few per cycle, in the order of out_ids) -> one column per signal and per payload.
+
+    t [s] float64; a signal with integer scale and offset int64, the others float64 (the DBC's units); each
+    payload (cycles, 8) uint8. The columns are rows of three arrays, filled by one :func:`decode_kernel` call.
+    """
+    plan = decode_plan()
     cycles = cycle_times.shape[0]
     per_cycle = out_ids.shape[0] // max(cycles, 1)
-    ids = out_ids.reshape(cycles, per_cycle)
-    frames = out_data.reshape(cycles, per_cycle, 8)
-    columns: dict[str, np.ndarray] = {"t": np.asarray(cycle_times, dtype=np.float64)}
-    for frame_id, short, signals in output_layout():
-        slot = np.flatnonzero(ids[0] == frame_id) if cycles else np.array([], dtype=np.int64)
-        if slot.size != 1 or (cycles and not np.all(ids[:, slot[0]] == frame_id)):
-            raise EstimatorError(f"EST_{short.upper()} (0x{frame_id:03X}) is not in every cycle's output")
-        payload = np.ascontiguousarray(frames[:, slot[0], :])
-        word = payload.view("<u8").reshape(cycles).astype(np.uint64)
-        for name, start, length, signed, scale, offset in signals:
-            raw = ((word >> np.uint64(start)) & np.uint64((1 << length) - 1)).astype(np.int64)
-            if signed:
-                raw = np.where(raw >= 1 << (length - 1), raw - (1 << length), raw)
-            key = f"{short}_{name.lower()}"
-            if scale == int(scale) and offset == int(offset):
-                columns[key] = raw * int(scale) + int(offset)
-            else:
-                columns[key] = raw * scale + offset
-        columns[f"{short}_payload"] = payload
+    if out_ids.shape[0] != cycles * per_cycle:
+        raise EstimatorError(f"{out_ids.shape[0]} output frames are not the same number per cycle of {cycles}")
+    first = out_ids[:per_cycle].tolist()
+    slots = [first.index(f) if first.count(f) == 1 else -1 for f in plan.frame_ids.tolist()]
+    ints = np.empty((plan.ints, cycles), dtype=np.int64)
+    floats = np.empty((plan.floats, cycles), dtype=np.float64)
+    payloads = np.empty((len(slots), cycles), dtype=np.uint64)
+    if not cycles or -1 in slots:
+        missing = slots.index(-1) if -1 in slots else 0
+    else:
+        missing = decode_kernel(np.asarray(out_ids, dtype=np.int64), np.ascontiguousarray(out_data).view("<u8")
+                                .reshape(-1), per_cycle, np.array(slots, dtype=np.int64), plan.frame_ids,
+                                *plan.signals, ints, floats, payloads)
+    if missing >= 0:
+        raise EstimatorError(f"EST_{plan.shorts[missing].upper()} (0x{int(plan.frame_ids[missing]):03X}) is not in "
+                             "every cycle's output")
+    sources = {"int": ints, "float": floats, "payload": payloads.view(np.uint8).reshape(len(slots), cycles, 8)}
+    columns = {"t": np.asarray(cycle_times, dtype=np.float64)}
+    for name, kind, index in plan.columns:
+        columns[name] = sources[kind][index]
     return columns
 
 
@@ -315,7 +390,7 @@ def _arrow_table(columns: dict[str, np.ndarray]):
     for key, values in columns.items():
         if key.endswith("_payload"):
             arrays.append(pa.FixedSizeBinaryArray.from_buffers(
-                pa.binary(8), len(values), [None, pa.py_buffer(np.ascontiguousarray(values).tobytes())]))
+                pa.binary(8), len(values), [None, pa.py_buffer(np.ascontiguousarray(values))]))
         else:
             arrays.append(pa.array(values))
         names.append(key)
@@ -383,7 +458,8 @@ class _quiet:
 
 
 def _frac(mask: np.ndarray) -> float | None:
-    return round(float(np.mean(mask)), 4) if mask.size else None
+    """The fraction of True in a boolean mask, to 4 decimals (None for an empty one)."""
+    return round(np.count_nonzero(mask) / mask.size, 4) if mask.size else None
 
 
 def _rising_edges(masks: np.ndarray) -> int:
@@ -427,9 +503,12 @@ def summarize(job: LogJob, result, columns: dict[str, np.ndarray], metrics_repor
         "cr_valid_fraction": _frac(outputs[:, OUT.CR_VALID] > 0.5),
         "beta_valid_fraction": _frac(beta_valid),
     }
-    for p in BETA_PERCENTILES:
-        row[f"beta_p{p}_deg"] = round(float(np.percentile(beta_deg, p)), 4) if beta_deg.size else None
-    row["abs_beta_p99_deg"] = round(float(np.percentile(np.abs(beta_deg), 99)), 4) if beta_deg.size else None
+    if beta_deg.size:  # one np.percentile call (~0.1 ms each) for β's and |β|'s
+        both = np.percentile(np.stack((beta_deg, np.abs(beta_deg))), (*BETA_PERCENTILES, 99), axis=1).tolist()
+        row.update({f"beta_p{p}_deg": round(both[k][0], 4) for k, p in enumerate(BETA_PERCENTILES)})
+        row["abs_beta_p99_deg"] = round(both[-1][1], 4)
+    else:
+        row.update({f"beta_p{p}_deg": None for p in BETA_PERCENTILES}, abs_beta_p99_deg=None)
     row.update({
         "e2e_errors": int(status.get("e2e_errors", 0)), "crc_errors": int(status.get("crc_errors", 0)),
         "counter_errors": int(status.get("counter_errors", 0)),
@@ -615,7 +694,7 @@ def remove_stale_temporaries(out_dir: Path) -> int:
 
 
 def warm_kernels(config=None) -> float:
-    """Load (or, after a source change, compile once and cache) the replay kernels in this process [s].
+    """Load (or, after a source change, compile once and cache) the replay and decode kernels in this process [s].
 
     Done in the client before an embedded LocalCluster starts, so that its workers find numba's cache
     fresh and load the kernels instead of each compiling them at the same time.
@@ -627,6 +706,8 @@ def warm_kernels(config=None) -> float:
     Estimator(config if config is not None else config_module.default()).run_log(
         np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros((1, 8), dtype=np.uint8),
         np.zeros(1, dtype=np.int64))
+    frame_ids = decode_plan().frame_ids  # decode_kernel, on one cycle of zero payloads
+    decode_outputs(np.zeros(1), frame_ids, np.zeros((frame_ids.size, 8), dtype=np.uint8))
     return time.perf_counter() - started
 
 

@@ -183,7 +183,9 @@ def test_workers_are_warmed_once_from_numbas_cache_without_compiling(cluster):
     def kernel_cache_stats():
         from estimator.core import log_kernel
 
-        return os.getpid(), sum(log_kernel.stats.cache_hits.values()), sum(log_kernel.stats.cache_misses.values())
+        kernels = (log_kernel, fleet.decode_kernel)
+        return (os.getpid(), min(sum(k.stats.cache_hits.values()) for k in kernels),
+                max(sum(k.stats.cache_misses.values()) for k in kernels))
 
     with Client(cluster) as client:
         warm = fleet.warm_workers(client)
