@@ -728,28 +728,33 @@ def warm_worker() -> dict:
     return {"worker": worker_name(), "import_s": imported, "kernels_s": warm_kernels()}
 
 
+async def _warm_worker_beside_the_loop() -> dict:
+    """:func:`warm_worker` in a thread, so that the worker's event loop goes on serving meanwhile."""
+    import asyncio
+
+    return await asyncio.get_running_loop().run_in_executor(None, warm_worker)
+
+
 def warm_workers(client) -> list[dict]:
-    """:func:`warm_worker` once on every worker the scheduler has now, all at once; one dict per worker, with
-    ready_s [s]: the round trip from this client (the worker unpickling the task, importing, loading, replying).
+    """:func:`warm_worker` once on every worker the scheduler has now, all at once (``Client.run``, not a task:
+    one broadcast, ~5 ms on warm workers against ~20 for a task on each); one dict per worker, with ready_s [s]:
+    the broadcast's round trip from this client (the slowest worker importing and loading, all replying).
 
-    A worker that joins later warms up on its first log instead.
+    A worker that joins later, or fails now, warms up on its first log instead.
     """
-    from distributed import as_completed
-
-    token = uuid.uuid4().hex[:8]
     started = time.perf_counter()
-    futures = [client.submit(warm_worker, key=f"estimator-warm-{address}-{token}", workers=[address],
-                             allow_other_workers=False, pure=False)
-               for address in client.scheduler_info()["workers"]]
+    try:
+        replies = client.run(_warm_worker_beside_the_loop, on_error="return")
+    except Exception as exc:  # noqa: BLE001 - e.g. the scheduler lost a worker meanwhile: its logs go to the others
+        log.warning("the workers failed to warm up: %s", _one_line(exc))
+        return []
+    ready_s = round(time.perf_counter() - started, 4)
     ready = []
-    for future in as_completed(futures):
-        try:
-            info = future.result()
-        except Exception as exc:  # noqa: BLE001 - a worker lost now: its logs go to the others
-            log.warning("a worker failed to warm up: %s", _one_line(exc))
-            continue
-        info["ready_s"] = round(time.perf_counter() - started, 4)
-        ready.append(info)
+    for address, info in replies.items():
+        if isinstance(info, BaseException):
+            log.warning("worker %s failed to warm up: %s", address, _one_line(info))
+        else:
+            ready.append(dict(info, ready_s=ready_s))
     return ready
 
 
