@@ -906,18 +906,22 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
                        summary_s=summary_s, paths=paths, dashboard=dashboard, warmup=warmup, logs_s=logs_s)
 
 
-LOGS_PER_TASK = 4  # logs in one Dask task at most (a task costs ~2-3 ms of Dask's time on a 2-core machine)
+LOGS_PER_TASK = 8  # logs in one Dask task at most (a task costs ~2-3 ms of Dask's time on a 2-core machine)
 
 
 def task_batches(jobs: list[LogJob], workers: int, most: int = LOGS_PER_TASK) -> list[list[LogJob]]:
-    """The jobs in tasks of up to ``most`` logs, the last 2 x workers logs one per task.
+    """The jobs in order, each task taking 1 / (2 x workers) of the logs not yet in one (at least 1, at most
+    ``most``): large tasks first, smaller ones towards the end, the last 2 x workers logs one per task or fewer.
 
-    Fewer tasks, less of Dask's per-task cost; single logs at the end, so that work stealing can still even out
-    the workers' finishing times.
+    Fewer tasks, less of Dask's per-task cost; small tasks at the end, so that the workers finish together.
     """
-    tail = min(len(jobs), 2 * max(workers, 1))
-    head = len(jobs) - tail
-    return [jobs[i:min(i + most, head)] for i in range(0, head, most)] + [[job] for job in jobs[head:]]
+    share = 2 * max(workers, 1)
+    tasks, start = [], 0
+    while start < len(jobs):
+        size = max(1, min(most, (len(jobs) - start) // share))
+        tasks.append(jobs[start:start + size])
+        start += size
+    return tasks
 
 
 def process_logs(jobs: list[LogJob], out_dir: str, every: int, stamps: list[dict | None]) -> list[dict]:

@@ -306,18 +306,20 @@ class KillDuringWrite(WorkerPlugin):
         parquet.write_table = write_table
 
 
-def test_logs_share_tasks_and_the_last_two_per_worker_go_one_per_task(corpus):
+def test_logs_share_tasks_large_ones_first_and_the_last_two_per_worker_go_one_per_task(corpus):
     jobs = fleet.plan_jobs([corpus])
     assert len(jobs) == 8
-    for workers, sizes in ((1, [4, 2, 1, 1]), (2, [4, 1, 1, 1, 1]), (4, [1] * 8)):
+    for workers, sizes in ((1, [4, 2, 1, 1]), (2, [2, 1, 1, 1, 1, 1, 1]), (4, [1] * 8)):
         tasks = fleet.task_batches(jobs, workers)
         assert [len(task) for task in tasks] == sizes
         assert [job for task in tasks for job in task] == jobs  # each log once, in order
     assert fleet.task_batches(jobs[:1], 2) == [jobs[:1]] and fleet.task_batches([], 2) == []
+    many = [[len(task) for task in fleet.task_batches(list(range(56)), workers)] for workers in (1, 2)]
+    assert many == [[8] * 6 + [4, 2, 1, 1], [8] * 4 + [6, 4, 3, 2, 2] + [1] * 7]  # at most LOGS_PER_TASK
 
 
 @pytest.mark.parametrize("folder, target, shares_a_task", [("carB", "road_change_90", False),
-                                                            ("", "lane_change_90", True)])
+                                                            ("", "lane_change_60", True)])
 def test_a_worker_killed_during_a_log_is_retried_and_the_table_is_complete(corpus, reference, cluster, tmp_path,
                                                                            folder, target, shares_a_task):
     import cloudpickle
