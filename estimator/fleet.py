@@ -552,8 +552,8 @@ def process_log(job: LogJob, out_dir: str, every: int, stamp: dict | None) -> di
     Never raises for a bad log: the row then has status 'failed' and the one-line error. Timing fields [s]:
     started_at (epoch), wall_s (this call), cpu_s (this thread's CPU time), the phases of :data:`PHASES` (replay_s:
     ``replay()``, i.e. reading the log and the jitted pass; truth_s: the truth metrics; decode_s: the EST_*
-    columns and the summary row; parquet_s: the Arrow table and the Parquet write; fsync_s: the file's fsync and
-    the rename), estimate_s (the jitted pass alone, inside replay_s) and worker (host:pid).
+    columns, the summary row and the Arrow table with its metadata; parquet_s: the Parquet write; fsync_s: the
+    file's fsync and the rename), estimate_s (the jitted pass alone, inside replay_s) and worker (host:pid).
     """
     started_at = time.time()
     started, cpu = time.perf_counter(), time.thread_time()
