@@ -362,6 +362,12 @@ def decode_outputs(cycle_times: np.ndarray, out_ids: np.ndarray, out_data: np.nd
     per_cycle = out_ids.shape[0] // max(cycles, 1)
     if out_ids.shape[0] != cycles * per_cycle:
         raise EstimatorError(f"{out_ids.shape[0]} output frames are not the same number per cycle of {cycles}")
+    # the kernel reads one 8-byte word per frame and numba checks no bounds: the payloads must be exactly that
+    payload_bytes = np.asarray(out_data)
+    frames = out_ids.shape[0]
+    if payload_bytes.shape[-1:] != (8,) or payload_bytes.size != 8 * frames or payload_bytes.dtype != np.uint8:
+        raise EstimatorError(f"output payloads {payload_bytes.shape} {payload_bytes.dtype}: expected "
+                             f"{frames} frames of 8 uint8 bytes")
     first = out_ids[:per_cycle].tolist()
     slots = [first.index(f) if first.count(f) == 1 else -1 for f in plan.frame_ids.tolist()]
     ints = np.empty((plan.ints, cycles), dtype=np.int64)
@@ -370,7 +376,7 @@ def decode_outputs(cycle_times: np.ndarray, out_ids: np.ndarray, out_data: np.nd
     if not cycles or -1 in slots:
         missing = slots.index(-1) if -1 in slots else 0
     else:
-        missing = decode_kernel(np.asarray(out_ids, dtype=np.int64), np.ascontiguousarray(out_data).view("<u8")
+        missing = decode_kernel(np.asarray(out_ids, dtype=np.int64), np.ascontiguousarray(payload_bytes).view("<u8")
                                 .reshape(-1), per_cycle, np.array(slots, dtype=np.int64), plan.frame_ids,
                                 *plan.signals, ints, floats, payloads)
     if missing >= 0:
@@ -911,7 +917,7 @@ LOGS_PER_TASK = 8  # logs in one Dask task at most (a task costs ~2-3 ms of Dask
 
 def task_batches(jobs: list[LogJob], workers: int, most: int = LOGS_PER_TASK) -> list[list[LogJob]]:
     """The jobs in order, each task taking 1 / (2 x workers) of the logs not yet in one (at least 1, at most
-    ``most``): large tasks first, smaller ones towards the end, the last 2 x workers logs one per task or fewer.
+    ``most``): large tasks first, smaller ones towards the end, at least the last 2 x workers logs one per task.
 
     Fewer tasks, less of Dask's per-task cost; small tasks at the end, so that the workers finish together.
     """

@@ -79,6 +79,21 @@ def test_a_cycle_without_one_of_the_messages_is_an_error(replayed):
         fleet.decode_outputs(np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 8), dtype=np.uint8))
 
 
+def test_frames_that_do_not_fit_the_cycles_are_errors(replayed):
+    """A message twice in a cycle, a frame count that is not the same per cycle, and payloads that are not 8 bytes
+    per frame are each an error naming what is wrong, never a read past the payload buffer."""
+    ids, data, times = replayed.out_ids, replayed.out_data.reshape(-1, 8), replayed.cycle_times
+    twice = ids.copy()
+    twice[1] = ids[0]  # cycle 0 carries its first message twice, its second not at all
+    with pytest.raises(EstimatorError, match="is not in every cycle"):
+        fleet.decode_outputs(times, twice, data)
+    with pytest.raises(EstimatorError, match="not the same number per cycle"):
+        fleet.decode_outputs(times, ids[:-1], data[:-1])
+    for payloads in (data[:-1], data[:, :4], data.astype(np.int64)):
+        with pytest.raises(EstimatorError, match="output payloads"):
+            fleet.decode_outputs(times, ids, payloads)
+
+
 def test_summary_percentiles_and_fractions_equal_numpys(replayed):
     job = fleet.LogJob(str(DATA / "lane_change_60.log"), "lane_change_60.log", "car", config.default(), None)
     columns = fleet.decode_outputs(replayed.cycle_times, replayed.out_ids, replayed.out_data)

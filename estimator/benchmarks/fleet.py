@@ -45,7 +45,7 @@ cluster is alive meanwhile: the same worker runs the logs one at a time (each ta
                                                figures (insensitive to the load): min(2, 2 x the 1-worker run's
                                                worker CPU per log / (worker + client CPU per log, 2 workers))
   fleet_worker_warmup_s                        a new worker's warm-up (= its first-log overhead): the round trip
-                                               of the warm-up broadcast to both workers (the slower one's);
+                                               of the warm-up broadcast to both workers;
   fleet_worker_import_s, fleet_worker_kernels_s  its imports and its loading of numba's cached kernels
   fleet_first_log_after_warmup_s               first log on a warm worker minus its median log (~0)
   fleet_<phase>_ms_per_log                     inside the one worker: replay (read + jitted pass), of which

@@ -298,7 +298,7 @@ def _coupled_rls(params, state, excited, informative_12, steer, yaw_rate, speed,
 
 @njit(cache=True)
 def _dd1_noise_roots(params, state, dt):
-    """The diagonal square roots S_v (per sqrt(s) of dt [s]) and S_w of (41), into their state blocks.
+    """The diagonal square roots S_v (q sqrt(dt), dt [s]) and S_w of (41), into their state blocks.
 
     DD1 initialisation (6.4) corrected: P0 and Q are 6x6 (one entry per state), R is 5x5 (one per
     measurement); the paper printed 7, 6 and 5 entries. Units: beta [rad], gamma [rad/s], forces [N], C [N/rad].
