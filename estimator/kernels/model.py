@@ -169,10 +169,14 @@ def measurement(model, model_params, x, out):
 
 
 @njit(cache=True)
+def within_stiffness_clamps(params, stiffness):
+    """The cornering stiffness [N/rad] within the configured physical bounds [STIFFNESS_MIN, STIFFNESS_MAX]."""
+    return min(max(stiffness, params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
+
+
+@njit(cache=True)
 def constrain(model, model_params, x):
     """Clamp an estimate into its physical range: C_f, C_r in [STIFFNESS_MIN, STIFFNESS_MAX]."""
     if model == VEHICLE_MODEL:
-        lo = model_params[P.STIFFNESS_MIN]
-        hi = model_params[P.STIFFNESS_MAX]
-        x[4] = min(max(x[4], lo), hi)
-        x[5] = min(max(x[5], lo), hi)
+        x[4] = within_stiffness_clamps(model_params, x[4])
+        x[5] = within_stiffness_clamps(model_params, x[5])

@@ -18,7 +18,7 @@ import math
 from numba import njit
 
 from estimator.kernels.dd1 import INTERVAL, divided_difference, sigma_point, triangularise
-from estimator.kernels.model import longitudinal_load_transfer, static_axle_loads
+from estimator.kernels.model import longitudinal_load_transfer, static_axle_loads, within_stiffness_clamps
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, ForceSource, HubSensors
 
 
@@ -327,20 +327,14 @@ def _variance(sqrt_cov, i):
 
 
 @njit(cache=True)
-def _within_clamps(params, stiffness):
-    """The stiffness [N/rad] within the configured [stiffness_min, stiffness_max]."""
-    return min(max(stiffness, params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
-
-
-@njit(cache=True)
 def _axle_output(params, mem, sqrt_cov, log_index, load_transfer2, load_factor):
     """Published stiffness [N/rad] of an axle at its current load, its nominal C_0 [N/rad] (at the static load and
     equal left/right loads: what a restart's prior must be, robust_restore), both within the configured clamps, and
     the published value's relative std (first order in ln C_0 and q)."""
     x = _estimate(mem)
     sensitivity = x[X_LOAD_SENSITIVITY]
-    value = _within_clamps(params, _axle_stiffness(x[log_index], sensitivity, load_transfer2, load_factor))
-    nominal = _within_clamps(params, math.exp(x[log_index]))
+    value = within_stiffness_clamps(params, _axle_stiffness(x[log_index], sensitivity, load_transfer2, load_factor))
+    nominal = within_stiffness_clamps(params, math.exp(x[log_index]))
     dq = -load_transfer2 / (1.0 - sensitivity * load_transfer2)  # d ln C / d q
     rel_var = _variance(sqrt_cov, log_index) + 2.0 * dq * _covariance(sqrt_cov, log_index, X_LOAD_SENSITIVITY) + \
         dq * dq * _variance(sqrt_cov, X_LOAD_SENSITIVITY)
@@ -887,10 +881,10 @@ def robust_restore(params, state, front_stiffness, rear_stiffness, front_varianc
     front_rel = math.sqrt(_variance(sqrt_cov, X_LN_CF))
     rear_rel = math.sqrt(_variance(sqrt_cov, X_LN_CR))
     if math.isfinite(front_stiffness) and math.isfinite(front_variance) and front_variance >= 0.0:
-        front = _within_clamps(params, front_stiffness)
+        front = within_stiffness_clamps(params, front_stiffness)
         front_rel = min(math.sqrt(front_variance) / front, cap)
     if math.isfinite(rear_stiffness) and math.isfinite(rear_variance) and rear_variance >= 0.0:
-        rear = _within_clamps(params, rear_stiffness)
+        rear = within_stiffness_clamps(params, rear_stiffness)
         rear_rel = min(math.sqrt(rear_variance) / rear, cap)
     stds = (math.sqrt(_variance(sqrt_cov, X_BETA)), math.sqrt(_variance(sqrt_cov, X_YAW_RATE)),
             math.sqrt(_variance(sqrt_cov, X_ALPHA_F)), math.sqrt(_variance(sqrt_cov, X_ALPHA_R)), front_rel, rear_rel,

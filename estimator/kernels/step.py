@@ -23,7 +23,7 @@ from numba import njit
 from estimator.kernels import state_layout as L
 from estimator.kernels.dd1 import dd1_step
 from estimator.kernels.hubcheck import hub_check
-from estimator.kernels.model import VEHICLE_MODEL, rigid_body_tire_forces, yaw_moment
+from estimator.kernels.model import VEHICLE_MODEL, rigid_body_tire_forces, within_stiffness_clamps, yaw_moment
 from estimator.kernels.observers import (force_observer_prime, force_observer_step, friction_circle_clamp,
                                          lowpass51)
 from estimator.kernels.rls import coupled_regressors, paper_regressors, rls_pair_update, rls_scalar_update
@@ -132,11 +132,10 @@ def new_state(params):
 @njit(cache=True)
 def restore_prior(params, state, front_stiffness, rear_stiffness, front_variance, rear_variance):
     """Start from a persisted C_f, C_r [N/rad] with variances [(N/rad)^2] (clamped to the bounds)."""
-    lo = params[P.STIFFNESS_MIN]
-    hi = params[P.STIFFNESS_MAX]
     p0 = params[P.RLS_P0]
-    cf = min(max(front_stiffness, lo), hi) if math.isfinite(front_stiffness) else params[P.STIFFNESS_INIT]
-    cr = min(max(rear_stiffness, lo), hi) if math.isfinite(rear_stiffness) else params[P.STIFFNESS_INIT]
+    init = params[P.STIFFNESS_INIT]
+    cf = within_stiffness_clamps(params, front_stiffness) if math.isfinite(front_stiffness) else init
+    cr = within_stiffness_clamps(params, rear_stiffness) if math.isfinite(rear_stiffness) else init
     vf = front_variance if (math.isfinite(front_variance) and front_variance > 0.0) else p0
     vr = rear_variance if (math.isfinite(rear_variance) and rear_variance > 0.0) else p0
     vf = min(vf, p0)
@@ -478,7 +477,7 @@ def _step(params, inputs, state, outputs):
         _paper_filters(params, inputs, state, outputs, dt, usable)
     # every mode: published stiffness within the configured physical bounds [C_min, C_max]
     for slot in (OUT.CF, OUT.CR):
-        outputs[slot] = min(max(outputs[slot], params[P.STIFFNESS_MIN]), params[P.STIFFNESS_MAX])
+        outputs[slot] = within_stiffness_clamps(params, outputs[slot])
     if mode != _ROBUST:  # the paper's filters have no load model: their stiffness is the nominal one
         outputs[OUT.CF_NOMINAL] = outputs[OUT.CF]
         outputs[OUT.CR_NOMINAL] = outputs[OUT.CR]
