@@ -549,11 +549,13 @@ def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def process_log(job: LogJob, out_dir: str, every: int, stamp: dict | None) -> dict:
+def process_log(job: LogJob, out_dir: str, every: int, stamp: dict | None, run: str | None = None) -> dict:
     """Run one log (in a worker): replay it, write its table atomically, return its summary row.
 
     stamp: the log's :func:`fingerprint` for the table's metadata, as the client took it before the run
-    (:func:`complete_rows`); None (the client could not stat the log): taken here.
+    (:func:`complete_rows`); None (the client could not stat the log): taken here. run: the run's id, kept in the
+    table's metadata beside the fingerprint, so that a retry of the run knows the table for its own
+    (:func:`complete_row`).
 
     Never raises for a bad log: the row then has status 'failed' and the one-line error. Timing fields [s]:
     started_at (epoch), wall_s (this call), cpu_s (this thread's CPU time), the phases of :data:`PHASES` (replay_s:
@@ -565,7 +567,7 @@ def process_log(job: LogJob, out_dir: str, every: int, stamp: dict | None) -> di
     started, cpu = time.perf_counter(), time.thread_time()
     phases: dict[str, float] = {}
     with _quiet():
-        row = _process(job, Path(out_dir), every, stamp, phases)
+        row = _process(job, Path(out_dir), every, stamp, phases, run)
     row.update({k: round(v, 5) for k, v in phases.items()})
     row["started_at"] = started_at
     row["wall_s"] = round(time.perf_counter() - started, 5)
@@ -586,7 +588,8 @@ class _Clock:
         self.last = now
 
 
-def _process(job: LogJob, out_dir: Path, every: int, stamp: dict | None, phases: dict[str, float]) -> dict:
+def _process(job: LogJob, out_dir: Path, every: int, stamp: dict | None, phases: dict[str, float],
+             run: str | None = None) -> dict:
     from estimator import metrics
     from estimator.replay import replay, replay_signals
 
@@ -620,7 +623,7 @@ def _process(job: LogJob, out_dir: Path, every: int, stamp: dict | None, phases:
         if every > 1:
             columns = {k: v[::every] for k, v in columns.items()}
         table = _arrow_table(columns)
-        meta = {"fingerprint": stamp, "row": row}
+        meta = {"fingerprint": stamp, "row": row, "run": run}
         table = table.replace_schema_metadata({META_KEY: json.dumps(meta, default=_json_default).encode()})
         clock.mark("decode_s")
         import pyarrow.parquet as pq
@@ -663,9 +666,20 @@ class FleetResult:
         return [r for r in self.rows if r["status"] != "ok"]
 
 
+def complete_row(name: str, out_dir: Path, stamp: dict | None, run: str | None = None) -> dict | None:
+    """The summary row kept in the metadata of log ``name``'s table if that table is complete: made from what
+    ``stamp`` (its :func:`fingerprint` for this run) says and, with ``run``, written by that run; else None."""
+    if stamp is None:
+        return None
+    meta = read_meta(table_path(out_dir, name))
+    if meta is None or meta.get("fingerprint") != stamp or (run is not None and meta.get("run") != run):
+        return None
+    return meta["row"]
+
+
 def complete_rows(jobs: list[LogJob], out_dir: Path, every: int, force: bool) -> tuple[dict[str, dict], dict]:
-    """{name: row} of the jobs whose table is complete for this run, and {name: fingerprint} of all others
-    (None where the log cannot be stat'ed or has no config)."""
+    """{name: row} of the jobs whose table is complete for this run (:func:`complete_row`), and {name: fingerprint}
+    of all others (None where the log cannot be stat'ed or has no config)."""
     done: dict[str, dict] = {}
     todo: dict[str, dict | None] = {}
     digests: dict[int, str] = {}  # config_digest by config object: the jobs of one vehicle share theirs
@@ -678,11 +692,10 @@ def complete_rows(jobs: list[LogJob], out_dir: Path, every: int, force: bool) ->
                 stamp = fingerprint(job, every, digests[id(job.config)])
         except OSError:
             stamp = None
-        if not force and stamp is not None:
-            meta = read_meta(table_path(out_dir, job.name))
-            if meta is not None and meta.get("fingerprint") == stamp:
-                done[job.name] = dict(meta["row"], skipped=True)
-                continue
+        row = None if force else complete_row(job.name, out_dir, stamp)
+        if row is not None:
+            done[job.name] = dict(row, skipped=True)
+            continue
         todo[job.name] = stamp
     return done, todo
 
@@ -898,8 +911,8 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
                        f"{max(w['kernels_s'] for w in warmup):.1f} s)")
             logs_started = time.perf_counter()
             submit = submit or {}
-            workers = len(submit.get("workers") or warmup) or 1  # the workers that take the logs
-            rows.update(_run_jobs(dask_client, pending, todo, out_dir, every, progress, len(done), submit, workers))
+            threads = worker_threads(dask_client, submit.get("workers"))  # the logs that run at once
+            rows.update(_run_jobs(dask_client, pending, todo, out_dir, every, progress, len(done), submit, threads))
             logs_s = time.perf_counter() - logs_started
         fsync_dir(out_dir / "logs")  # the workers' renames, once for the run
     ordered = [rows[job.name] for job in jobs]
@@ -912,16 +925,41 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
                        summary_s=summary_s, paths=paths, dashboard=dashboard, warmup=warmup, logs_s=logs_s)
 
 
+def worker_threads(client, only=None) -> int:
+    """The threads of the scheduler's workers, i.e. how many tasks run at once (at least 1).
+
+    only: ``Client.submit(workers=...)``'s restriction (addresses, names or hosts): those workers' threads only.
+    """
+    if isinstance(only, str):
+        only = [only]
+    wanted = None if only is None else {str(w) for w in only}
+    total = 0
+    for address, info in (client.scheduler_info().get("workers") or {}).items():
+        if wanted is None or wanted & {address, str(info.get("name")), _address_host(address)}:
+            total += int(info.get("nthreads") or 1)
+    return max(total, 1)
+
+
+def _address_host(address: str) -> str | None:
+    from distributed.comm import get_address_host
+
+    try:
+        return get_address_host(address)
+    except ValueError:  # e.g. an in-process worker's inproc:// address
+        return None
+
+
 LOGS_PER_TASK = 8  # logs in one Dask task at most (a task costs ~2-3 ms of Dask's time on a 2-core machine)
 
 
-def task_batches(jobs: list[LogJob], workers: int, most: int = LOGS_PER_TASK) -> list[list[LogJob]]:
-    """The jobs in order, each task taking 1 / (2 x workers) of the logs not yet in one (at least 1, at most
-    ``most``): large tasks first, smaller ones towards the end, at least the last 2 x workers logs one per task.
+def task_batches(jobs: list[LogJob], threads: int, most: int = LOGS_PER_TASK) -> list[list[LogJob]]:
+    """The jobs in order, each task taking 1 / (2 x threads) of the logs not yet in one (at least 1, at most
+    ``most``): large tasks first, smaller ones towards the end, at least the last 2 x threads logs one per task.
 
-    Fewer tasks, less of Dask's per-task cost; small tasks at the end, so that the workers finish together.
+    threads: all the workers' threads together (:func:`worker_threads`), the tasks that run at once. Fewer tasks,
+    less of Dask's per-task cost; small tasks at the end, so that every thread finishes about when the others do.
     """
-    share = 2 * max(workers, 1)
+    share = 2 * max(threads, 1)
     tasks, start = [], 0
     while start < len(jobs):
         size = max(1, min(most, (len(jobs) - start) // share))
@@ -930,29 +968,58 @@ def task_batches(jobs: list[LogJob], workers: int, most: int = LOGS_PER_TASK) ->
     return tasks
 
 
-def process_logs(jobs: list[LogJob], out_dir: str, every: int, stamps: list[dict | None]) -> list[dict]:
-    """:func:`process_log` of each job in turn (one Dask task): one row per job, each table written atomically."""
-    return [process_log(job, out_dir, every, stamp) for job, stamp in zip(jobs, stamps)]
+def process_logs(jobs: list[LogJob], out_dir: str, every: int, stamps: list[dict | None], run: str | None = None,
+                 since_ns: int = 0) -> list[dict]:
+    """:func:`process_log` of each job in turn (one Dask task): one row per job, each table written atomically.
+
+    A task that Dask runs again after its worker died finds the tables its lost attempt had finished: a job whose
+    table this run wrote already (:func:`written_in_run`) is not run again, its row comes from the table.
+    """
+    rows = []
+    for job, stamp in zip(jobs, stamps):
+        row = written_in_run(job.name, Path(out_dir), stamp, run, since_ns) if run else None
+        rows.append(process_log(job, out_dir, every, stamp, run) if row is None else row)
+    return rows
+
+
+RUN_CLOCK_MARGIN_NS = 2_000_000_000  # a table's mtime may be a little behind the client's clock (coarse or skewed)
+
+
+def written_in_run(name: str, out_dir: Path, stamp: dict | None, run: str, since_ns: int) -> dict | None:
+    """The row of log ``name``'s table if run ``run`` (started at ``since_ns``, the client's time.time_ns()) wrote
+    it complete (:func:`complete_row`), marked ``recovered``; else None.
+
+    One stat decides for a table that is missing or older than the run (a --force rerun's): reading a table's
+    metadata costs ~1-3 ms, the stat microseconds. A wrong clock only costs a rerun of the log.
+    """
+    try:
+        if os.stat(table_path(out_dir, name)).st_mtime_ns < since_ns - RUN_CLOCK_MARGIN_NS:
+            return None
+    except OSError:
+        return None
+    row = complete_row(name, out_dir, stamp, run)
+    return None if row is None else dict(row, recovered=True)
 
 
 def _run_jobs(client, jobs: list[LogJob], stamps: dict[str, dict | None], out_dir: Path, every: int,
-              progress: bool, skipped: int, submit: dict, workers: int) -> dict[str, dict]:
+              progress: bool, skipped: int, submit: dict, threads: int) -> dict[str, dict]:
     """The jobs in tasks of a few logs (:func:`task_batches`, one ``Client.map`` call: one graph sent to the
     scheduler), rows gathered in batches of finished tasks.
 
     Each batch is what has finished since the last one, fetched with one ``gather``; a batch holding a task that
-    failed (Dask gave up on it after its workers died) is fetched one by one. Every log of a failed task is
-    tried again alone, one log at a time: a worker that dies takes every task queued on it down with it
+    failed (Dask gave up on it after its workers died) is fetched one by one. A log of a failed task whose table
+    the task had written before it was lost is done (:func:`written_in_run`: its row from the table); every other
+    one is tried again alone, one log at a time: a worker that dies takes every task queued on it down with it
     (they all count a failure), so only the log that kills a worker on its own becomes a failed row.
     """
     from distributed import as_completed
 
-    token = uuid.uuid4().hex[:8]
-    tasks = task_batches(jobs, workers)
-    keys = [f"estimator-fleet-{task[0].name}-{len(task)}-{token}" for task in tasks]
+    token, since_ns = uuid.uuid4().hex, time.time_ns()  # this run's id, in each table's metadata
+    tasks = task_batches(jobs, threads)
+    keys = [f"estimator-fleet-{task[0].name}-{len(task)}-{token[:8]}" for task in tasks]
     futures = client.map(process_logs, tasks, [str(out_dir)] * len(tasks), [every] * len(tasks),
-                         [[stamps[job.name] for job in task] for task in tasks], key=keys, pure=False, retries=0,
-                         **submit)
+                         [[stamps[job.name] for job in task] for task in tasks], [token] * len(tasks),
+                         [since_ns] * len(tasks), key=keys, pure=False, retries=0, **submit)
     by_key = dict(zip(keys, tasks))
     lost: list[LogJob] = []  # logs of failed tasks, to try again alone
     alone: set[str] = set()  # keys of those tries
@@ -970,11 +1037,16 @@ def _run_jobs(client, jobs: list[LogJob], stamps: dict[str, dict | None], out_di
                     try:
                         results.append((future, future.result()))
                     except Exception as exc:  # noqa: BLE001
-                        if future.key in alone:
-                            results.append((future, [failed_row(by_key[future.key][0],
-                                                                f"worker lost: {_one_line(exc)}")]))
-                        else:
-                            lost.extend(by_key[future.key])
+                        task_rows = []
+                        for job in by_key[future.key]:
+                            row = written_in_run(job.name, out_dir, stamps[job.name], token, since_ns)
+                            if row is not None:
+                                task_rows.append(row)
+                            elif future.key in alone:
+                                task_rows.append(failed_row(job, f"worker lost: {_one_line(exc)}"))
+                            else:
+                                lost.append(job)
+                        results.append((future, task_rows))
             for future, task_rows in results:
                 alone.discard(future.key)
                 for row in task_rows:
@@ -984,11 +1056,11 @@ def _run_jobs(client, jobs: list[LogJob], stamps: dict[str, dict | None], out_di
                         bar.update(row, cycles / max(time.perf_counter() - first, 1e-9))
             if lost and not alone:
                 job = lost.pop(0)
-                key = f"estimator-fleet-{job.name}-alone-{token}"
+                key = f"estimator-fleet-{job.name}-alone-{token[:8]}"
                 by_key[key] = [job]
                 alone.add(key)
-                finished.add(client.submit(process_logs, [job], str(out_dir), every, [stamps[job.name]], key=key,
-                                           pure=False, retries=0, **submit))
+                finished.add(client.submit(process_logs, [job], str(out_dir), every, [stamps[job.name]], token,
+                                           since_ns, key=key, pure=False, retries=0, **submit))
     finally:
         if bar is not None:
             bar.close()

@@ -10,6 +10,7 @@ import os
 import shutil
 import signal
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -282,20 +283,24 @@ def test_an_interrupted_write_leaves_no_table_and_a_stale_temporary_is_not_compl
 
 class KillDuringWrite(WorkerPlugin):
     """Worker plugin: when the worker writes the table of TARGET, it writes half of it and SIGKILLs itself (a worker
-    lost in the middle of a log). With a marker file it happens once across restarts; without, every time."""
+    lost in the middle of a log). With a marker file it happens once across restarts; without, every time. With a
+    journal file, every Parquet write of every worker appends its file name there (the killed one too)."""
 
     name = "kill-during-write"
 
-    def __init__(self, target: str, marker: str | None):
-        self.target, self.marker = target, marker
+    def __init__(self, target: str, marker: str | None, journal: str | None = None):
+        self.target, self.marker, self.journal = target, marker, journal
 
     def setup(self, worker):
         import pyarrow.parquet as parquet
 
         original = parquet.write_table
-        target, marker = self.target, self.marker
+        target, marker, journal = self.target, self.marker, self.journal
 
         def write_table(table, where, *args, **kwargs):
+            if journal is not None:
+                with open(journal, "a") as handle:  # one short O_APPEND write per table
+                    handle.write(Path(where).name + "\n")
             if target in str(where) and (marker is None or not os.path.exists(marker)):
                 if marker is not None:
                     Path(marker).write_text(str(os.getpid()))
@@ -352,6 +357,78 @@ def test_a_worker_killed_during_a_log_is_retried_and_the_table_is_complete(corpu
     leftovers = [p.name for p in (out / "logs").iterdir() if "tmp-" in p.name]
     assert len(leftovers) <= 1  # the killed attempt's half file, never taken for a table; the next run removes it
     assert fleet.read_meta(fleet.table_path(out, name))["row"]["cycles"] == row["cycles"]
+
+
+def written_tables(journal: Path) -> Counter:
+    """How many times each good log's table was written (begun), from KillDuringWrite's journal."""
+    names = journal.read_text().split()
+    return Counter({stem: sum(f"__{stem}.log." in name for name in names) for stem in GOOD.values()})
+
+
+@pytest.mark.parametrize("allowed_failures", [3, 0])  # Dask runs the lost task again / gives up on it
+def test_logs_a_killed_worker_had_written_are_not_run_again(corpus, reference, tmp_path, allowed_failures):
+    """One worker, killed writing the third log of its first task (4 logs): the second's table is complete by then.
+    Whether Dask runs the lost task again (allowed_failures 3) or gives up and the fleet tries its logs again alone
+    (0), that table is taken from the lost attempt, not written again; every log is written once, the killed one
+    twice, and all tables and rows are complete and right."""
+    import cloudpickle
+    from distributed import Client
+
+    first_task = [job.name for job in fleet.task_batches(fleet.plan_jobs([corpus]), 1)[0]]
+    assert first_task.index("corpus/carA/lane_change_60.log") < first_task.index("corpus/carA/lane_change_90.log")
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    marker, journal, out = tmp_path / "killed", tmp_path / "writes", tmp_path / "out"
+    with fleet.local_cluster(1, 1, dashboard_address=None,
+                             scheduler_kwargs={"allowed_failures": allowed_failures}) as local, Client(local) as client:
+        client.register_plugin(KillDuringWrite("lane_change_90", str(marker), str(journal)))
+        result = fleet.run_fleet([corpus], out, client=client, plots=False)
+    assert marker.exists()  # the worker died writing lane_change_90's table
+    assert written_tables(journal) == {stem: 2 if stem == "lane_change_90" else 1 for stem in GOOD.values()}
+    rows = {r["log"].removeprefix("corpus/"): r for r in result.rows}
+    assert {r for r, row in rows.items() if row["status"] == "ok"} == set(GOOD)
+    assert_tables_equal_replay(out, reference)
+    recovered = rows["carA/lane_change_60.log"]
+    assert recovered.get("recovered") and "worker" not in recovered  # its row read back from its table
+    assert recovered["cycles"] == len(reference["carA/lane_change_60.log"][0x301])
+    assert recovered["beta_rms_deg"] is not None  # with its truth metrics
+    assert rows_of(out)["carA/lane_change_60.log"]["cf_n_per_rad"] == recovered["cf_n_per_rad"]
+    assert not any(row.get("recovered") for r, row in rows.items() if r != "carA/lane_change_60.log")
+
+
+def test_a_force_rerun_does_not_take_the_earlier_runs_tables_for_its_own(corpus, cluster, tmp_path):
+    """A lost task's log is done only if *this* run wrote its table: with --force, an earlier run's table has the
+    same fingerprint, but its log must still be redone."""
+    out = tmp_path / "out"
+    first = fleet.run_fleet([corpus / "carA"], out, scheduler=cluster.scheduler_address, plots=False, report=None)
+    job = next(j for j in fleet.plan_jobs([corpus / "carA"]) if j.name == "carA/lane_change_60.log")
+    _, stamps = fleet.complete_rows([job], out, 1, True)
+    assert fleet.complete_row(job.name, out, stamps[job.name]) is not None  # complete for a rerun's skip
+    assert fleet.written_in_run(job.name, out, stamps[job.name], "another run", 0) is None
+    forced = fleet.run_fleet([corpus / "carA"], out, scheduler=cluster.scheduler_address, plots=False,
+                             report=None, force=True)
+    assert not any(row.get("recovered") for row in forced.rows) and forced.ran == len(first.rows)
+
+
+def test_tasks_are_sized_by_all_the_workers_threads(corpus, reference, tmp_path):
+    """`--scheduler` at a cluster of one worker process with 2 threads: 2 logs run at once, so the tasks are those of
+    task_batches(jobs, 2), not of 1 (that worker count), and the last ones go one per task to both threads."""
+    from distributed import Client, LocalCluster, get_task_stream
+
+    jobs = fleet.plan_jobs([corpus])
+    by_threads, by_processes = fleet.task_batches(jobs, 2), fleet.task_batches(jobs, 1)
+    assert len(by_threads) != len(by_processes)
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None) as local, \
+            Client(local) as client:
+        (address,) = client.scheduler_info()["workers"]
+        assert fleet.worker_threads(client) == 2 and fleet.worker_threads(client, [address]) == 2
+        assert fleet.worker_threads(client, address) == 2 and fleet.worker_threads(client, ["tcp://elsewhere:1"]) == 1
+        with get_task_stream(client) as stream:
+            result = fleet.run_fleet([corpus], tmp_path / "out", scheduler=local.scheduler_address, plots=False,
+                                     report=None)
+    ran = [str(task["key"]) for task in stream.data if str(task["key"]).startswith("estimator-fleet-")]
+    assert len(ran) == len(by_threads), ran
+    assert {r["log"].removeprefix("corpus/") for r in result.rows if r["status"] == "ok"} == set(GOOD)
+    assert_tables_equal_replay(tmp_path / "out", reference)
 
 
 def test_a_log_that_kills_every_worker_is_one_failed_row_and_the_others_succeed(corpus, reference, tmp_path):
