@@ -12,7 +12,8 @@ Two transports behind one ``CanLink``:
   ``struct can_frame`` slots with one sendmmsg(2) (inside the emulated VM every syscall costs ~0.5 ms).
 - **python-can** (virtual, pcan, kvaser, ...): ``drain`` hands one ``can.Message`` per frame to a sink, with
   its receive time on the link's clock; the link applies the kernel filters' rule itself (input and monitored
-  IDs, and error frames). ``send`` reuses one ``can.Message`` per output ID.
+  IDs, and error frames); ``drain_records`` does the same into the estimator's frame queue without a call per
+  message. ``send`` reuses one ``can.Message`` per output ID (and a bytearray payload without copying it).
 
 When the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports
 the fault once, closes the socket or bus and reopens it with exponential backoff until the interface is back.
@@ -53,6 +54,9 @@ _CONTROL_BYTES = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)  # struct timespec
 _CAN_FILTER = struct.Struct("=II")  # struct can_filter: can_id, can_mask
 _CAN_HEADER = struct.Struct("=IB3x")  # struct can_frame: can_id, len, pad, res0, len8_dlc (then data[8])
 TX_FRAMES = 8  # frames per sendmmsg(2) call
+# the frame queue's flag bits (estimator.ingest.FLAG), for the python-can drain
+_EXTENDED, _FD, _ERROR, _REMOTE = (canframes.FLAG_EXTENDED, canframes.FLAG_FD, canframes.FLAG_ERROR,
+                                   canframes.FLAG_REMOTE)
 
 
 def enable_drop_count(sock: socket.socket) -> bool:
@@ -385,6 +389,69 @@ class CanLink:
             self._fault("receive", exc)
         return count
 
+    def drain_records(self, queue, limit: int, on_error: Callable[[can.Message], None] | None = None) -> int:
+        """python-can link: ``drain`` into a frame queue without a call per message; returns the count read.
+
+        Each message ``drain`` would hand on (the same filters, stamps and order) is packed straight into the
+        queue (``estimator.core.FrameQueue``): ``queue.pack(queue.records, k * queue.record_size, t,
+        arbitration_id, len(data), flags, data)`` for k = queue.queued, ... below queue.capacity, flags the
+        EXTENDED | FD | ERROR | REMOTE bits; ``queue.queued`` advances, and the messages beyond the capacity go
+        to ``queue.drop(n)``. A payload that is neither bytes nor bytearray is packed as bytes(data); a message
+        that still cannot be packed goes to on_error(message) (inside the except block) and the drain goes on;
+        without on_error the exception propagates.
+        """
+        bus = self._bus
+        if bus is None:
+            return 0
+        passed, recv = self._passed, bus.recv
+        pack, records, size, capacity = queue.pack, queue.records, queue.record_size, queue.capacity
+        queued = queue.queued
+        dropped = count = 0
+        now, offset, oldest = self._stamp_window()
+        try:
+            while count < limit:
+                message = recv(0.0)
+                if message is None:
+                    break
+                count += 1
+                arbitration_id = message.arbitration_id
+                if message.is_extended_id or arbitration_id not in passed:
+                    if not message.is_error_frame:
+                        continue  # what the kernel filter would have dropped
+                t = message.timestamp + offset
+                if t < oldest:
+                    t = oldest
+                elif t > now:
+                    t = now
+                if queued >= capacity:
+                    dropped += 1
+                    continue
+                if message.is_extended_id or message.is_fd or message.is_error_frame or message.is_remote_frame:
+                    flags = ((_EXTENDED if message.is_extended_id else 0) | (_FD if message.is_fd else 0)
+                             | (_ERROR if message.is_error_frame else 0)
+                             | (_REMOTE if message.is_remote_frame else 0))
+                else:
+                    flags = 0
+                data = message.data  # a bytearray from python-can
+                try:
+                    try:
+                        pack(records, queued * size, t, arbitration_id, len(data), flags, data)
+                    except struct.error:
+                        pack(records, queued * size, t, arbitration_id, len(data), flags, bytes(data))
+                except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
+                    if on_error is None:
+                        raise
+                    on_error(message)
+                    continue
+                queued += 1
+        except (can.CanError, OSError) as exc:
+            self._fault("receive", exc)
+        finally:
+            queue.queued = queued
+            if dropped:
+                queue.drop(dropped)
+        return count
+
     def send(self, frames: Sequence[tuple[int, bytes]]) -> bool:
         """Send (frame_id, data) classic frames (at most 8 data bytes); False if any was not sent.
 
@@ -417,8 +484,11 @@ class CanLink:
             message = messages.get(frame_id)
             if message is None:
                 message = messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
-            else:
-                message.data = bytearray(data)  # a copy: the caller may rewrite data (Estimator.out_frames)
+            if message.data is not data:
+                # a bytearray goes out as it is, the same one every cycle (Estimator.out_frames): python-can copies
+                # it inside send (the virtual bus deep-copies the message, the other interfaces pack it into a
+                # frame of their own), so the caller may rewrite it afterwards; any other payload is copied
+                message.data = data if type(data) is bytearray else bytearray(data)
             send(message, timeout=0.0)
 
     def _note_rx_drops(self, drops: int) -> None:

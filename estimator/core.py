@@ -142,19 +142,49 @@ def log_kernel(period, frames, input_layout, output_layout, tracking, model, cyc
     return masks
 
 
+# What the live cycle leaves for the shell besides the model: out_rows, one uint8[8] array per output frame (over
+# the payload bytearray the link sends), masks int64[4] (the last cycle's timeout, invalid, intrusion and
+# intrusion output masks) and last_valid float64[2, 4] (per axle, front and rear: 1 once valid, then C [N/rad],
+# its std [N/rad] and C at the static load [N/rad] of the last cycle it was valid with a finite std, C > 0 and
+# the nominal C > 0: what Estimator.learned_stiffness persists).
+LiveOutputs = namedtuple("LiveOutputs", "out_rows masks last_valid")
+_LAST_VALID_COLUMNS = 4  # valid flag, C, C_std, C_nominal
+
+
 @njit(cache=True)
-def hold_arguments(frames, input_layout, output_layout, tracking, model, cycle_state, out_data):
-    """cycle_kernel's arguments other than t and the frame range, held natively in a one-item typed List."""
+def hold_arguments(frames, input_layout, output_layout, tracking, model, cycle_state, out_data, live):
+    """cycle_kernel's arguments other than t and the frame range, and the LiveOutputs, held natively in a one-item
+    typed List."""
     held = List()
-    held.append((frames, input_layout, output_layout, tracking, model, cycle_state, out_data))
+    held.append((frames, input_layout, output_layout, tracking, model, cycle_state, out_data, live))
     return held
 
 
 @njit(cache=True)
+def _remember_axle(last_valid, axle, valid, stiffness, std, nominal):
+    if valid and math.isfinite(std) and stiffness > 0.0 and nominal > 0.0:
+        last_valid[axle, 0] = 1.0
+        last_valid[axle, 1] = stiffness
+        last_valid[axle, 2] = std
+        last_valid[axle, 3] = nominal
+
+
+@njit(cache=True)
 def held_cycle_kernel(t, end, held):
-    """cycle_kernel at t [s] over queued frames 0 .. end-1, with the arguments hold_arguments keeps in held."""
-    frames, input_layout, output_layout, tracking, model, cycle_state, out_data = held[0]
-    return cycle_kernel(t, frames, 0, end, input_layout, output_layout, tracking, model, cycle_state, out_data)
+    """cycle_kernel at t [s] over queued frames 0 .. end-1, with the arguments hold_arguments keeps in held; the
+    EST_* payloads copied into live.out_rows, the masks into live.masks and the valid stiffness into
+    live.last_valid."""
+    frames, input_layout, output_layout, tracking, model, cycle_state, out_data, live = held[0]
+    masks = cycle_kernel(t, frames, 0, end, input_layout, output_layout, tracking, model, cycle_state, out_data)
+    out_rows = live.out_rows
+    for k in range(out_data.shape[0]):
+        row = out_rows[k]
+        for b in range(row.shape[0]):
+            row[b] = out_data[k, b]
+    live.masks[0], live.masks[1], live.masks[2], live.masks[3] = masks
+    o = model.outputs
+    _remember_axle(live.last_valid, 0, o[OUT.CF_VALID] != 0.0, o[OUT.CF], o[OUT.CF_STD], o[OUT.CF_NOMINAL])
+    _remember_axle(live.last_valid, 1, o[OUT.CR_VALID] != 0.0, o[OUT.CR], o[OUT.CR_STD], o[OUT.CR_NOMINAL])
 
 
 kernelcache.refresh_estimator_caches()  # numba tracks only each function's own file
@@ -173,6 +203,29 @@ def _hub_fault_words(mask: float) -> str:
     bits = int(mask) if math.isfinite(mask) else 0
     flagged = [w for i, w in enumerate(WHEELS) if bits >> i & 1]
     return "+".join(flagged) if flagged else "none"
+
+
+class FrameQueue:
+    """The frame queue of the current cycle, as the python-can link writes it (``CanLink.drain_records``).
+
+    ``records``: one ``record_size``-byte record per frame, ``pack(records, k * record_size, t, arbitration_id,
+    dlc, flags, data)`` writing record k (t [s], dlc [byte], flags: the ingest.FLAG bits, data: bytes or
+    bytearray, its first 8 bytes kept and zero-padded); ``queued`` records are taken, at most ``capacity``;
+    ``drop(n)`` counts n frames that did not fit (DROPPED_FRAMES).
+    """
+
+    __slots__ = ("records", "pack", "record_size", "capacity", "queued", "_counters")
+
+    def __init__(self, capacity: int, counters: np.ndarray):
+        self.records = bytearray(capacity * _RECORD_SIZE)
+        self.pack = _RECORD.pack_into
+        self.record_size = _RECORD_SIZE
+        self.capacity = capacity
+        self.queued = 0
+        self._counters = counters
+
+    def drop(self, n: int) -> None:
+        self._counters[_DROPPED_FRAMES] += n
 
 
 def _intrusion_words(input_mask: int, output_mask: int) -> str:
@@ -206,33 +259,32 @@ class Estimator:
                                        sources=np.zeros(N_SOURCES))
         self._counters = self._tracking.counters  # the shell's view: the loop's notes and the status
         self._sources = self._cycle_state.sources
-        # the kernel encodes the EST_* frames into one bytearray; out_frames are (frame_id, memoryview of its
-        # 8 bytes) pairs over it, built once: the frames of the last cycle, rewritten in place by the next one
-        self._out_bytes = bytearray(n_out * FRAME_LENGTH)
-        self._out_data = np.frombuffer(self._out_bytes, dtype=np.uint8).reshape(n_out, FRAME_LENGTH)
-        out_view = memoryview(self._out_bytes)
-        self.out_frames = tuple((frame_id, out_view[k * FRAME_LENGTH:(k + 1) * FRAME_LENGTH])
-                                for k, frame_id in enumerate(self.codec.output_ids))
+        # the kernel encodes the EST_* frames into out_data and copies each into a bytearray of its own;
+        # out_frames are (frame_id, that bytearray) pairs, built once: the frames of the last cycle, rewritten in
+        # place by the next one (the python-can link sends those bytearrays without copying them)
+        self._out_data = np.zeros((n_out, FRAME_LENGTH), dtype=np.uint8)
+        payloads = tuple(bytearray(FRAME_LENGTH) for _ in range(n_out))
+        self.out_frames = tuple(zip(self.codec.output_ids, payloads))
+        self._live = LiveOutputs(out_rows=tuple(np.frombuffer(p, dtype=np.uint8) for p in payloads),
+                                 masks=np.array([(1 << n_in) - 1, 0, 0, 0], dtype=np.int64),
+                                 last_valid=np.zeros((2, _LAST_VALID_COLUMNS)))
         # the frame queue of the current cycle: one record per frame (t, id, dlc, flags, data: _RECORD), written
         # from Python with one struct.pack_into per frame and seen by the kernel through strided numpy views
-        self._records = bytearray(QUEUE_CAPACITY * _RECORD_SIZE)
+        self.frame_queue = FrameQueue(QUEUE_CAPACITY, self._counters)
+        self._records = self.frame_queue.records
         words = np.frombuffer(self._records, dtype=np.int64).reshape(QUEUE_CAPACITY, _RECORD_SIZE // 8)
         self._queue = Frames(t=words[:, 0].view(np.float64), ids=words[:, 1], dlcs=words[:, 2], flags=words[:, 3],
                              data=words[:, 4:].view(np.uint8))
         self._pack_record = _RECORD.pack_into
-        self._queued = 0
-        self._timeout_mask = (1 << n_in) - 1
-        self._invalid_mask = 0
-        self._intrusion_mask = 0
-        self._intrusion_output_mask = 0
-        self._last_valid = {"front": None, "rear": None}  # (nominal C [N/rad], variance [(N/rad)^2]) when last valid
+        self._masks = self._live.masks
+        self._last_valid = self._live.last_valid
         self._prior: tuple[float, float, float, float] | None = None
         self._check_kernel_boundary()
         # a call unboxes every array argument (~36 here: 2.0 us hot, ~6 us more than one typed List after a
         # 10 ms sleep, measured in the 100 Hz loop): the arrays never change, so they are handed over once, held
         # in a typed List, and the compiled cycle for exactly its type is looked up (or loaded) once
         self._held = hold_arguments(self._queue, self._input_layout, self._output_layout, self._tracking,
-                                    self._model, self._cycle_state, self._out_data)
+                                    self._model, self._cycle_state, self._out_data, self._live)
         self._cycle_entry = held_cycle_kernel.compile((typeof(0.0), typeof(0), typeof(self._held)))
 
     def _check_kernel_boundary(self) -> None:
@@ -279,10 +331,15 @@ class Estimator:
             ("held_raw", cycle.held_raw, np.int64, (n_out, MAX_SIGNALS)),
             ("sources", cycle.sources, np.float64, (N_SOURCES,)),
             ("out_data", self._out_data, np.uint8, (n_out, FRAME_LENGTH)),
+            ("masks", self._live.masks, np.int64, (4,)),
+            ("last_valid", self._live.last_valid, np.float64, (2, _LAST_VALID_COLUMNS)),
+            *((f"out_rows[{k}]", row, np.uint8, (FRAME_LENGTH,)) for k, row in enumerate(self._live.out_rows)),
         )
+        if len(self._live.out_rows) != n_out:
+            raise KernelArrayError(f"out_rows: expected {n_out} payload rows, got {len(self._live.out_rows)}")
         checked = {id(value) for _name, value, _dtype, _shape in expected}
         records = {id(value) for value in q}  # strided views of the record buffer, by design
-        for bundle in (q, layout, out, tracking, model, cycle):
+        for bundle in (q, layout, out, tracking, model, cycle, self._live):
             for field, value in zip(bundle._fields, bundle):
                 if isinstance(value, np.ndarray) and id(value) not in checked:
                     raise KernelArrayError(f"{type(bundle).__name__}.{field}: an array the kernel boundary "
@@ -326,7 +383,8 @@ class Estimator:
     def handle_frame(self, t: float, arbitration_id: int, data: bytes, *, is_extended: bool = False,
                      is_fd: bool = False, is_error: bool = False, is_remote: bool = False) -> None:
         """Queue one received frame (checked in the next run_cycle). t [s] on the caller's clock."""
-        n = self._queued
+        queue = self.frame_queue
+        n = queue.queued
         if n >= QUEUE_CAPACITY:
             self._counters[_DROPPED_FRAMES] += 1
             return
@@ -334,12 +392,14 @@ class Estimator:
                  | (REMOTE if is_remote else 0))
         self._pack_record(self._records, n * _RECORD_SIZE, t, arbitration_id, len(data), flags,
                           data if isinstance(data, (bytes, bytearray)) else bytes(data))
-        self._queued = n + 1
+        queue.queued = n + 1
 
     def handle_message(self, t: float, message) -> None:
         """Queue one python-can Message (duck-typed: arbitration_id, data, is_* flags) received at t [s]; same as
-        handle_frame (the python-can link's drain sink)."""
-        n = self._queued
+        handle_frame (``CanLink.drain``'s sink; the daemon drains with ``CanLink.drain_records`` into
+        ``frame_queue``, the same records without a call per message)."""
+        queue = self.frame_queue
+        n = queue.queued
         if n >= QUEUE_CAPACITY:
             self._counters[_DROPPED_FRAMES] += 1
             return
@@ -354,7 +414,7 @@ class Estimator:
         except struct.error:
             self._pack_record(self._records, n * _RECORD_SIZE, t, message.arbitration_id, len(data), flags,
                               bytes(data))
-        self._queued = n + 1
+        queue.queued = n + 1
 
     def queue_frames(self, t: np.ndarray, ids: np.ndarray, dlcs: np.ndarray, flags: np.ndarray, data: np.ndarray,
                      n: int) -> None:
@@ -364,7 +424,7 @@ class Estimator:
         FD, ERROR, REMOTE bits), data uint8[>= n, 8]; the arrays are copied (the caller may reuse them). Frames
         beyond the queue capacity are dropped and counted in DROPPED_FRAMES.
         """
-        start = self._queued
+        start = self.frame_queue.queued
         taken = min(n, QUEUE_CAPACITY - start)
         stop = start + taken
         q = self._queue
@@ -374,15 +434,14 @@ class Estimator:
         q.flags[start:stop] = flags[:taken]
         q.data[start:stop] = data[:taken]
         self._counters[CNT.DROPPED_FRAMES] += n - taken
-        self._queued = stop
+        self.frame_queue.queued = stop
 
     def cycle(self, t: float) -> None:
         """One cycle at time t [s] over the queued frames; its EST_* frames are in ``out_frames`` (rewritten in
         place by the next cycle: the loop sends them before it)."""
-        queued, self._queued = self._queued, 0
-        self._timeout_mask, self._invalid_mask, self._intrusion_mask, self._intrusion_output_mask = \
-            self._cycle_entry(t, queued, self._held)
-        self._remember_valid()
+        queue = self.frame_queue
+        queued, queue.queued = queue.queued, 0
+        self._cycle_entry(t, queued, self._held)  # the masks and the valid stiffness too (LiveOutputs)
 
     def run_cycle(self, t: float) -> list[tuple[int, bytes]]:
         """One cycle at time t [s]; returns the EST_* frames as (frame_id, 8 data bytes), a copy of out_frames."""
@@ -426,7 +485,7 @@ class Estimator:
 
     def _remember_masks(self, masks: tuple[int, int, int, int]) -> None:
         """The last cycle's (timeout, invalid, intrusion, intrusion output) masks, for status and summary."""
-        self._timeout_mask, self._invalid_mask, self._intrusion_mask, self._intrusion_output_mask = masks
+        self._masks[:] = masks
 
     # ---------------------------------------------------------------- status, set by the loop
     def note_overruns(self, count: int = 1) -> None:
@@ -452,10 +511,8 @@ class Estimator:
         status = {name.lower(): int(self._counters[member]) for name, member in CNT.__members__.items()}
         status["bus_fault"] = bool(self._counters[CNT.BUS_FAULT])
         status["bus_errors"] = int(self._counters[CNT.ERROR_FRAMES] + self._counters[CNT.LINK_ERRORS])
-        status["timeout_mask"] = int(self._timeout_mask)
-        status["invalid_mask"] = int(self._invalid_mask)
-        status["intrusion_mask"] = int(self._intrusion_mask)
-        status["intrusion_output_mask"] = int(self._intrusion_output_mask)
+        status["timeout_mask"], status["invalid_mask"], status["intrusion_mask"], status["intrusion_output_mask"] = \
+            (int(mask) for mask in self._masks)
         return status
 
     def summary(self) -> str:
@@ -474,17 +531,19 @@ class Estimator:
 
     # ---------------------------------------------------------------- persistence
     def _remember_valid(self) -> None:
-        """The last valid stiffness per axle as it is persisted: the nominal C (at the static load, the prior a
-        restart needs) with the published relative std."""
+        """The last valid stiffness per axle as it is persisted, from the last cycle's outputs (what the live
+        cycle's kernel does every cycle: LiveOutputs.last_valid)."""
         o = self.outputs
-        if o[_CF_VALID]:
-            cf, cf_std, nominal = float(o[_CF]), float(o[_CF_STD]), float(o[_CF_NOMINAL])
-            if math.isfinite(cf_std) and cf > 0.0 and nominal > 0.0:
-                self._last_valid["front"] = (nominal, (cf_std * nominal / cf) ** 2)
-        if o[_CR_VALID]:
-            cr, cr_std, nominal = float(o[_CR]), float(o[_CR_STD]), float(o[_CR_NOMINAL])
-            if math.isfinite(cr_std) and cr > 0.0 and nominal > 0.0:
-                self._last_valid["rear"] = (nominal, (cr_std * nominal / cr) ** 2)
+        _remember_axle(self._last_valid, 0, o[_CF_VALID] != 0.0, o[_CF], o[_CF_STD], o[_CF_NOMINAL])
+        _remember_axle(self._last_valid, 1, o[_CR_VALID] != 0.0, o[_CR], o[_CR_STD], o[_CR_NOMINAL])
+
+    def _valid_axle(self, axle: int) -> tuple[float, float] | None:
+        """(nominal C [N/rad], variance [(N/rad)^2]) of an axle when last valid (the nominal C, at the static load,
+        is the prior a restart needs, with the published relative std), None if never."""
+        valid, stiffness, std, nominal = (float(value) for value in self._last_valid[axle])
+        if not valid:
+            return None
+        return nominal, (std * nominal / stiffness) ** 2
 
     def learned_stiffness(self) -> tuple[float, float, float, float] | None:
         """(C_f, C_r [N/rad], var C_f, var C_r [(N/rad)^2]) as last valid, at the static axle loads (OUT.CF_NOMINAL,
@@ -493,7 +552,7 @@ class Estimator:
         An axle without a valid estimate in this run gives the restored prior as it was saved (its variance
         not inflated), so restarts without excitation never widen the saved prior.
         """
-        front, rear = self._last_valid["front"], self._last_valid["rear"]
+        front, rear = self._valid_axle(0), self._valid_axle(1)
         if self._prior is not None:
             front = front or (self._prior[0], self._prior[2])
             rear = rear or (self._prior[1], self._prior[3])

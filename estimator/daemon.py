@@ -179,7 +179,7 @@ class Daemon:
             if link.native:  # parsed arrays, one batch at a time, no Message per frame
                 link.drain_frames(estimator.queue_frames, QUEUE_CAPACITY)
             else:  # each frame stamped with its receive time (as replay stamps it with the log's)
-                link.drain(estimator.handle_message, QUEUE_CAPACITY, self._frame_failed)
+                link.drain_records(estimator.frame_queue, QUEUE_CAPACITY, self._frame_failed)
             estimator.cycle(now)
         except Exception:  # noqa: BLE001 - nothing may stop the loop
             self._failed(f"cycle {self.cycles}", None)

@@ -344,3 +344,24 @@ def test_data_id_list_config_errors_name_the_key():
         config.from_dict({"can": {"e2e_data_id_lists": {"NOPE": [0] * 16}}})
     with pytest.raises(ConfigError, match=r"^\[can\] e2e_max_delta_counter: expected 1 .. 15, got 0"):
         config.from_dict({"can": {"e2e_max_delta_counter": 0}})
+
+
+def test_the_live_cycle_remembers_the_valid_stiffness_as_the_outputs_give_it():
+    """learned_stiffness after Estimator.cycle (the kernel keeps the last valid axle values) = the same rule
+    applied to the outputs of every cycle in Python: valid, a finite std, C > 0 and the nominal C > 0."""
+    estimator = Estimator(config.default())
+    kit = InputFrames()
+    expected = {"front": None, "rear": None}
+    for k in range(400):
+        t = k * 0.01
+        for fid, data in kit.all(cornering_values(25.0, 40.0 if k < 300 else 0.0, t)):
+            estimator.handle_frame(t, fid, data)
+        estimator.cycle(t)
+        o = estimator.outputs
+        for axle, (c, std, valid, nominal) in (("front", (OUT.CF, OUT.CF_STD, OUT.CF_VALID, OUT.CF_NOMINAL)),
+                                                ("rear", (OUT.CR, OUT.CR_STD, OUT.CR_VALID, OUT.CR_NOMINAL))):
+            if o[valid] and math.isfinite(o[std]) and o[c] > 0.0 and o[nominal] > 0.0:
+                expected[axle] = (float(o[nominal]), (float(o[std]) * float(o[nominal]) / float(o[c])) ** 2)
+    assert expected["front"] is not None and expected["rear"] is not None
+    assert estimator.learned_stiffness() == (expected["front"][0], expected["rear"][0], expected["front"][1],
+                                             expected["rear"][1])
