@@ -13,7 +13,7 @@ Two transports behind one ``CanLink``:
 - **python-can** (virtual, pcan, kvaser, ...): ``drain`` hands one ``can.Message`` per frame to a sink, with
   its receive time on the link's clock; the link applies the kernel filters' rule itself (input and monitored
   IDs, and error frames); ``drain_records`` does the same into the estimator's frame queue without a call per
-  message. ``send`` reuses one ``can.Message`` per output ID (and a bytearray payload without copying it).
+  message. ``send`` reuses one ``can.Message`` per output ID, its payload a bytes copy.
 
 When the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports
 the fault once, closes the socket or bus and reopens it with exponential backoff until the interface is back.
@@ -359,53 +359,30 @@ class CanLink:
         An exception raised by sink for one message goes to on_error(message) (called inside the except
         block, so it can log the traceback) and the drain goes on; without on_error it propagates.
         """
-        bus = self._bus
-        if bus is None:
-            return 0
-        count = 0
-        passed = self._passed
-        recv = bus.recv
-        now, offset, oldest = self._stamp_window()
-        try:
-            while count < limit:
-                message = recv(0.0)
-                if message is None:
-                    break
-                count += 1
-                if (message.arbitration_id not in passed or message.is_extended_id) and not message.is_error_frame:
-                    continue  # what the kernel filter would have dropped
-                t = message.timestamp + offset
-                if t < oldest:
-                    t = oldest
-                elif t > now:
-                    t = now
-                try:
-                    sink(t, message)
-                except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
-                    if on_error is None:
-                        raise
-                    on_error(message)
-        except (can.CanError, OSError) as exc:
-            self._fault("receive", exc)
-        return count
+        return self._drain_python_can(sink, None, limit, on_error)
 
     def drain_records(self, queue, limit: int, on_error: Callable[[can.Message], None] | None = None) -> int:
         """python-can link: ``drain`` into a frame queue without a call per message; returns the count read.
 
         Each message ``drain`` would hand on (the same filters, stamps and order) is packed straight into the
         queue (``estimator.core.FrameQueue``): ``queue.pack(queue.records, k * queue.record_size, t,
-        arbitration_id, len(data), flags, data)`` for k = queue.queued, ... below queue.capacity, flags the
-        EXTENDED | FD | ERROR | REMOTE bits; ``queue.queued`` advances, and the messages beyond the capacity go
-        to ``queue.drop(n)``. A payload that is neither bytes nor bytearray is packed as bytes(data); a message
-        that still cannot be packed goes to on_error(message) (inside the except block) and the drain goes on;
-        without on_error the exception propagates.
+        arbitration_id, len(data), flags, data)`` for k = queue.queued, queue.queued + 1, ... below
+        queue.capacity, flags the EXTENDED | FD | ERROR | REMOTE bits; ``queue.queued`` advances, and the messages
+        beyond the capacity go to ``queue.drop(n)``. A payload that is neither bytes nor bytearray is packed as
+        bytes(data); a message that still cannot be packed goes to on_error(message) (inside the except block)
+        and the drain goes on; without on_error the exception propagates.
         """
+        return self._drain_python_can(None, queue, limit, on_error)
+
+    def _drain_python_can(self, sink, queue, limit: int, on_error) -> int:
+        """``drain`` (a sink, queue None) or ``drain_records`` (a queue, sink None): one loop, one pass per message."""
         bus = self._bus
         if bus is None:
             return 0
         passed, recv = self._passed, bus.recv
-        pack, records, size, capacity = queue.pack, queue.records, queue.record_size, queue.capacity
-        queued = queue.queued
+        if queue is not None:
+            pack, records, size, capacity, queued = (queue.pack, queue.records, queue.record_size, queue.capacity,
+                                                     queue.queued)
         dropped = count = 0
         now, offset, oldest = self._stamp_window()
         try:
@@ -423,6 +400,14 @@ class CanLink:
                     t = oldest
                 elif t > now:
                     t = now
+                if sink is not None:
+                    try:
+                        sink(t, message)
+                    except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
+                        if on_error is None:
+                            raise
+                        on_error(message)
+                    continue
                 if queued >= capacity:
                     dropped += 1
                     continue
@@ -447,9 +432,10 @@ class CanLink:
         except (can.CanError, OSError) as exc:
             self._fault("receive", exc)
         finally:
-            queue.queued = queued
-            if dropped:
-                queue.drop(dropped)
+            if queue is not None:
+                queue.queued = queued
+                if dropped:
+                    queue.drop(dropped)
         return count
 
     def send(self, frames: Sequence[tuple[int, bytes]]) -> bool:
@@ -484,11 +470,10 @@ class CanLink:
             message = messages.get(frame_id)
             if message is None:
                 message = messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
-            if message.data is not data:
-                # a bytearray goes out as it is, the same one every cycle (Estimator.out_frames): python-can copies
-                # it inside send (the virtual bus deep-copies the message, the other interfaces pack it into a
-                # frame of their own), so the caller may rewrite it afterwards; any other payload is copied
-                message.data = data if type(data) is bytearray else bytearray(data)
+            # a copy as bytes: the caller may rewrite data (Estimator.out_frames), and bytes is what the virtual
+            # bus's deepcopy of the message takes as it is (a bytearray costs it ~4.5 us more per frame); the
+            # receiver still gets a bytearray (can.Message makes one), the other interfaces read it as bytes
+            message.data = data if type(data) is bytes else bytes(data)
             send(message, timeout=0.0)
 
     def _note_rx_drops(self, drops: int) -> None:
