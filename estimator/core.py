@@ -261,7 +261,7 @@ class Estimator:
         self._sources = self._cycle_state.sources
         # the kernel encodes the EST_* frames into out_data and copies each into a bytearray of its own;
         # out_frames are (frame_id, that bytearray) pairs, built once: the frames of the last cycle, rewritten in
-        # place by the next one (the python-can link sends those bytearrays without copying them)
+        # place by the next one (the python-can link sends a bytes copy of each)
         self._out_data = np.zeros((n_out, FRAME_LENGTH), dtype=np.uint8)
         payloads = tuple(bytearray(FRAME_LENGTH) for _ in range(n_out))
         self.out_frames = tuple(zip(self.codec.output_ids, payloads))

@@ -100,9 +100,9 @@ def test_drain_records_counts_the_frames_beyond_the_queue_capacity():
         by_record.close()
 
 
-def test_a_bytearray_payload_is_sent_as_it_is_and_may_be_rewritten_after_the_send():
-    """python-can copies the payload inside send: rewriting the caller's bytearray afterwards (as every cycle
-    rewrites Estimator.out_frames) never changes a frame already sent; bytes payloads go out too."""
+def test_a_payload_may_be_rewritten_after_the_send():
+    """Rewriting the caller's bytearray after a send (as every cycle rewrites Estimator.out_frames) never changes
+    a frame already sent; bytes payloads go out too, and the receiver gets bytearrays as from any sender."""
     channel = f"python-can-send-{next(_channels)}"
     receiver = can.Bus(interface="virtual", channel=channel)
     link = CanLink("virtual", channel, CODEC.input_ids)
@@ -112,7 +112,9 @@ def test_a_bytearray_payload_is_sent_as_it_is_and_may_be_rewritten_after_the_sen
         assert link.send([(0x300, payload), (0x301, bytes(range(8)))])
         payload[:] = b"\x02" * 8
         assert link.send([(0x300, payload), (0x301, bytes(range(1, 9)))])
-        received = [(m.arbitration_id, bytes(m.data), m.dlc) for m in iter(lambda: receiver.recv(0.0), None)]
+        received = list(iter(lambda: receiver.recv(0.0), None))
+        assert all(type(m.data) is bytearray for m in received)
+        received = [(m.arbitration_id, bytes(m.data), m.dlc) for m in received]
         assert received == [(0x300, b"\x01" * 8, 8), (0x301, bytes(range(8)), 8),
                             (0x300, b"\x02" * 8, 8), (0x301, bytes(range(1, 9)), 8)]
     finally:
