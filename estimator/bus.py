@@ -13,7 +13,7 @@ Two transports behind one ``CanLink``:
 - **python-can** (virtual, pcan, kvaser, ...): ``drain`` hands one ``can.Message`` per frame to a sink, with
   its receive time on the link's clock; the link applies the kernel filters' rule itself (input and monitored
   IDs, and error frames); ``drain_records`` does the same into the estimator's frame queue without a call per
-  message. ``send`` reuses one ``can.Message`` per output ID, its payload a bytes copy.
+  message. ``send`` reuses one ``can.Message`` per output ID, its payload a copy (bytes on the virtual bus).
 
 When the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports
 the fault once, closes the socket or bus and reopens it with exponential backoff until the interface is back.
@@ -250,6 +250,10 @@ class CanLink:
         self._rx = RxBatch() if self.native else None
         self._tx = TxBatch() if self.native else None
         self._messages: dict[int, can.Message] = {}  # python-can: one Message per output ID, reused
+        # the payload copy each send puts in it: bytes on the virtual bus, whose send deep-copies the message (a
+        # bytearray payload costs that deepcopy ~4.5 us more per frame; the receiver still gets a bytearray, as
+        # can.Message makes one), a bytearray (can.Message's type) elsewhere: gs_usb, for one, extends it
+        self._payload_copy = bytes if interface == "virtual" else bytearray
         self._retry_at = 0.0
         self._opened_at = -math.inf
         self._drained_at = -math.inf
@@ -465,15 +469,12 @@ class CanLink:
         return True
 
     def _send_python_can(self, bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
-        messages, send = self._messages, bus.send
+        messages, send, payload = self._messages, bus.send, self._payload_copy
         for frame_id, data in frames:
             message = messages.get(frame_id)
             if message is None:
                 message = messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
-            # a copy as bytes: the caller may rewrite data (Estimator.out_frames), and bytes is what the virtual
-            # bus's deepcopy of the message takes as it is (a bytearray costs it ~4.5 us more per frame); the
-            # receiver still gets a bytearray (can.Message makes one), the other interfaces read it as bytes
-            message.data = data if type(data) is bytes else bytes(data)
+            message.data = payload(data)  # a copy: the caller may rewrite data (Estimator.out_frames)
             send(message, timeout=0.0)
 
     def _note_rx_drops(self, drops: int) -> None:

@@ -120,3 +120,26 @@ def test_a_payload_may_be_rewritten_after_the_send():
     finally:
         link.close()
         receiver.shutdown()
+
+
+class _PaddingBus:
+    """A stand-in for python-can's gs_usb bus, whose send pads msg.data in place (msg.data.extend) before packing."""
+
+    def __init__(self):
+        self.sent = []
+
+    def send(self, msg, timeout=None):
+        msg.data.extend([0x00] * (8 - len(msg.data)))
+        self.sent.append((msg.arbitration_id, bytes(msg.data)))
+
+
+def test_other_interfaces_get_bytearray_payloads_they_may_change_in_place():
+    """Only the virtual bus gets bytes payloads (its deepcopy takes them as they are); gs_usb extends msg.data in
+    place, so every other interface gets a bytearray copy, as can.Message holds one."""
+    link = CanLink("gs_usb", "0", CODEC.input_ids)  # not opened: the sends go to the stand-in bus
+    bus = _PaddingBus()
+    payload = bytearray(b"\x05" * 6)
+    link._send_python_can(bus, [(0x300, payload), (0x301, bytes(3))])
+    link._send_python_can(bus, [(0x300, payload), (0x301, bytes(3))])
+    assert bus.sent == [(0x300, b"\x05" * 6 + bytes(2)), (0x301, bytes(8))] * 2
+    assert payload == bytearray(b"\x05" * 6)  # the caller's payload is never the one padded

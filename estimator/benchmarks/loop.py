@@ -147,8 +147,8 @@ class _Floor(_Car):
         self.bus = can.Bus(interface="virtual", channel=self.channel)
         self.outputs = [can.Message(arbitration_id=frame_id, data=bytes(8), is_extended_id=False)
                         for frame_id in codec.output_ids]
-        for message in self.outputs:  # bytes payloads, as CanLink.send gives its messages (a bytearray costs the
-            message.data = bytes(8)  # virtual bus's deepcopy ~4.5 us more per frame)
+        for message in self.outputs:  # bytes payloads, as CanLink.send gives them on the virtual bus (a bytearray
+            message.data = bytes(8)  # costs the virtual bus's deepcopy ~4.5 us more per frame)
         self.cycles = 0
         self.overruns = 0
         self._sleep = time.sleep
