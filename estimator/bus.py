@@ -12,7 +12,8 @@ Two transports behind one ``CanLink``:
   ``struct can_frame`` slots with one sendmmsg(2) (inside the emulated VM every syscall costs ~0.5 ms).
 - **python-can** (virtual, pcan, kvaser, ...): ``drain`` hands one ``can.Message`` per frame to a sink, with
   its receive time on the link's clock; the link applies the kernel filters' rule itself (input and monitored
-  IDs, and error frames). ``send`` reuses one ``can.Message`` per output ID.
+  IDs, and error frames); ``drain_records`` does the same into the estimator's frame queue without a call per
+  message. ``send`` reuses one ``can.Message`` per output ID, its payload a copy (bytes on the virtual bus).
 
 When the interface goes down (ENETDOWN) or away (ENODEV), every call keeps returning normally: the link reports
 the fault once, closes the socket or bus and reopens it with exponential backoff until the interface is back.
@@ -53,6 +54,9 @@ _CONTROL_BYTES = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)  # struct timespec
 _CAN_FILTER = struct.Struct("=II")  # struct can_filter: can_id, can_mask
 _CAN_HEADER = struct.Struct("=IB3x")  # struct can_frame: can_id, len, pad, res0, len8_dlc (then data[8])
 TX_FRAMES = 8  # frames per sendmmsg(2) call
+# the frame queue's flag bits (estimator.ingest.FLAG), for the python-can drain
+_EXTENDED, _FD, _ERROR, _REMOTE = (canframes.FLAG_EXTENDED, canframes.FLAG_FD, canframes.FLAG_ERROR,
+                                   canframes.FLAG_REMOTE)
 
 
 def enable_drop_count(sock: socket.socket) -> bool:
@@ -246,6 +250,10 @@ class CanLink:
         self._rx = RxBatch() if self.native else None
         self._tx = TxBatch() if self.native else None
         self._messages: dict[int, can.Message] = {}  # python-can: one Message per output ID, reused
+        # the payload copy each send puts in it: bytes on the virtual bus, whose send deep-copies the message (a
+        # bytearray payload costs that deepcopy ~4.5 us more per frame; the receiver still gets a bytearray, as
+        # can.Message makes one), a bytearray (can.Message's type) elsewhere: gs_usb, for one, extends it
+        self._payload_copy = bytes if interface == "virtual" else bytearray
         self._retry_at = 0.0
         self._opened_at = -math.inf
         self._drained_at = -math.inf
@@ -355,12 +363,31 @@ class CanLink:
         An exception raised by sink for one message goes to on_error(message) (called inside the except
         block, so it can log the traceback) and the drain goes on; without on_error it propagates.
         """
+        return self._drain_python_can(sink, None, limit, on_error)
+
+    def drain_records(self, queue, limit: int, on_error: Callable[[can.Message], None] | None = None) -> int:
+        """python-can link: ``drain`` into a frame queue without a call per message; returns the count read.
+
+        Each message ``drain`` would hand on (the same filters, stamps and order) is packed straight into the
+        queue (``estimator.core.FrameQueue``): ``queue.pack(queue.records, k * queue.record_size, t,
+        arbitration_id, len(data), flags, data)`` for k = queue.queued, queue.queued + 1, ... below
+        queue.capacity, flags the EXTENDED | FD | ERROR | REMOTE bits; ``queue.queued`` advances, and the messages
+        beyond the capacity go to ``queue.drop(n)``. A payload that is neither bytes nor bytearray is packed as
+        bytes(data); a message that still cannot be packed goes to on_error(message) (inside the except block)
+        and the drain goes on; without on_error the exception propagates.
+        """
+        return self._drain_python_can(None, queue, limit, on_error)
+
+    def _drain_python_can(self, sink, queue, limit: int, on_error) -> int:
+        """``drain`` (a sink, queue None) or ``drain_records`` (a queue, sink None): one loop, one pass per message."""
         bus = self._bus
         if bus is None:
             return 0
-        count = 0
-        passed = self._passed
-        recv = bus.recv
+        passed, recv = self._passed, bus.recv
+        if queue is not None:
+            pack, records, size, capacity, queued = (queue.pack, queue.records, queue.record_size, queue.capacity,
+                                                     queue.queued)
+        dropped = count = 0
         now, offset, oldest = self._stamp_window()
         try:
             while count < limit:
@@ -368,21 +395,51 @@ class CanLink:
                 if message is None:
                     break
                 count += 1
-                if (message.arbitration_id not in passed or message.is_extended_id) and not message.is_error_frame:
-                    continue  # what the kernel filter would have dropped
+                arbitration_id = message.arbitration_id
+                if message.is_extended_id or arbitration_id not in passed:
+                    if not message.is_error_frame:
+                        continue  # what the kernel filter would have dropped
                 t = message.timestamp + offset
                 if t < oldest:
                     t = oldest
                 elif t > now:
                     t = now
+                if sink is not None:
+                    try:
+                        sink(t, message)
+                    except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
+                        if on_error is None:
+                            raise
+                        on_error(message)
+                    continue
+                if queued >= capacity:
+                    dropped += 1
+                    continue
+                if message.is_extended_id or message.is_fd or message.is_error_frame or message.is_remote_frame:
+                    flags = ((_EXTENDED if message.is_extended_id else 0) | (_FD if message.is_fd else 0)
+                             | (_ERROR if message.is_error_frame else 0)
+                             | (_REMOTE if message.is_remote_frame else 0))
+                else:
+                    flags = 0
+                data = message.data  # a bytearray from python-can
                 try:
-                    sink(t, message)
+                    try:
+                        pack(records, queued * size, t, arbitration_id, len(data), flags, data)
+                    except struct.error:
+                        pack(records, queued * size, t, arbitration_id, len(data), flags, bytes(data))
                 except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
                     if on_error is None:
                         raise
                     on_error(message)
+                    continue
+                queued += 1
         except (can.CanError, OSError) as exc:
             self._fault("receive", exc)
+        finally:
+            if queue is not None:
+                queue.queued = queued
+                if dropped:
+                    queue.drop(dropped)
         return count
 
     def send(self, frames: Sequence[tuple[int, bytes]]) -> bool:
@@ -412,13 +469,12 @@ class CanLink:
         return True
 
     def _send_python_can(self, bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
-        messages, send = self._messages, bus.send
+        messages, send, payload = self._messages, bus.send, self._payload_copy
         for frame_id, data in frames:
             message = messages.get(frame_id)
             if message is None:
                 message = messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
-            else:
-                message.data = bytearray(data)  # a copy: the caller may rewrite data (Estimator.out_frames)
+            message.data = payload(data)  # a copy: the caller may rewrite data (Estimator.out_frames)
             send(message, timeout=0.0)
 
     def _note_rx_drops(self, drops: int) -> None:
