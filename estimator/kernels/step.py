@@ -286,8 +286,8 @@ def _coupled_rls(params, state, excited, informative_12, steer, yaw_rate, speed,
         if informative_12:  # (12) corrected: only informative with d gamma delta != 0
             rls_pair_update(theta, cov, 0.0, b12, y12, sigma_force * speed, 1.0, max_ratio_var, p0)
         theta[0] = min(max(theta[0], lo / hi), hi / lo)
-        theta[1] = min(max(theta[1], lo), hi)
-    rear_stiffness = min(max(theta[1] / theta[0], lo), hi)
+        theta[1] = within_stiffness_clamps(params, theta[1])
+    rear_stiffness = within_stiffness_clamps(params, theta[1] / theta[0])
     # delta method: C_r = theta1 / theta0
     g0 = -theta[1] / (theta[0] * theta[0])
     g1 = 1.0 / theta[0]
