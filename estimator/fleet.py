@@ -39,9 +39,9 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 from estimator.errors import ConfigError, EstimatorError
+from estimator.kernels.est_columns import decode_kernel
 
 log = logging.getLogger(__name__)
 
@@ -317,38 +317,6 @@ def decode_plan() -> DecodePlan:
     arrays = tuple(np.array([entry[k] for entry in entries], dtype=dtype) for k, (_, dtype) in enumerate(SIGNAL_ARRAYS))
     return DecodePlan(np.array([frame_id for frame_id, _, _ in layout], dtype=np.int64),
                       tuple(short for _, short, _ in layout), arrays, tuple(columns), rows["int"], rows["float"])
-
-
-@njit(cache=True)
-def decode_kernel(ids, words, per_cycle, slots, frame_ids, message, start, mask, sign_bit, integral, row, int_scale,
-                  int_offset, scale, offset, ints, floats, payloads):
-    """Every EST_* signal of every cycle as cantools decodes it: raw * scale + offset, raw two's complement when
-    signed (the arrays of :data:`SIGNAL_ARRAYS`, one entry per signal).
-
-    ids, words: the output frames' IDs and payloads (little-endian uint64), per_cycle frames per cycle; message m
-    is frame slots[m] of each cycle. Writes ints[row, cycle] (integral signals), floats[row, cycle] (the others)
-    and payloads[m, cycle]; returns the first m whose frame ID is not at its slot in some cycle, else -1.
-    """
-    cycles = payloads.shape[1]
-    for m in range(slots.size):
-        for c in range(cycles):
-            j = c * per_cycle + slots[m]
-            if ids[j] != frame_ids[m]:
-                return m
-            payloads[m, c] = words[j]
-    for k in range(message.size):  # one signal at a time: contiguous loops over the cycles
-        source, shift, bits, sign = payloads[message[k]], start[k], mask[k], sign_bit[k]
-        if integral[k]:
-            target, int_factor, int_shift = ints[row[k]], int_scale[k], int_offset[k]
-            for c in range(cycles):
-                raw = np.int64((source[c] >> shift) & bits)
-                target[c] = (raw - 2 * sign if sign != 0 and raw >= sign else raw) * int_factor + int_shift
-        else:
-            values, factor, bias = floats[row[k]], scale[k], offset[k]
-            for c in range(cycles):
-                raw = np.int64((source[c] >> shift) & bits)
-                values[c] = (raw - 2 * sign if sign != 0 and raw >= sign else raw) * factor + bias
-    return -1
 
 
 def decode_outputs(cycle_times: np.ndarray, out_ids: np.ndarray, out_data: np.ndarray) -> dict[str, np.ndarray]:
