@@ -246,6 +246,135 @@ def road_under_wheels(x, xw, road_s, road_mu, road_k, tire_k, mu_w, k_w):
 
 
 @njit(cache=True)
+def _road_gravity(geo_s, geo, distance):
+    """(bank, grade [rad], g_x, g_y, g_n [m/s^2]): road bank and grade at the travelled distance [m] (columns
+    of ``geo`` over knots ``geo_s``) and gravity in the road frame (see :func:`derivatives`)."""
+    bank = _interp(geo_s, geo, 0, distance)
+    grade = _interp(geo_s, geo, 1, distance)
+    gx = -GRAVITY * math.sin(grade)
+    gy = GRAVITY * math.cos(grade) * math.sin(bank)
+    gn = GRAVITY * math.cos(grade) * math.cos(bank)
+    return bank, grade, gx, gy, gn
+
+
+@njit(cache=True)
+def _speed_controller(vp, x, ctrl, dt, motor_gain, v_target, accel_ff, yaw_moment, gx, gn, mu_w, fz, torque):
+    """One step of dt [s] of the speed controller and the motors: fills torque [N m] per wheel, updates ctrl
+    (speed-error integral, lagged motor torques) in place; fz [4] is work space for the wheel loads [N]."""
+    m = vp[VP.MASS]
+    radius = vp[VP.WHEEL_RADIUS]
+    wheel_loads(vp, x, fz, gn)
+    # speed controller (discrete PI + feed-forward), left/right split for the yaw moment (eq (3))
+    error = v_target - x[X.VX]
+    accel_cmd = accel_ff + vp[VP.SPEED_KP] * error + vp[VP.SPEED_KI] * ctrl[0]
+    drive = (m * accel_cmd + resistance_force(vp, x[X.VX]) - m * gx) * radius / 4.0  # the driver knows the hill
+    split = radius * yaw_moment / (2.0 * vp[VP.TRACK])
+    saturated = False
+    for w in range(4):
+        cmd = drive + (split if w % 2 == 1 else -split)
+        limit = min(vp[VP.MOTOR_MAX_TORQUE], 0.9 * peak_friction(vp, fz[w], mu_w[w]) * fz[w] * radius)
+        if cmd > limit:
+            cmd = limit
+            saturated = True
+        elif cmd < -limit:
+            cmd = -limit
+            saturated = True
+        ctrl[1 + w] += motor_gain * (cmd - ctrl[1 + w])
+        torque[w] = ctrl[1 + w]
+    if not saturated:
+        ctrl[0] += error * dt
+
+
+@njit(cache=True)
+def _imu_reading(vp, x, ay, gn, imu_arm, roll_accel):
+    """(a_y [m/s^2], gyro [rad/s]) as the IMU on the sprung mass reads them, from the road-plane specific force
+    a_y, g_n [m/s^2], the IMU height above the roll axis [m] and the roll acceleration [rad/s^2]."""
+    # the IMU on the sprung mass, its axes rolled by phi about x: a_y reads the specific force's y
+    # component, f_y cos(phi) + g_n sin(phi), plus the roll acceleration at its height above the roll
+    # axis; the z-gyro reads gamma cos(phi). Without roll (or on a level road at rest) it is (a_y, gamma).
+    if vp[VP.ROLL_ON] > 0.5:
+        phi = x[X.ROLL]
+        return ay * math.cos(phi) + gn * math.sin(phi) - imu_arm * roll_accel, x[X.YAW_RATE] * math.cos(phi)
+    return ay, x[X.YAW_RATE]
+
+
+@njit(cache=True)
+def _record_sensors(row, x, torque, fy, fz, delta, gyro, ay_imu, ax):
+    """Fill one sensors row [N_S] with the true sensor sources of the step's start (see :class:`S`)."""
+    for w in range(4):
+        row[S.TORQUE_FL + w] = torque[w]
+        row[S.OMEGA_FL + w] = x[X.OMEGA_FL + w]
+        row[S.FY_FL + w] = fy[w]
+        row[S.FZ_FL + w] = fz[w]
+    row[S.STEER] = delta
+    row[S.YAW_RATE] = gyro
+    row[S.AY] = ay_imu
+    row[S.AX] = ax
+
+
+@njit(cache=True)
+def _record_truth_body(row, t, x, ax, ay, delta, yaw_moment, bank, grade, ay_imu, gx, gy):
+    """Fill the body and road columns of one truth row [N_TR] (see :class:`TR`) at time t [s]."""
+    row[TR.T] = t
+    row[TR.VX] = x[X.VX]
+    row[TR.VY] = x[X.VY]
+    row[TR.YAW_RATE] = x[X.YAW_RATE]
+    row[TR.BETA] = math.atan2(x[X.VY], x[X.VX])
+    row[TR.AY] = ay
+    row[TR.AX] = ax
+    row[TR.STEER] = delta
+    row[TR.YAW_MOMENT] = yaw_moment
+    row[TR.POS_X] = x[X.POS_X]
+    row[TR.POS_Y] = x[X.POS_Y]
+    row[TR.HEADING] = x[X.HEADING]
+    row[TR.ROLL] = x[X.ROLL]
+    row[TR.ROLL_RATE] = x[X.ROLL_RATE]
+    row[TR.BANK] = bank
+    row[TR.GRADE] = grade
+    row[TR.AY_IMU] = ay_imu
+    row[TR.AY_KIN] = ay + gy
+    row[TR.AX_KIN] = ax + gx
+
+
+@njit(cache=True)
+def _record_truth_wheels(row, vp, x, mu_w, k_w, torque, fx, fy, fz, alpha, kappa):
+    """Fill the per-wheel columns of one truth row [N_TR] and the axles' mean cornering stiffness [N/rad]."""
+    cf = 0.0
+    cr = 0.0
+    for w in range(4):
+        stiffness = cornering_stiffness(vp, fz[w], k_w[w])
+        if w < 2:
+            cf += 0.5 * stiffness
+        else:
+            cr += 0.5 * stiffness
+        row[TR.MU_FL + w] = peak_friction(vp, fz[w], mu_w[w])
+        row[TR.FX_FL + w] = fx[w]
+        row[TR.FY_FL + w] = fy[w]
+        row[TR.FZ_FL + w] = fz[w]
+        row[TR.ALPHA_FL + w] = alpha[w]
+        row[TR.KAPPA_FL + w] = kappa[w]
+        row[TR.OMEGA_FL + w] = x[X.OMEGA_FL + w]
+        row[TR.TORQUE_FL + w] = torque[w]
+    row[TR.CF] = cf
+    row[TR.CR] = cr
+
+
+@njit(cache=True)
+def _rk4_finish(vp, x, dt, delta, torque, mu_w, k_w, xw, yw, gx, gy, gn, k, xs, scratch):
+    """Complete the RK4 step of dt [s] from x (in place), inputs held over the step: k[0] holds dx/dt at x,
+    k[1..3] and xs [N_X] are work space, as is scratch[5, 4] (the stages' per-wheel forces, loads, slips)."""
+    nx = x.shape[0]
+    for stage in range(1, 4):
+        h = dt if stage == 3 else 0.5 * dt
+        for j in range(nx):
+            xs[j] = x[j] + h * k[stage - 1, j]
+        derivatives(vp, xs, delta, torque, mu_w, k_w, k[stage], scratch[0], scratch[1], scratch[2], scratch[3],
+                    scratch[4], xw, yw, gx, gy, gn)
+    for j in range(nx):
+        x[j] += dt / 6.0 * (k[0, j] + 2.0 * k[1, j] + 2.0 * k[2, j] + k[3, j])
+
+
+@njit(cache=True)
 def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_moment, tire_k, road_s, road_mu,
               road_k, geo_s, geo, yaw_feedback_s, truth_every, record_sensors, sensors, truth):
     """Integrate len(steer) RK4 steps of dt [s] from x0 and the controller state ctrl (both modified in
@@ -259,19 +388,12 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
     each step's start, and truth[i // truth_every, N_TR] every truth_every steps.
     """
     n = steer.shape[0]
-    nx = x0.shape[0]
     x = x0
-    k1 = np.empty(nx)
-    k2 = np.empty(nx)
-    k3 = np.empty(nx)
-    k4 = np.empty(nx)
-    xs = np.empty(nx)
-    fx = np.empty(4)
-    fy = np.empty(4)
-    fz = np.empty(4)
-    alpha = np.empty(4)
-    kappa = np.empty(4)
-    sfx = np.empty(4)
+    k = np.empty((4, x0.shape[0]))  # RK4 slopes k1..k4
+    xs = np.empty(x0.shape[0])  # RK4 stage point
+    scratch = np.empty((5, 4))  # per-wheel forces, loads and slips of the RK4 stages 2..4 (not kept)
+    fz = np.empty(4)  # wheel loads at the step's start for the torque limits [N]
+    sfx = np.empty(4)  # tire forces [N], loads [N] and slips at the step's start (recorded)
     sfy = np.empty(4)
     sfz = np.empty(4)
     salpha = np.empty(4)
@@ -283,115 +405,27 @@ def run_plant(vp, dt, x0, ctrl, first_step, steer, v_target, accel_ff, yaw_momen
     torque = np.empty(4)
     tire_k_now = np.empty(4)
     _wheel_geometry(vp, xw, yw)
-    m = vp[VP.MASS]
-    radius = vp[VP.WHEEL_RADIUS]
-    t_max = vp[VP.MOTOR_MAX_TORQUE]
     motor_gain = 1.0 - math.exp(-dt / vp[VP.MOTOR_TAU])
-    motor = ctrl[1:5]
-    roll_on = vp[VP.ROLL_ON] > 0.5
     imu_arm = roll_arm(vp)[2]
     for i in range(n):
+        step = first_step + i
         for w in range(4):
             tire_k_now[w] = tire_k[i, w]
         road_under_wheels(x, xw, road_s, road_mu, road_k, tire_k_now, mu_w, k_w)
-        bank = _interp(geo_s, geo, 0, x[X.DISTANCE])
-        grade = _interp(geo_s, geo, 1, x[X.DISTANCE])
-        gx = -GRAVITY * math.sin(grade)
-        gy = GRAVITY * math.cos(grade) * math.sin(bank)
-        gn = GRAVITY * math.cos(grade) * math.cos(bank)
-        wheel_loads(vp, x, fz, gn)
-        # speed controller (discrete PI + feed-forward), left/right split for the yaw moment (eq (3))
-        error = v_target[i] - x[X.VX]
-        accel_cmd = accel_ff[i] + vp[VP.SPEED_KP] * error + vp[VP.SPEED_KI] * ctrl[0]
-        drive = (m * accel_cmd + resistance_force(vp, x[X.VX]) - m * gx) * radius / 4.0  # the driver knows the hill
-        split = radius * yaw_moment[i] / (2.0 * vp[VP.TRACK])
-        saturated = False
-        for w in range(4):
-            cmd = drive + (split if w % 2 == 1 else -split)
-            limit = min(t_max, 0.9 * peak_friction(vp, fz[w], mu_w[w]) * fz[w] * radius)
-            if cmd > limit:
-                cmd = limit
-                saturated = True
-            elif cmd < -limit:
-                cmd = -limit
-                saturated = True
-            motor[w] += motor_gain * (cmd - motor[w])
-            torque[w] = motor[w]
-        if not saturated:
-            ctrl[0] += error * dt
+        bank, grade, gx, gy, gn = _road_gravity(geo_s, geo, x[X.DISTANCE])
+        _speed_controller(vp, x, ctrl, dt, motor_gain, v_target[i], accel_ff[i], yaw_moment[i], gx, gn, mu_w, fz,
+                          torque)
         delta = steer[i] - yaw_feedback_s * x[X.YAW_RATE]
-        ax, ay = derivatives(vp, x, delta, torque, mu_w, k_w, k1, sfx, sfy, sfz, salpha, skappa, xw, yw, gx, gy,
+        ax, ay = derivatives(vp, x, delta, torque, mu_w, k_w, k[0], sfx, sfy, sfz, salpha, skappa, xw, yw, gx, gy,
                              gn)
-        # the IMU on the sprung mass, its axes rolled by phi about x: a_y reads the specific force's y
-        # component, f_y cos(phi) + g_n sin(phi), plus the roll acceleration at its height above the roll
-        # axis; the z-gyro reads gamma cos(phi). Without roll (or on a level road at rest) it is (a_y, gamma).
-        ay_imu = ay
-        gyro = x[X.YAW_RATE]
-        if roll_on:
-            phi = x[X.ROLL]
-            ay_imu = ay * math.cos(phi) + gn * math.sin(phi) - imu_arm * k1[X.ROLL_RATE]
-            gyro = x[X.YAW_RATE] * math.cos(phi)
+        ay_imu, gyro = _imu_reading(vp, x, ay, gn, imu_arm, k[0, X.ROLL_RATE])
         if record_sensors:
-            for w in range(4):
-                sensors[first_step + i, S.TORQUE_FL + w] = torque[w]
-                sensors[first_step + i, S.OMEGA_FL + w] = x[X.OMEGA_FL + w]
-                sensors[first_step + i, S.FY_FL + w] = sfy[w]
-                sensors[first_step + i, S.FZ_FL + w] = sfz[w]
-            sensors[first_step + i, S.STEER] = delta
-            sensors[first_step + i, S.YAW_RATE] = gyro
-            sensors[first_step + i, S.AY] = ay_imu
-            sensors[first_step + i, S.AX] = ax
-        if (first_step + i) % truth_every == 0:
-            row = (first_step + i) // truth_every
-            truth[row, TR.T] = (first_step + i) * dt
-            truth[row, TR.VX] = x[X.VX]
-            truth[row, TR.VY] = x[X.VY]
-            truth[row, TR.YAW_RATE] = x[X.YAW_RATE]
-            truth[row, TR.BETA] = math.atan2(x[X.VY], x[X.VX])
-            truth[row, TR.AY] = ay
-            truth[row, TR.AX] = ax
-            truth[row, TR.STEER] = delta
-            truth[row, TR.YAW_MOMENT] = yaw_moment[i]
-            truth[row, TR.POS_X] = x[X.POS_X]
-            truth[row, TR.POS_Y] = x[X.POS_Y]
-            truth[row, TR.HEADING] = x[X.HEADING]
-            truth[row, TR.ROLL] = x[X.ROLL]
-            truth[row, TR.ROLL_RATE] = x[X.ROLL_RATE]
-            truth[row, TR.BANK] = bank
-            truth[row, TR.GRADE] = grade
-            truth[row, TR.AY_IMU] = ay_imu
-            truth[row, TR.AY_KIN] = ay + gy
-            truth[row, TR.AX_KIN] = ax + gx
-            cf = 0.0
-            cr = 0.0
-            for w in range(4):
-                stiffness = cornering_stiffness(vp, sfz[w], k_w[w])
-                if w < 2:
-                    cf += 0.5 * stiffness
-                else:
-                    cr += 0.5 * stiffness
-                truth[row, TR.MU_FL + w] = peak_friction(vp, sfz[w], mu_w[w])
-                truth[row, TR.FX_FL + w] = sfx[w]
-                truth[row, TR.FY_FL + w] = sfy[w]
-                truth[row, TR.FZ_FL + w] = sfz[w]
-                truth[row, TR.ALPHA_FL + w] = salpha[w]
-                truth[row, TR.KAPPA_FL + w] = skappa[w]
-                truth[row, TR.OMEGA_FL + w] = x[X.OMEGA_FL + w]
-                truth[row, TR.TORQUE_FL + w] = torque[w]
-            truth[row, TR.CF] = cf
-            truth[row, TR.CR] = cr
-        # RK4, inputs held over the step
-        for j in range(nx):
-            xs[j] = x[j] + 0.5 * dt * k1[j]
-        derivatives(vp, xs, delta, torque, mu_w, k_w, k2, fx, fy, fz, alpha, kappa, xw, yw, gx, gy, gn)
-        for j in range(nx):
-            xs[j] = x[j] + 0.5 * dt * k2[j]
-        derivatives(vp, xs, delta, torque, mu_w, k_w, k3, fx, fy, fz, alpha, kappa, xw, yw, gx, gy, gn)
-        for j in range(nx):
-            xs[j] = x[j] + dt * k3[j]
-        derivatives(vp, xs, delta, torque, mu_w, k_w, k4, fx, fy, fz, alpha, kappa, xw, yw, gx, gy, gn)
-        for j in range(nx):
-            x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+            _record_sensors(sensors[step], x, torque, sfy, sfz, delta, gyro, ay_imu, ax)
+        if step % truth_every == 0:
+            row = truth[step // truth_every]
+            _record_truth_body(row, step * dt, x, ax, ay, delta, yaw_moment[i], bank, grade, ay_imu, gx, gy)
+            _record_truth_wheels(row, vp, x, mu_w, k_w, torque, sfx, sfy, sfz, salpha, skappa)
+        _rk4_finish(vp, x, dt, delta, torque, mu_w, k_w, xw, yw, gx, gy, gn, k, xs, scratch)
 
 
 def initial_state(vp: np.ndarray, speed_mps: float) -> np.ndarray:
