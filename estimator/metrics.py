@@ -233,6 +233,101 @@ def truth_at(truth: dict[str, np.ndarray], t: np.ndarray) -> dict[str, np.ndarra
     return sampled
 
 
+def _excited_samples(sampled: dict[str, np.ndarray], t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(moving, excited) masks over the instants t from the truth sampled there (WINDOW_DEFINITIONS['excited'])."""
+    vx = sampled.get("vx_mps", np.full(t.shape, np.inf))
+    steer = sampled.get("steer_rad", np.zeros(t.shape))
+    ay = sampled.get("ay_mps2", np.zeros(t.shape))
+    moving = vx > MIN_SPEED_MPS
+    excited = ((np.abs(ay) > EXCITED_LAT_ACCEL_MPS2) | (np.abs(steer) > EXCITED_STEER_RAD)) & moving
+    return moving, excited
+
+
+def _beta_report(beta_true: np.ndarray, values: dict[str, np.ndarray], beta_mask: np.ndarray) -> dict:
+    """RMS and max error [deg] of the published and the raw beta over beta_mask, its samples, valid share."""
+    beta = {}
+    for name, series in (("", values["beta_deg"]), ("raw_", values["beta_raw_deg"])):
+        error = series[beta_mask] - beta_true[beta_mask]
+        beta[f"{name}rms_deg"] = _round(float(np.sqrt(np.mean(error ** 2))) if error.size else None)
+        beta[f"{name}max_deg"] = _round(float(np.max(np.abs(error))) if error.size else None)
+    beta["samples"] = int(beta_mask.sum())
+    beta["valid_fraction"] = _round(float(np.mean(values["beta_valid"][beta_mask]))
+                                    if beta_mask.any() else None, 3)
+    return beta
+
+
+def _recovery_periods(t: np.ndarray, excited: np.ndarray, events: list[float]) -> tuple[np.ndarray, list]:
+    """(mask of the recovery periods, the time [s] excitation resumes after each change or None)."""
+    recovery = np.zeros(t.shape, dtype=bool)
+    resumes: list[float | None] = []
+    for event in events:
+        after = np.flatnonzero(excited & (t >= event))
+        resume = float(t[after[0]]) if after.size else None
+        resumes.append(resume)
+        recovery |= (t >= event) & (t < (resume + SETTLE_S if resume is not None else math.inf))
+    return recovery, resumes
+
+
+def _stiffness_report(values: dict[str, np.ndarray], axle: str, c_true: np.ndarray,
+                      stiffness_mask: np.ndarray) -> tuple[dict, np.ndarray]:
+    """(error figures [%] of one axle's stiffness over stiffness_mask, mask of |e_C| <= CONVERGED_PCT)."""
+    c_est = values[axle]
+    error_pct = 100.0 * (c_est - c_true) / c_true
+    stats = _error_stats(error_pct[stiffness_mask])
+    judged = stiffness_mask & values[f"{axle}_valid"]
+    # issue 10 item 3: the published std is calibrated when the truth lies within 3 std while valid
+    consistent = np.abs(c_est - c_true)[judged] <= 3.0 * values[f"{axle}_std"][judged]
+    report = {
+        "bias_pct": _round(stats["bias"], 3), "mean_abs_pct": _round(stats["mean_abs"], 3),
+        "max_abs_pct": _round(stats["max_abs"], 3), "samples": int(stiffness_mask.sum()),
+        "valid_fraction": _round(float(np.mean(values[f"{axle}_valid"][stiffness_mask]))
+                                 if stiffness_mask.any() else None, 3),
+        "within_3std_of_valid": _round(float(np.mean(consistent)), 4) if judged.any() else None,
+    }
+    within = np.abs(np.nan_to_num(error_pct, nan=np.inf)) <= CONVERGED_PCT
+    return report, within
+
+
+def _convergence_entries(axle: str, t: np.ndarray, within: np.ndarray, boundaries: list[float],
+                         resumes: list) -> list[dict]:
+    """One axle's convergence times [s] from each reference: boundaries = [excitation start] + changes."""
+    entries = []
+    for k, reference in enumerate(boundaries):
+        if not math.isfinite(reference):
+            continue
+        stop_time = boundaries[k + 1] if k + 1 < len(boundaries) else math.inf
+        start = int(np.searchsorted(t, reference))
+        stop = int(np.searchsorted(t, stop_time)) if math.isfinite(stop_time) else t.size
+        entry = {"axle": axle, "event": "start" if k == 0 else "change", "t_event_s": _round(reference, 3),
+                 "after_event_s": _round(_convergence_time(t, within, start, stop), 3)}
+        if k > 0:
+            resume = resumes[k - 1]
+            entry["t_excitation_s"] = _round(resume, 3)
+            if resume is not None:
+                entry["after_excitation_s"] = _round(
+                    _convergence_time(t, within, int(np.searchsorted(t, resume)), stop), 3)
+            else:
+                entry["after_excitation_s"] = None
+        entries.append(entry)
+    return entries
+
+
+def _drift_report(t: np.ndarray, not_straight: np.ndarray, values: dict[str, np.ndarray]) -> dict:
+    """The straight sections [s] (away from every not_straight sample) and the largest drift [%] in them."""
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.01
+    near_excitation = _dilate(not_straight, int(round(STRAIGHT_MARGIN_S / dt)))
+    sections = [(a, b) for a, b in _runs(~near_excitation) if (b - a) * dt >= STRAIGHT_MIN_S - 1e-9]
+    drift = {"sections_s": [[_round(float(t[a]), 3), _round(float(t[b - 1]), 3)] for a, b in sections]}
+    for axle in ("cf", "cr"):
+        worst = None
+        for a, b in sections:
+            section = values[axle][a:b]
+            change = 100.0 * np.max(np.abs(section - section[0])) / abs(section[0]) if section[0] else math.inf
+            worst = change if worst is None else max(worst, change)
+        drift[f"{axle}_pct"] = _round(worst, 3)
+    return drift
+
+
 def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
     """All accuracy figures of one run (a JSON-ready dict; units in the key names).
 
@@ -244,12 +339,7 @@ def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
         raise EstimatorError("the estimates do not overlap the truth in time")
     t = est.t[inside]
     sampled = truth_at(truth, t)
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.01
-    vx = sampled.get("vx_mps", np.full(t.shape, np.inf))
-    steer = sampled.get("steer_rad", np.zeros(t.shape))
-    ay = sampled.get("ay_mps2", np.zeros(t.shape))
-    moving = vx > MIN_SPEED_MPS
-    excited = ((np.abs(ay) > EXCITED_LAT_ACCEL_MPS2) | (np.abs(steer) > EXCITED_STEER_RAD)) & moving
+    moving, excited = _excited_samples(sampled, t)
     values = {name: np.asarray(getattr(est, name))[inside] for name in
               ("beta_deg", "beta_raw_deg", "cf", "cr", "cf_std", "cr_std", "cf_valid", "cr_valid", "beta_valid")}
     report: dict = {"windows": dict(WINDOW_DEFINITIONS), "duration_s": _round(float(t_truth[-1] - t_truth[0]), 3),
@@ -265,78 +355,21 @@ def evaluate(truth: dict[str, np.ndarray], est: Estimates) -> dict:
     settled = t >= excitation_start + SETTLE_S
 
     # beta over the excited windows
-    beta_true = sampled["beta_deg"]
-    beta_mask = excited & settled
-    beta = {}
-    for name, series in (("", values["beta_deg"]), ("raw_", values["beta_raw_deg"])):
-        error = series[beta_mask] - beta_true[beta_mask]
-        beta[f"{name}rms_deg"] = _round(float(np.sqrt(np.mean(error ** 2))) if error.size else None)
-        beta[f"{name}max_deg"] = _round(float(np.max(np.abs(error))) if error.size else None)
-    beta["samples"] = int(beta_mask.sum())
-    beta["valid_fraction"] = _round(float(np.mean(values["beta_valid"][beta_mask]))
-                                    if beta_mask.any() else None, 3)
-    report["beta"] = beta
+    report["beta"] = _beta_report(sampled["beta_deg"], values, excited & settled)
 
     # stiffness: changes, recovery periods, errors, convergence
     events = stiffness_changes(sampled)
     report["stiffness_changes_s"] = [_round(e, 3) for e in events]
-    recovery = np.zeros(t.shape, dtype=bool)
-    resumes: list[float | None] = []
-    for event in events:
-        after = np.flatnonzero(excited & (t >= event))
-        resume = float(t[after[0]]) if after.size else None
-        resumes.append(resume)
-        recovery |= (t >= event) & (t < (resume + SETTLE_S if resume is not None else math.inf))
+    recovery, resumes = _recovery_periods(t, excited, events)
     stiffness_mask = settled & moving & ~recovery
-    boundaries = [excitation_start] + events
     convergence = []
     for axle, column in (("cf", "cf_n_per_rad"), ("cr", "cr_n_per_rad")):
-        c_true = sampled[column]
-        c_est = values[axle]
-        error_pct = 100.0 * (c_est - c_true) / c_true
-        stats = _error_stats(error_pct[stiffness_mask])
-        judged = stiffness_mask & values[f"{axle}_valid"]
-        # issue 10 item 3: the published std is calibrated when the truth lies within 3 std while valid
-        consistent = np.abs(c_est - c_true)[judged] <= 3.0 * values[f"{axle}_std"][judged]
-        report[axle] = {
-            "bias_pct": _round(stats["bias"], 3), "mean_abs_pct": _round(stats["mean_abs"], 3),
-            "max_abs_pct": _round(stats["max_abs"], 3), "samples": int(stiffness_mask.sum()),
-            "valid_fraction": _round(float(np.mean(values[f"{axle}_valid"][stiffness_mask]))
-                                     if stiffness_mask.any() else None, 3),
-            "within_3std_of_valid": _round(float(np.mean(consistent)), 4) if judged.any() else None,
-        }
-        within = np.abs(np.nan_to_num(error_pct, nan=np.inf)) <= CONVERGED_PCT
-        for k, reference in enumerate(boundaries):
-            if not math.isfinite(reference):
-                continue
-            stop_time = boundaries[k + 1] if k + 1 < len(boundaries) else math.inf
-            start = int(np.searchsorted(t, reference))
-            stop = int(np.searchsorted(t, stop_time)) if math.isfinite(stop_time) else t.size
-            entry = {"axle": axle, "event": "start" if k == 0 else "change", "t_event_s": _round(reference, 3),
-                     "after_event_s": _round(_convergence_time(t, within, start, stop), 3)}
-            if k > 0:
-                resume = resumes[k - 1]
-                entry["t_excitation_s"] = _round(resume, 3)
-                if resume is not None:
-                    entry["after_excitation_s"] = _round(
-                        _convergence_time(t, within, int(np.searchsorted(t, resume)), stop), 3)
-                else:
-                    entry["after_excitation_s"] = None
-            convergence.append(entry)
+        report[axle], within = _stiffness_report(values, axle, sampled[column], stiffness_mask)
+        convergence += _convergence_entries(axle, t, within, [excitation_start] + events, resumes)
     report["convergence"] = convergence
 
     # drift over straight sections
-    near_excitation = _dilate(excited | ~moving, int(round(STRAIGHT_MARGIN_S / dt)))
-    sections = [(a, b) for a, b in _runs(~near_excitation) if (b - a) * dt >= STRAIGHT_MIN_S - 1e-9]
-    drift = {"sections_s": [[_round(float(t[a]), 3), _round(float(t[b - 1]), 3)] for a, b in sections]}
-    for axle in ("cf", "cr"):
-        worst = None
-        for a, b in sections:
-            section = values[axle][a:b]
-            change = 100.0 * np.max(np.abs(section - section[0])) / abs(section[0]) if section[0] else math.inf
-            worst = change if worst is None else max(worst, change)
-        drift[f"{axle}_pct"] = _round(worst, 3)
-    report["drift"] = drift
+    report["drift"] = _drift_report(t, excited | ~moving, values)
     return report
 
 
