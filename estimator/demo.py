@@ -151,45 +151,45 @@ def _run_fast(sim_bus, result, daemon_factory, recorder):
     return daemon, now
 
 
-def run_demo(*, scenario: str = "road_change", speed_kmh: float = 90.0, seed: int = 0, out: str | Path = "demo-out",
-             fast: bool = False, config_path: str | None = None, mode: str | None = None, console=None) -> dict:
-    """Simulate, run the daemon loop against it with the live view, write OUTPUT_FILES into ``out``; the report.
+def _run_realtime(sim_bus, result, daemon_factory, state, stop):
+    """Real time: the loop on the wall clock, run_live pacing the frames from a thread; (daemon, thread)."""
+    from firmware_sim.sim import run_live
 
-    DemoUsageError for a scenario or speed firmware_sim refuses, OutputError for an ``out`` that cannot be
-    written, each before anything runs (the scenario is checked first, so a bad one leaves no directory)."""
-    import can
-    from rich.console import Console
-    from rich.live import Live
+    daemon = daemon_factory(time.monotonic, time.sleep)
+    launched = time.monotonic()
+    state["sim_time"] = lambda: time.monotonic() - launched
 
+    def drive():
+        run_live(sim_bus, result, realtime=True, stop=stop)
+        time.sleep(TAIL_S)
+        daemon.request_stop()
+
+    sim_thread = threading.Thread(target=drive, name="firmware-sim", daemon=True)
+    sim_thread.start()
+    return daemon, sim_thread
+
+
+def _demo_config(config_path: str | None, mode: str | None):
+    """The daemon's configuration: the file (else the defaults), the mode if given, on the virtual channel."""
     from estimator import config as config_module
-    from estimator import logio, metrics
-    from estimator import plot as plotting
-    from estimator.codec import load_codec
-    from estimator.commands.run import build_link
-    from estimator.core import Estimator
-    from estimator.daemon import Daemon
-    from estimator.sdnotify import Notifier
 
-    started = time.monotonic()
-    console = console or Console()
-    if scenario not in scenario_names():
-        raise DemoUsageError(f"--scenario {scenario}: unknown scenario (choices: {', '.join(scenario_names())})")
     cfg = config_module.load(config_path) if config_path else config_module.default()
     if mode:
         cfg = cfg.with_mode(mode)
-    cfg = cfg.with_values("can", interface="virtual", channel=CHANNEL)
-    for name in ("estimator.daemon", "estimator.bus"):  # their INFO lines would tear the live view
-        logging.getLogger(name).setLevel(logging.WARNING)
-    with console.status(f"simulating {scenario} at {speed_kmh:g} km/h (firmware_sim; a first run also "
-                        "compiles the numba kernels into their cache)"):
-        result = simulate(scenario, speed_kmh, seed)
-        out_dir = prepare_output_dir(out)
-        codec = load_codec()
-        Estimator(cfg, codec).run_cycle(0.0)  # load the compiled kernels before the first real cycle
-    estimator = Estimator(cfg, codec)
-    truth = result.truth
-    duration = result.frames[-1].timestamp
+    return cfg.with_values("can", interface="virtual", channel=CHANNEL)
 
+
+def _run_loop(result, cfg, estimator, codec, state: dict, console):
+    """The daemon loop against run_live's frames on the virtual channel, with the live view until it stops;
+    (daemon, recorded rows (t, id, data, is_estimator_output)). ``state['fast']`` picks the clock."""
+    import can
+    from rich.live import Live
+
+    from estimator.commands.run import build_link
+    from estimator.daemon import Daemon
+    from estimator.sdnotify import Notifier
+
+    fast = state["fast"]
     sim_bus = can.Bus(interface="virtual", channel=CHANNEL, preserve_timestamps=fast)
     recorder = _Recorder(can.Bus(interface="virtual", channel=CHANNEL), codec.output_ids)
     link = build_link(cfg, codec)  # as `estimator run` builds it: the inputs and the EST_* IDs (intrusion check)
@@ -198,7 +198,6 @@ def run_demo(*, scenario: str = "road_change", speed_kmh: float = 90.0, seed: in
     def daemon_factory(clock, sleep):
         return Daemon(cfg, estimator, link, Notifier(environ={}), clock=clock, sleep=sleep)
 
-    state = {"title": f"{scenario} {speed_kmh:g} km/h", "duration": duration, "fast": fast}
     sim_thread = None
     stop = threading.Event()
     try:
@@ -206,20 +205,8 @@ def run_demo(*, scenario: str = "road_change", speed_kmh: float = 90.0, seed: in
             daemon, sim_clock = _run_fast(sim_bus, result, daemon_factory, recorder)
             state["sim_time"] = sim_clock
         else:
-            from firmware_sim.sim import run_live
-
-            daemon = daemon_factory(time.monotonic, time.sleep)
-            launched = time.monotonic()
-            state["sim_time"] = lambda: time.monotonic() - launched
-
-            def drive():
-                run_live(sim_bus, result, realtime=True, stop=stop)
-                time.sleep(TAIL_S)
-                daemon.request_stop()
-
-            sim_thread = threading.Thread(target=drive, name="firmware-sim", daemon=True)
-            sim_thread.start()
-        with Live(get_renderable=lambda: _view(state, truth, daemon, estimator), console=console,
+            daemon, sim_thread = _run_realtime(sim_bus, result, daemon_factory, state, stop)
+        with Live(get_renderable=lambda: _view(state, result.truth, daemon, estimator), console=console,
                   refresh_per_second=8, transient=False):
             daemon.run()
         console.print()
@@ -231,20 +218,64 @@ def run_demo(*, scenario: str = "road_change", speed_kmh: float = 90.0, seed: in
         sim_bus.shutdown()
         recorder.bus.shutdown()
         link.close()
+    return daemon, recorder.rows
 
-    rows = recorder.rows
+
+def _on_scenario_clock(rows: list, frames, fast: bool) -> list:
+    """The recorded rows sorted by time on the scenario's clock [s] (frames: what run_live sent)."""
     if not fast:  # wall-clock stamps -> the scenario's clock, from the inputs' earliest delivery
         inputs = [r for r in rows if not r[3]]
-        sent = [f.timestamp for f in result.frames[:len(inputs)]]
+        sent = [f.timestamp for f in frames[:len(inputs)]]
         offset = min(r[0] - s for r, s in zip(inputs, sent))
         rows = [(t - offset, i, d, o) for t, i, d, o in rows]
     rows.sort(key=lambda r: r[0])
+    return rows
+
+
+def _frame_arrays(rows: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(timestamps [s], IDs, data [n, 8] uint8 zero-padded, is_estimator_output) of the recorded rows."""
     stamps = np.array([r[0] for r in rows])
     ids = np.array([r[1] for r in rows], dtype=np.int64)
     data = np.zeros((len(rows), 8), dtype=np.uint8)
     for k, r in enumerate(rows):
         data[k, :len(r[2])] = np.frombuffer(r[2][:8], dtype=np.uint8)
     is_output = np.array([r[3] for r in rows], dtype=bool)
+    return stamps, ids, data, is_output
+
+
+def run_demo(*, scenario: str = "road_change", speed_kmh: float = 90.0, seed: int = 0, out: str | Path = "demo-out",
+             fast: bool = False, config_path: str | None = None, mode: str | None = None, console=None) -> dict:
+    """Simulate, run the daemon loop against it with the live view, write OUTPUT_FILES into ``out``; the report.
+
+    DemoUsageError for a scenario or speed firmware_sim refuses, OutputError for an ``out`` that cannot be
+    written, each before anything runs (the scenario is checked first, so a bad one leaves no directory)."""
+    from rich.console import Console
+
+    from estimator import logio, metrics
+    from estimator import plot as plotting
+    from estimator.codec import load_codec
+    from estimator.core import Estimator
+
+    started = time.monotonic()
+    console = console or Console()
+    if scenario not in scenario_names():
+        raise DemoUsageError(f"--scenario {scenario}: unknown scenario (choices: {', '.join(scenario_names())})")
+    cfg = _demo_config(config_path, mode)
+    for name in ("estimator.daemon", "estimator.bus"):  # their INFO lines would tear the live view
+        logging.getLogger(name).setLevel(logging.WARNING)
+    with console.status(f"simulating {scenario} at {speed_kmh:g} km/h (firmware_sim; a first run also "
+                        "compiles the numba kernels into their cache)"):
+        result = simulate(scenario, speed_kmh, seed)
+        out_dir = prepare_output_dir(out)
+        codec = load_codec()
+        Estimator(cfg, codec).run_cycle(0.0)  # load the compiled kernels before the first real cycle
+    estimator = Estimator(cfg, codec)
+    truth = result.truth
+    duration = result.frames[-1].timestamp
+    state = {"title": f"{scenario} {speed_kmh:g} km/h", "duration": duration, "fast": fast}
+    daemon, rows = _run_loop(result, cfg, estimator, codec, state, console)
+
+    stamps, ids, data, is_output = _frame_arrays(_on_scenario_clock(rows, result.frames, fast))
     logio.write_candump(out_dir / "bus.log", np.maximum(stamps, 0.0), ids, data, is_rx=~is_output, channel=CHANNEL)
     from firmware_sim.sim import write_truth_csv
 
