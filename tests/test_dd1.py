@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from estimator import config
-from estimator.kernels.dd1 import dd1_step, triangularise
+from estimator.kernels.dd1 import dd1_step, triangularise, triangularise_rank_one
 from estimator.kernels.model import LINEAR_MODEL, VEHICLE_MODEL, transition
 from estimator.reference.model import lateral_derivatives
 from estimator.kernels.slots import Mode, P
@@ -32,6 +32,30 @@ def test_triangularise_gives_the_unique_lower_factor(rows, cols):
                                    atol=1e-12 * np.abs(compound @ compound.T).max())
         np.testing.assert_allclose(lower, ref.triangularise(compound), rtol=1e-10,
                                    atol=1e-10 * np.abs(lower).max())
+
+
+@pytest.mark.parametrize("n, zero_tail", [(10, 0), (10, 1), (10, 3), (6, 0), (1, 0)])
+def test_triangularise_rank_one_equals_the_full_householder(n, zero_tail):
+    """The O(n^2) update of [S 0] + left right^T gives triangularise's factor of the same n x (n + 1) matrix (the
+    robust filter's scalar rows (40): right = [-S_yx, S_w], S_yx zero past the last state the row reads)."""
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        scale = rng.uniform(0.001, 1000.0, size=n)
+        lower = np.tril(rng.normal(size=(n, n))) * scale[:, np.newaxis]
+        lower[np.diag_indices(n)] = np.abs(lower[np.diag_indices(n)])
+        left = rng.normal(size=n) * scale
+        right = np.append(rng.normal(size=n), rng.uniform(0.01, 10.0))
+        right[n - zero_tail:n] = 0.0
+        compound = np.hstack([lower, np.zeros((n, 1))]) + np.outer(left, right)
+        want = compound.copy()
+        triangularise(want, n, n + 1)
+        got = np.hstack([lower, np.zeros((n, 1))])
+        triangularise_rank_one(got, n, left, right.copy())
+        assert np.all(got[:, n] == 0.0) and np.all(np.triu(got[:, :n], 1) == 0.0)
+        assert np.all(np.diag(got) >= 0.0)
+        np.testing.assert_allclose(got[:, :n], want[:, :n], rtol=1e-9, atol=1e-12 * np.abs(want).max())
+        np.testing.assert_allclose(got[:, :n] @ got[:, :n].T, compound @ compound.T, rtol=1e-12,
+                                   atol=1e-12 * np.abs(compound @ compound.T).max())
 
 
 @pytest.mark.parametrize("n, m", [(6, 5), (4, 2)])

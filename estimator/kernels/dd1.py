@@ -62,6 +62,46 @@ def triangularise(matrix, rows, cols):
 
 
 @njit(cache=True)
+def triangularise_rank_one(matrix, n, left, right):
+    """In place, O(n^2): matrix[:n, :n + 1] = [L 0], L lower-triangular, diag(L) >= 0, L L^T = A A^T, where
+    A = [S 0] + left right^T, S = matrix[:n, :n] lower-triangular and matrix[:n, n] zero on entry.
+
+    left[n], right[n + 1] (right is overwritten). The QR update of a rank-one change (Golub & Van Loan, Matrix
+    Computations, 12.5.1) on the columns: Givens rotations turn right into |right| e_0 (S becomes lower
+    Hessenberg), the rank-one term then lands in column 0, and a second sweep of rotations restores the triangle.
+    Equal to triangularise on A (the same unique factor) to rounding, in ~2 n^2 rotations of two columns.
+    """
+    for c in range(n - 1, -1, -1):  # right -> |right| e_0; columns (c, c + 1) of S rotate with it
+        radius = math.sqrt(right[c] * right[c] + right[c + 1] * right[c + 1])
+        if radius == 0.0:
+            continue
+        cos = right[c] / radius
+        sin = right[c + 1] / radius
+        right[c] = radius
+        right[c + 1] = 0.0
+        for i in range(c, n):
+            a = matrix[i, c]
+            b = matrix[i, c + 1]
+            matrix[i, c] = cos * a + sin * b
+            matrix[i, c + 1] = cos * b - sin * a
+    for i in range(n):  # the rank-one term, now left right[0] e_0^T
+        matrix[i, 0] += left[i] * right[0]
+    for c in range(n):  # zero the superdiagonal matrix[c, c + 1]; row c becomes (radius >= 0, 0)
+        radius = math.sqrt(matrix[c, c] * matrix[c, c] + matrix[c, c + 1] * matrix[c, c + 1])
+        if radius == 0.0:
+            continue
+        cos = matrix[c, c] / radius
+        sin = matrix[c, c + 1] / radius
+        for i in range(c + 1, n):
+            a = matrix[i, c]
+            b = matrix[i, c + 1]
+            matrix[i, c] = cos * a + sin * b
+            matrix[i, c + 1] = cos * b - sin * a
+        matrix[c, c] = radius
+        matrix[c, c + 1] = 0.0
+
+
+@njit(cache=True)
 def sigma_point(x, sqrt_cov, column, step, point):
     """point = x + step s_column, step = +h or -h [units of x]: the points of (44)/(48)."""
     for i in range(x.shape[0]):

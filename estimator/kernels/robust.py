@@ -17,7 +17,7 @@ import math
 
 from numba import njit
 
-from estimator.kernels.dd1 import INTERVAL, divided_difference, sigma_point, triangularise
+from estimator.kernels.dd1 import INTERVAL, divided_difference, sigma_point, triangularise, triangularise_rank_one
 from estimator.kernels.model import longitudinal_load_transfer, static_axle_loads, within_stiffness_clamps
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, ForceSource, HubSensors
 
@@ -136,8 +136,14 @@ def _work_matrix(mem, cols):
 
 @njit(cache=True)
 def _triangularise_into_sqrt_cov(work, sqrt_cov):
-    """(43)/(40): S = the lower triangle of dd1.triangularise applied to the N_X x cols work matrix."""
+    """(43): S = the lower triangle of dd1.triangularise applied to the N_X x cols work matrix."""
     triangularise(work, N_X, work.shape[1])
+    _lower_triangle_into_sqrt_cov(work, sqrt_cov)
+
+
+@njit(cache=True)
+def _lower_triangle_into_sqrt_cov(work, sqrt_cov):
+    """S = the lower triangle of work[:N_X, :N_X] (zeros above the diagonal)."""
     for i in range(N_X):
         for j in range(N_X):
             sqrt_cov[i, j] = work[i, j] if j <= i else 0.0
@@ -853,12 +859,17 @@ def _scalar_update(params, mem, sqrt_cov, work, which, measured, predicted, std,
         gain[X_LOAD_SENSITIVITY] = 0.0
     for i in range(N_X):  # (34)
         x[i] += gain[i] * innovation
-    # (40) in square-root Joseph form: S_hat = tria(A), A = work = [S_bar - K S_yx, K S_w] (valid for the gated K too)
+    # (40) in square-root Joseph form: S_hat = tria([S_bar - K S_yx, K S_w]) (valid for the gated K too), as the
+    # rank-one change [S_bar 0] + K [-S_yx, S_w] of the triangle, re-triangularised in O(N_X^2)
+    right = mem[_W_V:_W_V + N_X + 1]
     for i in range(N_X):
         for j in range(N_X):
-            work[i, j] = sqrt_cov[i, j] - gain[i] * syx[j]
-        work[i, N_X] = gain[i] * std
-    _triangularise_into_sqrt_cov(work, sqrt_cov)
+            work[i, j] = sqrt_cov[i, j]
+        work[i, N_X] = 0.0
+        right[i] = -syx[i]
+    right[N_X] = std
+    triangularise_rank_one(work, N_X, gain, right)
+    _lower_triangle_into_sqrt_cov(work, sqrt_cov)
     nu2 = innovation * innovation
     return nu2 / innovation_var, (nu2 - (innovation_var - std * std)) / (std * std)
 
