@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from estimator import config
-from estimator.kernels.dd1 import dd1_step, triangularise, triangularise_rank_one
+from estimator.kernels.dd1 import dd1_step, triangularise, triangularise_diagonal, triangularise_rank_one
 from estimator.kernels.model import LINEAR_MODEL, VEHICLE_MODEL, transition
 from estimator.reference.model import lateral_derivatives
 from estimator.kernels.slots import Mode, P
@@ -56,6 +56,28 @@ def test_triangularise_rank_one_equals_the_full_householder(n, zero_tail):
         np.testing.assert_allclose(got[:, :n], want[:, :n], rtol=1e-9, atol=1e-12 * np.abs(want).max())
         np.testing.assert_allclose(got[:, :n] @ got[:, :n].T, compound @ compound.T, rtol=1e-12,
                                    atol=1e-12 * np.abs(compound @ compound.T).max())
+
+
+@pytest.mark.parametrize("n", [10, 6, 1])
+def test_triangularise_diagonal_equals_the_full_householder(n):
+    """S -> tri([S diag(stds)]) by one structured reflection per row gives triangularise's factor of the n x 2n
+    matrix (the robust filter's S_v of (45)); stds <= 0 add nothing."""
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        scale = rng.uniform(0.001, 1000.0, size=n)
+        lower = np.tril(rng.normal(size=(n, n))) * scale[:, np.newaxis]
+        lower[np.diag_indices(n)] = np.abs(lower[np.diag_indices(n)])
+        stds = rng.uniform(0.0, 2.0, size=n) * scale
+        stds[rng.random(n) < 0.3] = 0.0
+        if n > 1:
+            stds[0] = -1.0
+        compound = np.hstack([lower, np.diag(np.maximum(stds, 0.0))])
+        want = compound.copy()
+        triangularise(want, n, 2 * n)
+        got = lower.copy()
+        triangularise_diagonal(got, stds, np.zeros((n, n + 1)), n)
+        assert np.all(np.triu(got, 1) == 0.0) and np.all(np.diag(got) >= 0.0)
+        np.testing.assert_allclose(got, want[:, :n], rtol=1e-9, atol=1e-12 * np.abs(want).max())
 
 
 @pytest.mark.parametrize("n, m", [(6, 5), (4, 2)])

@@ -102,6 +102,39 @@ def triangularise_rank_one(matrix, n, left, right):
 
 
 @njit(cache=True)
+def triangularise_diagonal(sqrt_cov, stds, appended, n):
+    """In place: S -> tri([S diag(stds)]), lower-triangular with diag >= 0: S S^T + diag(stds)^2, the S_v block of
+    (43)/(45) (stds <= 0 add nothing). S = sqrt_cov[:n, :n] lower-triangular with diag >= 0; work appended[n, >= n].
+
+    One Householder reflection per row k over S's column k and the appended columns c <= k (column c of diag(stds)
+    fills in only below row c): n square roots, where a Givens rotation per appended column and row takes one each.
+    """
+    for r in range(n):
+        for c in range(n):
+            appended[r, c] = 0.0
+        appended[r, r] = max(stds[r], 0.0)
+    for k in range(n):
+        head = sqrt_cov[k, k]
+        tail2 = 0.0
+        for c in range(k + 1):
+            tail2 += appended[k, c] * appended[k, c]
+        if tail2 == 0.0:
+            continue
+        norm = math.sqrt(head * head + tail2)
+        v0 = head + norm  # reflector v = [head + norm, appended[k, :k + 1]]: row k -> (-norm, 0, ..., 0)
+        vv = v0 * v0 + tail2
+        for r in range(k + 1, n):
+            dot = v0 * sqrt_cov[r, k]
+            for c in range(k + 1):
+                dot += appended[k, c] * appended[r, c]
+            scale = 2.0 * dot / vv
+            sqrt_cov[r, k] = scale * v0 - sqrt_cov[r, k]  # reflected and negated with the diagonal: +norm
+            for c in range(k + 1):
+                appended[r, c] -= scale * appended[k, c]
+        sqrt_cov[k, k] = norm
+
+
+@njit(cache=True)
 def sigma_point(x, sqrt_cov, column, step, point):
     """point = x + step s_column, step = +h or -h [units of x]: the points of (44)/(48)."""
     for i in range(x.shape[0]):

@@ -17,7 +17,8 @@ import math
 
 from numba import njit
 
-from estimator.kernels.dd1 import INTERVAL, divided_difference, sigma_point, triangularise, triangularise_rank_one
+from estimator.kernels.dd1 import (INTERVAL, divided_difference, sigma_point, triangularise, triangularise_diagonal,
+                                  triangularise_rank_one)
 from estimator.kernels.model import longitudinal_load_transfer, static_axle_loads, within_stiffness_clamps
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, ForceSource, HubSensors
 
@@ -601,7 +602,7 @@ def _time_update(params, mem, u, dt):
     point = _work_vector(mem, _W_XP)
     plus = _work_vector(mem, _W_FP)
     minus = _work_vector(mem, _W_FM)
-    cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added by rank-one updates below
+    cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added below (dd1.triangularise_diagonal)
     work = _work_matrix(mem, cols)
     for j in range(N_X):  # (44): column j from the j-th column of S_x
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
@@ -637,18 +638,22 @@ def _add_process_noises(params, mem, sqrt_cov, u, dt):
     stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
     stiffness_cap2 = params[P.ROBUST_P0_STIFFNESS_REL] ** 2
     shape_std = params[P.ROBUST_TIRE_SHAPE_STD]
-    _add_process_noise(mem, sqrt_cov, X_BETA, beta_std)
-    _add_process_noise(mem, sqrt_cov, X_YAW_RATE, yaw_std)
-    _add_process_noise(mem, sqrt_cov, X_ALPHA_F, lag_gain * params[P.ROBUST_R_STEER])
+    stds = _work_vector(mem, _W_SYX)  # the diagonal of S_v, added to S_bar at once below
+    for i in range(N_X):
+        stds[i] = 0.0
+    stds[X_BETA] = beta_std
+    stds[X_YAW_RATE] = yaw_std
+    stds[X_ALPHA_F] = lag_gain * params[P.ROBUST_R_STEER]
     # the random walks stop at their initial std (a continuous cap: the variance settles on it)
-    _add_process_noise(mem, sqrt_cov, X_LN_CF, _capped_walk(sqrt_cov, X_LN_CF, stiffness_walk, stiffness_cap2))
-    _add_process_noise(mem, sqrt_cov, X_LN_CR, _capped_walk(sqrt_cov, X_LN_CR, stiffness_walk, stiffness_cap2))
-    _add_process_noise(mem, sqrt_cov, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
+    stds[X_LN_CF] = _capped_walk(sqrt_cov, X_LN_CF, stiffness_walk, stiffness_cap2)
+    stds[X_LN_CR] = _capped_walk(sqrt_cov, X_LN_CR, stiffness_walk, stiffness_cap2)
+    stds[X_GYRO_BIAS] = params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt
     for i in (X_CURVATURE, X_LOAD_SENSITIVITY):  # the tire shape may change with the road
-        _add_process_noise(mem, sqrt_cov, i, _capped_walk(sqrt_cov, i, shape_std * sqrt_dt, shape_std * shape_std))
+        stds[i] = _capped_walk(sqrt_cov, i, shape_std * sqrt_dt, shape_std * shape_std)
     bias_cap = params[P.ROBUST_P0_LAT_ACCEL_BIAS]
     bias_walk = _capped_walk(sqrt_cov, X_LAT_BIAS, params[P.ROBUST_Q_LAT_ACCEL_BIAS] * sqrt_dt, bias_cap * bias_cap)
-    _add_process_noise(mem, sqrt_cov, X_LAT_BIAS, bias_walk)
+    stds[X_LAT_BIAS] = bias_walk
+    triangularise_diagonal(sqrt_cov, stds, _work_matrix(mem, N_X + 1), N_X)
 
 
 @njit(cache=True)
@@ -656,28 +661,6 @@ def _capped_walk(sqrt_cov, index, step_std, cap_variance):
     """Random-walk std of one step, reduced so that the variance never exceeds cap_variance."""
     room = cap_variance - _variance(sqrt_cov, index)
     return math.sqrt(min(step_std * step_std, room)) if room > 0.0 else 0.0
-
-
-@njit(cache=True)
-def _add_process_noise(mem, sqrt_cov, index, std):
-    """S S^T + std^2 e_i e_i^T by Givens rotations on the lower-triangular S (the S_v block of (43))."""
-    if std <= 0.0:
-        return
-    column = _work_vector(mem, _W_V)  # the appended column std * e_index, rotated into S column by column
-    for i in range(N_X):
-        column[i] = std if i == index else 0.0
-    for k in range(index, N_X):
-        diag = sqrt_cov[k, k]
-        radius = math.sqrt(diag * diag + column[k] * column[k])
-        if radius == 0.0:
-            continue
-        c = diag / radius
-        sn = column[k] / radius
-        sqrt_cov[k, k] = radius
-        for i in range(k + 1, N_X):
-            sik = sqrt_cov[i, k]
-            sqrt_cov[i, k] = c * sik + sn * column[i]
-            column[i] = -sn * sik + c * column[i]
 
 
 @njit(cache=True)
