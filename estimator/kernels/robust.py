@@ -17,7 +17,8 @@ import math
 
 from numba import njit
 
-from estimator.kernels.dd1 import INTERVAL, divided_difference, sigma_point, triangularise
+from estimator.kernels.dd1 import (INTERVAL, divided_difference, sigma_point, triangularise, triangularise_diagonal,
+                                  triangularise_rank_one)
 from estimator.kernels.model import longitudinal_load_transfer, static_axle_loads, within_stiffness_clamps
 from estimator.kernels.slots import IN, OUT, P, ROBUST_STATE_OFFSET, ROBUST_STATE_SIZE, ForceSource, HubSensors
 
@@ -136,8 +137,14 @@ def _work_matrix(mem, cols):
 
 @njit(cache=True)
 def _triangularise_into_sqrt_cov(work, sqrt_cov):
-    """(43)/(40): S = the lower triangle of dd1.triangularise applied to the N_X x cols work matrix."""
+    """(43): S = the lower triangle of dd1.triangularise applied to the N_X x cols work matrix."""
     triangularise(work, N_X, work.shape[1])
+    _lower_triangle_into_sqrt_cov(work, sqrt_cov)
+
+
+@njit(cache=True)
+def _lower_triangle_into_sqrt_cov(work, sqrt_cov):
+    """S = the lower triangle of work[:N_X, :N_X] (zeros above the diagonal)."""
     for i in range(N_X):
         for j in range(N_X):
             sqrt_cov[i, j] = work[i, j] if j <= i else 0.0
@@ -595,7 +602,7 @@ def _time_update(params, mem, u, dt):
     point = _work_vector(mem, _W_XP)
     plus = _work_vector(mem, _W_FP)
     minus = _work_vector(mem, _W_FM)
-    cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added by rank-one updates below
+    cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added below (dd1.triangularise_diagonal)
     work = _work_matrix(mem, cols)
     for j in range(N_X):  # (44): column j from the j-th column of S_x
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
@@ -631,18 +638,22 @@ def _add_process_noises(params, mem, sqrt_cov, u, dt):
     stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
     stiffness_cap2 = params[P.ROBUST_P0_STIFFNESS_REL] ** 2
     shape_std = params[P.ROBUST_TIRE_SHAPE_STD]
-    _add_process_noise(mem, sqrt_cov, X_BETA, beta_std)
-    _add_process_noise(mem, sqrt_cov, X_YAW_RATE, yaw_std)
-    _add_process_noise(mem, sqrt_cov, X_ALPHA_F, lag_gain * params[P.ROBUST_R_STEER])
+    stds = _work_vector(mem, _W_SYX)  # the diagonal of S_v, added to S_bar at once below
+    for i in range(N_X):
+        stds[i] = 0.0
+    stds[X_BETA] = beta_std
+    stds[X_YAW_RATE] = yaw_std
+    stds[X_ALPHA_F] = lag_gain * params[P.ROBUST_R_STEER]
     # the random walks stop at their initial std (a continuous cap: the variance settles on it)
-    _add_process_noise(mem, sqrt_cov, X_LN_CF, _capped_walk(sqrt_cov, X_LN_CF, stiffness_walk, stiffness_cap2))
-    _add_process_noise(mem, sqrt_cov, X_LN_CR, _capped_walk(sqrt_cov, X_LN_CR, stiffness_walk, stiffness_cap2))
-    _add_process_noise(mem, sqrt_cov, X_GYRO_BIAS, params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt)
+    stds[X_LN_CF] = _capped_walk(sqrt_cov, X_LN_CF, stiffness_walk, stiffness_cap2)
+    stds[X_LN_CR] = _capped_walk(sqrt_cov, X_LN_CR, stiffness_walk, stiffness_cap2)
+    stds[X_GYRO_BIAS] = params[P.ROBUST_Q_GYRO_BIAS] * sqrt_dt
     for i in (X_CURVATURE, X_LOAD_SENSITIVITY):  # the tire shape may change with the road
-        _add_process_noise(mem, sqrt_cov, i, _capped_walk(sqrt_cov, i, shape_std * sqrt_dt, shape_std * shape_std))
+        stds[i] = _capped_walk(sqrt_cov, i, shape_std * sqrt_dt, shape_std * shape_std)
     bias_cap = params[P.ROBUST_P0_LAT_ACCEL_BIAS]
     bias_walk = _capped_walk(sqrt_cov, X_LAT_BIAS, params[P.ROBUST_Q_LAT_ACCEL_BIAS] * sqrt_dt, bias_cap * bias_cap)
-    _add_process_noise(mem, sqrt_cov, X_LAT_BIAS, bias_walk)
+    stds[X_LAT_BIAS] = bias_walk
+    triangularise_diagonal(sqrt_cov, stds, _work_matrix(mem, N_X + 1), N_X)
 
 
 @njit(cache=True)
@@ -650,28 +661,6 @@ def _capped_walk(sqrt_cov, index, step_std, cap_variance):
     """Random-walk std of one step, reduced so that the variance never exceeds cap_variance."""
     room = cap_variance - _variance(sqrt_cov, index)
     return math.sqrt(min(step_std * step_std, room)) if room > 0.0 else 0.0
-
-
-@njit(cache=True)
-def _add_process_noise(mem, sqrt_cov, index, std):
-    """S S^T + std^2 e_i e_i^T by Givens rotations on the lower-triangular S (the S_v block of (43))."""
-    if std <= 0.0:
-        return
-    column = _work_vector(mem, _W_V)  # the appended column std * e_index, rotated into S column by column
-    for i in range(N_X):
-        column[i] = std if i == index else 0.0
-    for k in range(index, N_X):
-        diag = sqrt_cov[k, k]
-        radius = math.sqrt(diag * diag + column[k] * column[k])
-        if radius == 0.0:
-            continue
-        c = diag / radius
-        sn = column[k] / radius
-        sqrt_cov[k, k] = radius
-        for i in range(k + 1, N_X):
-            sik = sqrt_cov[i, k]
-            sqrt_cov[i, k] = c * sik + sn * column[i]
-            column[i] = -sn * sik + c * column[i]
 
 
 @njit(cache=True)
@@ -853,12 +842,17 @@ def _scalar_update(params, mem, sqrt_cov, work, which, measured, predicted, std,
         gain[X_LOAD_SENSITIVITY] = 0.0
     for i in range(N_X):  # (34)
         x[i] += gain[i] * innovation
-    # (40) in square-root Joseph form: S_hat = tria(A), A = work = [S_bar - K S_yx, K S_w] (valid for the gated K too)
+    # (40) in square-root Joseph form: S_hat = tria([S_bar - K S_yx, K S_w]) (valid for the gated K too), as the
+    # rank-one change [S_bar 0] + K [-S_yx, S_w] of the triangle, re-triangularised in O(N_X^2)
+    right = mem[_W_V:_W_V + N_X + 1]
     for i in range(N_X):
         for j in range(N_X):
-            work[i, j] = sqrt_cov[i, j] - gain[i] * syx[j]
-        work[i, N_X] = gain[i] * std
-    _triangularise_into_sqrt_cov(work, sqrt_cov)
+            work[i, j] = sqrt_cov[i, j]
+        work[i, N_X] = 0.0
+        right[i] = -syx[i]
+    right[N_X] = std
+    triangularise_rank_one(work, N_X, gain, right)
+    _lower_triangle_into_sqrt_cov(work, sqrt_cov)
     nu2 = innovation * innovation
     return nu2 / innovation_var, (nu2 - (innovation_var - std * std)) / (std * std)
 
