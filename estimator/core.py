@@ -117,7 +117,7 @@ def cycle_kernel(t, frames, first, end, input_layout, output_layout, tracking, m
     return timeout_mask, invalid_mask, intrusion_mask, intrusion_output_mask
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def log_kernel(period, frames, input_layout, output_layout, tracking, model, cycle_state, out_t, out_ids, out_data,
                outputs_matrix):
     """Cycles at t0 + k * period [s] over a time-sorted log; frames with timestamp <= t_k feed cycle k."""
