@@ -371,6 +371,17 @@ def _arrow_table(columns: dict[str, np.ndarray]):
     return pa.Table.from_arrays(arrays, names=names)
 
 
+def write_parquet(table, path: Path) -> None:
+    """The table as a Parquet file, built in memory and written with one call (pyarrow writing to the file makes
+    ~160 small writes and ~85 seeks per log table; the same bytes)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    path.write_bytes(sink.getvalue())
+
+
 def write_atomically(path: Path, write, sync_dir: bool = True) -> None:
     """write(temp_path) then fsync and rename onto path: a reader sees the old file, the new one, or none.
 
@@ -594,10 +605,9 @@ def _process(job: LogJob, out_dir: Path, every: int, stamp: dict | None, phases:
         meta = {"fingerprint": stamp, "row": row, "run": run}
         table = table.replace_schema_metadata({META_KEY: json.dumps(meta, default=_json_default).encode()})
         clock.mark("decode_s")
-        import pyarrow.parquet as pq
 
         def write(temp: Path) -> None:
-            pq.write_table(table, temp)
+            write_parquet(table, temp)
             clock.mark("parquet_s")
 
         # the logs/ folder is synced once at the end of the run (run_fleet): a rename lost in a crash before
@@ -628,6 +638,7 @@ class FleetResult:
     dashboard: str | None = None
     warmup: list[dict] = field(default_factory=list)  # warm_workers(): one dict per worker
     logs_s: float = 0.0  # [s] from the first log submitted to the last row back (workers already warm)
+    fsync_s: float = 0.0  # [s] the logs/ folder's fsync after the workers' renames
 
     @property
     def failed(self) -> list[dict]:
@@ -865,7 +876,7 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
     remove_stale_temporaries(out_dir)
     done, todo = complete_rows(jobs, out_dir, every, force)
     rows: dict[str, dict] = dict(done)
-    dashboard, warmup, logs_s = None, [], 0.0
+    dashboard, warmup, logs_s, fsync_s = None, [], 0.0, 0.0
     pending = [job for job in jobs if job.name in todo]
     if pending:
         with _Cluster(workers, scheduler, client) as dask_client:
@@ -883,6 +894,7 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
             rows.update(_run_jobs(dask_client, pending, todo, out_dir, every, progress, len(done), submit, threads))
             logs_s = time.perf_counter() - logs_started
         fsync_dir(out_dir / "logs")  # the workers' renames, once for the run
+        fsync_s = time.perf_counter() - logs_started - logs_s
     ordered = [rows[job.name] for job in jobs]
     summary_started = time.perf_counter()
     paths = write_summary(ordered, out_dir)
@@ -890,7 +902,8 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
         paths.update(plot_trends(ordered, out_dir))
     summary_s = time.perf_counter() - summary_started
     return FleetResult(rows=ordered, skipped=len(done), ran=len(pending), wall_s=time.perf_counter() - started,
-                       summary_s=summary_s, paths=paths, dashboard=dashboard, warmup=warmup, logs_s=logs_s)
+                       summary_s=summary_s, paths=paths, dashboard=dashboard, warmup=warmup, logs_s=logs_s,
+                       fsync_s=fsync_s)
 
 
 def worker_threads(client, only=None) -> int:

@@ -292,12 +292,12 @@ class KillDuringWrite(WorkerPlugin):
         self.target, self.marker, self.journal = target, marker, journal
 
     def setup(self, worker):
-        import pyarrow.parquet as parquet
+        from estimator import fleet as worker_fleet
 
-        original = parquet.write_table
+        original = worker_fleet.write_parquet
         target, marker, journal = self.target, self.marker, self.journal
 
-        def write_table(table, where, *args, **kwargs):
+        def write_parquet(table, where):
             if journal is not None:
                 with open(journal, "a") as handle:  # one short O_APPEND write per table
                     handle.write(Path(where).name + "\n")
@@ -306,9 +306,9 @@ class KillDuringWrite(WorkerPlugin):
                     Path(marker).write_text(str(os.getpid()))
                 Path(where).write_bytes(b"PAR1 half a table")
                 os.kill(os.getpid(), signal.SIGKILL)
-            return original(table, where, *args, **kwargs)
+            return original(table, where)
 
-        parquet.write_table = write_table
+        worker_fleet.write_parquet = write_parquet
 
 
 def test_logs_share_tasks_large_ones_first_and_the_last_two_per_worker_go_one_per_task(corpus):

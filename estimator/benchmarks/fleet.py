@@ -27,9 +27,11 @@ cluster is alive meanwhile: the same worker runs the logs one at a time (each ta
   fleet_replay_s_per_log                       replay(log, truth=...) in this process, no output written
   fleet_s_per_log_1w                           run_fleet on one warm worker per log (planning, fingerprints,
                                                Dask round trips, the final folder fsync included; summary not)
-  fleet_overhead_pct                           (fleet_s_per_log_1w - its Parquet write + fsync measured in the
-                                               worker) / fleet_replay_s_per_log - 1, in %: writes excluded on
-                                               both sides (goal <= 10)
+  fleet_overhead_pct                           (fleet_s_per_log_1w - its writes: the Parquet write + fsync
+                                               measured in the worker, the logs/ folder's fsync in this process)
+                                               / fleet_replay_s_per_log - 1, in %: writes excluded on both sides
+                                               (goal <= 10)
+  fleet_dir_fsync_ms_per_log                   the logs/ folder's fsync (once per run), per log
   fleet_overhead_with_writes_pct               fleet_s_per_log_1w / replay(log, output=..., truth=...) - 1:
                                                each side writes its EST_* output (Parquet + fsync / candump)
   fleet_dask_overhead_pct                      fleet_s_per_log_1w / process_log in this process - 1: the same
@@ -224,7 +226,7 @@ def run(quick: bool = False) -> dict[str, float]:
                 one, two = results["1w"][-1], results["2w"][-1]
                 processing = one.wall_s - one.summary_s
                 ok = [r for r in one.rows if r["status"] == "ok"]
-                writes = sum(r["parquet_s"] + r["fsync_s"] for r in ok)
+                writes = sum(r["parquet_s"] + r["fsync_s"] for r in ok) + one.fsync_s
                 note("2w_over_1w", one.logs_s / two.logs_s)
                 note("overhead", 100.0 * ((processing - writes) / wall["replay"] - 1.0))
                 note("overhead_with_writes", 100.0 * (processing / wall["replay_out"] - 1.0))
@@ -244,6 +246,7 @@ def run(quick: bool = False) -> dict[str, float]:
                 for phase in phases:
                     note(phase, sum(r[phase] for r in ok) / n)
                 note("dask", (one.logs_s - sum(r["wall_s"] for r in one.rows)) / n)
+                note("dir_fsync", one.fsync_s / n)
         finally:
             client.close()
             cluster.close()
@@ -269,7 +272,7 @@ def run(quick: bool = False) -> dict[str, float]:
             "fleet_worker_warmup_s": statistics.median(w["ready_s"] for w in warmups),
             "fleet_worker_import_s": statistics.median(w["import_s"] for w in warmups),
             "fleet_worker_kernels_s": statistics.median(w["kernels_s"] for w in warmups),
-            "fleet_dask_ms_per_log": 1000.0 * med["dask"],
+            "fleet_dask_ms_per_log": 1000.0 * med["dask"], "fleet_dir_fsync_ms_per_log": 1000.0 * med["dir_fsync"],
             "fleet_loadavg_1m": statistics.median(loads), "fleet_loadavg_1m_min": min(loads),
             "fleet_loadavg_1m_max": max(loads),
         })
