@@ -372,8 +372,8 @@ def _arrow_table(columns: dict[str, np.ndarray]):
 
 
 def write_parquet(table, path: Path) -> None:
-    """The table as a Parquet file, built in memory and written with one call (pyarrow writing to the file makes
-    ~160 small writes and ~85 seeks per log table; the same bytes)."""
+    """The table as a Parquet file, built in memory and written in one call: the bytes pyarrow writes to the file
+    itself, without its ~160 small writes and ~85 seeks per log table."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 

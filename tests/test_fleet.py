@@ -281,6 +281,13 @@ def test_an_interrupted_write_leaves_no_table_and_a_stale_temporary_is_not_compl
     assert fleet.remove_stale_temporaries(tmp_path) == 1 and not stale.exists()
 
 
+def test_a_table_written_in_one_call_has_the_bytes_pyarrow_writes_to_the_file(tmp_path):
+    table = fleet._arrow_table({"t": np.arange(5.0), "status_payload": np.arange(40, dtype=np.uint8).reshape(5, 8)})
+    pq.write_table(table, tmp_path / "direct.parquet")
+    fleet.write_parquet(table, tmp_path / "one_call.parquet")
+    assert (tmp_path / "one_call.parquet").read_bytes() == (tmp_path / "direct.parquet").read_bytes()
+
+
 class KillDuringWrite(WorkerPlugin):
     """Worker plugin: when the worker writes the table of TARGET, it writes half of it and SIGKILLs itself (a worker
     lost in the middle of a log). With a marker file it happens once across restarts; without, every time. With a
