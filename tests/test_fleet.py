@@ -281,6 +281,13 @@ def test_an_interrupted_write_leaves_no_table_and_a_stale_temporary_is_not_compl
     assert fleet.remove_stale_temporaries(tmp_path) == 1 and not stale.exists()
 
 
+def test_a_table_written_in_one_call_has_the_bytes_pyarrow_writes_to_the_file(tmp_path):
+    table = fleet._arrow_table({"t": np.arange(5.0), "status_payload": np.arange(40, dtype=np.uint8).reshape(5, 8)})
+    pq.write_table(table, tmp_path / "direct.parquet")
+    fleet.write_parquet(table, tmp_path / "one_call.parquet")
+    assert (tmp_path / "one_call.parquet").read_bytes() == (tmp_path / "direct.parquet").read_bytes()
+
+
 class KillDuringWrite(WorkerPlugin):
     """Worker plugin: when the worker writes the table of TARGET, it writes half of it and SIGKILLs itself (a worker
     lost in the middle of a log). With a marker file it happens once across restarts; without, every time. With a
@@ -292,12 +299,12 @@ class KillDuringWrite(WorkerPlugin):
         self.target, self.marker, self.journal = target, marker, journal
 
     def setup(self, worker):
-        import pyarrow.parquet as parquet
+        from estimator import fleet as worker_fleet
 
-        original = parquet.write_table
+        original = worker_fleet.write_parquet
         target, marker, journal = self.target, self.marker, self.journal
 
-        def write_table(table, where, *args, **kwargs):
+        def write_parquet(table, where):
             if journal is not None:
                 with open(journal, "a") as handle:  # one short O_APPEND write per table
                     handle.write(Path(where).name + "\n")
@@ -306,9 +313,9 @@ class KillDuringWrite(WorkerPlugin):
                     Path(marker).write_text(str(os.getpid()))
                 Path(where).write_bytes(b"PAR1 half a table")
                 os.kill(os.getpid(), signal.SIGKILL)
-            return original(table, where, *args, **kwargs)
+            return original(table, where)
 
-        parquet.write_table = write_table
+        worker_fleet.write_parquet = write_parquet
 
 
 def test_logs_share_tasks_large_ones_first_and_the_last_two_per_worker_go_one_per_task(corpus):
