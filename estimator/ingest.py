@@ -212,6 +212,102 @@ def _flag_foreign_output(ident, tf, layout, tracking):
 
 
 @njit(cache=True)
+def _input_of(ident, flags, id_to_input):
+    """The input index of a frame on ident with these flags, -1 for an error, extended, remote or unknown one."""
+    if flags & (FLAG.ERROR | FLAG.EXTENDED | FLAG.REMOTE) or ident < 0 or ident >= id_to_input.shape[0]:
+        return -1
+    return id_to_input[ident]
+
+
+@njit(cache=True)
+def _count_other_frame(ident, flags, tf, layout, tracking):
+    """Count a frame on no input ID, received at tf [s]: an error frame (and bus-off), a foreign frame on an
+    output ID, or an unknown one (extended, remote, not in vehicle.dbc)."""
+    counters = tracking.counters
+    if flags & FLAG.ERROR:
+        counters[CNT.ERROR_FRAMES] += 1
+        if ident & CAN_ERR_BUSOFF:
+            counters[CNT.BUS_OFF] += 1
+    elif not flags & (FLAG.EXTENDED | FLAG.REMOTE) and _flag_foreign_output(ident, tf, layout, tracking):
+        counters[CNT.FOREIGN_OUTPUT_FRAMES] += 1
+    else:
+        counters[CNT.UNKNOWN_FRAMES] += 1
+
+
+@njit(cache=True)
+def _readable_counter(m, flags, dlc, data, layout, track, counters):
+    """The E2E counter of a frame on input m, or -1 (the frame rejected as unreadable) for an FD frame, a DLC
+    [byte] other than the DBC's or a CRC that does not match (Profile 2: Data ID data_ids[m, counter])."""
+    bad_limit = layout.bad_limit
+    if flags & FLAG.FD:
+        _reject_unread(m, CNT.FD_FRAMES, track, counters, bad_limit)
+        return -1
+    if dlc != layout.dec_msg[m, MSG.DLC]:
+        _reject_unread(m, CNT.DLC_ERRORS, track, counters, bad_limit)
+        return -1
+    counter = data[1] & 0xF
+    if e2e_crc(data, layout.data_ids[m, counter], layout.crc_table) != data[0]:
+        _reject_unread(m, CNT.CRC_ERRORS, track, counters, bad_limit)
+        return -1
+    return counter
+
+
+@njit(cache=True)
+def _track_counter(m, tf, counter, layout, track, counters):
+    """Step input m's counter tracking to a CRC-valid frame's counter at tf [s]; the frames lost before it
+    (>= 0), or -1 when its counter is no plausible step (rejected, once the intrusion flag is checked)."""
+    # counter: +1 per frame, counting the unreadable frames since the last one, plus up to
+    # max_delta_counter - 1 frames lost; a repeat (stuck) or a bigger step (jump) is rejected. Resync on the
+    # first frame after a silence longer than the timeout.
+    max_delta_counter = layout.max_delta_counter
+    expected_ok = True
+    lost = 0
+    if track[m, TRK.LAST_COUNTER] >= 0.0 and tf - track[m, TRK.LAST_RX_T] <= layout.timeouts[m]:
+        delta = (counter - int(track[m, TRK.LAST_COUNTER])) % COUNTER_MODULO
+        unexplained = (delta - int(track[m, TRK.SKIPPED])) % COUNTER_MODULO  # 1: the very next frame
+        expected_ok = delta != 0 and 1 <= unexplained <= max_delta_counter
+        lost = unexplained - 1
+        # interleaved: no plausible step from the previous counter (0 or beyond MaxDeltaCounter, not just
+        # unreadable frames between) but a step of 1 .. MaxDeltaCounter from the one two frames back
+        delta_two_back = (counter - int(track[m, TRK.PREVIOUS_COUNTER])) % COUNTER_MODULO
+        interleaved = (not expected_ok and not 1 <= delta <= max_delta_counter
+                       and track[m, TRK.PREVIOUS_COUNTER] >= 0.0 and 1 <= delta_two_back <= max_delta_counter)
+        _count_interleave(m, tf, 1.0 if interleaved else 0.0, layout, track, counters)
+        track[m, TRK.PREVIOUS_COUNTER] = track[m, TRK.LAST_COUNTER]
+    else:
+        track[m, TRK.PREVIOUS_COUNTER] = -1.0
+    track[m, TRK.LAST_COUNTER] = counter
+    track[m, TRK.LAST_RX_T] = tf
+    track[m, TRK.SKIPPED] = 0.0
+    return lost if expected_ok else -1
+
+
+@njit(cache=True)
+def _accept_values(m, tf, data, layout, tracking, inputs):
+    """Decode an E2E-valid frame on input m, received at tf [s], into inputs; rejected (RANGE_ERRORS) when a raw
+    value without a fallback is outside the DBC range, kept minus the out-of-range values that have one."""
+    dec_msg, dec_sig = layout.dec_msg, layout.dec_sig
+    track, counters, values, in_range = tracking.track, tracking.counters, tracking.values, tracking.in_range
+    out_of_range = decode_values(data, m, dec_msg, dec_sig, layout.dec_scale, values, in_range)
+    for s in range(dec_msg[m, MSG.N_SIGNALS]):
+        if in_range[s] == 0.0 and dec_sig[m, s, SIG.OK_SLOT] == NO_SLOT:
+            _reject(m, CNT.RANGE_ERRORS, track, counters, layout.bad_limit)
+            return
+    if out_of_range:  # only values with a fallback are out of range: the frame is kept, they are not
+        counters[CNT.E2E_ERRORS] += 1
+        counters[CNT.RANGE_ERRORS] += 1
+    for s in range(dec_msg[m, MSG.N_SIGNALS]):
+        ok_slot = dec_sig[m, s, SIG.OK_SLOT]
+        if ok_slot != NO_SLOT:
+            inputs[ok_slot] = in_range[s]
+        if in_range[s] != 0.0:
+            inputs[dec_sig[m, s, SIG.SLOT]] = values[s]
+    track[m, TRK.LAST_GOOD_T] = tf
+    track[m, TRK.BAD_RUN] = 0.0
+    counters[CNT.ACCEPTED_FRAMES] += 1
+
+
+@njit(cache=True)
 def check_frames(t, frames, first, end, layout, tracking, inputs):
     """Check and decode the queued frames first .. end-1 into inputs at cycle time t [s] (values of rejected
     frames are never written; a frame stamped after t counts as received at t).
@@ -221,88 +317,29 @@ def check_frames(t, frames, first, end, layout, tracking, inputs):
     (AUTOSAR MaxDeltaCounter: the steps above 1 are frames lost, counted in LOST_FRAMES); a repeat or a bigger
     jump is rejected, and the next frame resyncs from it.
     """
-    id_to_input, dec_msg, dec_sig, dec_scale = layout.id_to_input, layout.dec_msg, layout.dec_sig, layout.dec_scale
-    timeouts, bad_limit, max_delta_counter = layout.timeouts, layout.bad_limit, layout.max_delta_counter
-    track, counters, values, in_range = tracking.track, tracking.counters, tracking.values, tracking.in_range
+    track, counters = tracking.track, tracking.counters
     for i in range(first, end):
         flags = frames.flags[i]
         ident = frames.ids[i]
-        if flags & FLAG.ERROR:
-            counters[CNT.ERROR_FRAMES] += 1
-            if ident & CAN_ERR_BUSOFF:
-                counters[CNT.BUS_OFF] += 1
-            continue
-        if (flags & (FLAG.EXTENDED | FLAG.REMOTE)) or ident < 0 or ident >= id_to_input.shape[0] \
-                or id_to_input[ident] < 0:
-            if not flags & (FLAG.EXTENDED | FLAG.REMOTE) and _flag_foreign_output(ident, min(frames.t[i], t), layout,
-                                                                                  tracking):
-                counters[CNT.FOREIGN_OUTPUT_FRAMES] += 1
-            else:
-                counters[CNT.UNKNOWN_FRAMES] += 1
-            continue
-        m = id_to_input[ident]
         tf = min(frames.t[i], t)
+        m = _input_of(ident, flags, layout.id_to_input)
+        if m < 0:
+            _count_other_frame(ident, flags, tf, layout, tracking)
+            continue
         data = frames.data[i]
         _count_rate(m, tf, layout, track, counters)
-        if flags & FLAG.FD:
-            _reject_unread(m, CNT.FD_FRAMES, track, counters, bad_limit)
+        counter = _readable_counter(m, flags, frames.dlcs[i], data, layout, track, counters)
+        if counter < 0:
             continue
-        if frames.dlcs[i] != dec_msg[m, MSG.DLC]:
-            _reject_unread(m, CNT.DLC_ERRORS, track, counters, bad_limit)
-            continue
-        counter = data[1] & 0xF
-        if e2e_crc(data, layout.data_ids[m, counter], layout.crc_table) != data[0]:
-            _reject_unread(m, CNT.CRC_ERRORS, track, counters, bad_limit)
-            continue
-        # counter: +1 per frame, counting the unreadable frames since the last one, plus up to
-        # max_delta_counter - 1 frames lost; a repeat (stuck) or a bigger step (jump) is rejected. Resync on the
-        # first frame after a silence longer than the timeout.
-        expected_ok = True
-        lost = 0
-        if track[m, TRK.LAST_COUNTER] >= 0.0 and tf - track[m, TRK.LAST_RX_T] <= timeouts[m]:
-            delta = (counter - int(track[m, TRK.LAST_COUNTER])) % COUNTER_MODULO
-            unexplained = (delta - int(track[m, TRK.SKIPPED])) % COUNTER_MODULO  # 1: the very next frame
-            expected_ok = delta != 0 and 1 <= unexplained <= max_delta_counter
-            lost = unexplained - 1
-            # interleaved: no plausible step from the previous counter (0 or beyond MaxDeltaCounter, not just
-            # unreadable frames between) but a step of 1 .. MaxDeltaCounter from the one two frames back
-            delta_two_back = (counter - int(track[m, TRK.PREVIOUS_COUNTER])) % COUNTER_MODULO
-            interleaved = (not expected_ok and not 1 <= delta <= max_delta_counter
-                           and track[m, TRK.PREVIOUS_COUNTER] >= 0.0 and 1 <= delta_two_back <= max_delta_counter)
-            _count_interleave(m, tf, 1.0 if interleaved else 0.0, layout, track, counters)
-            track[m, TRK.PREVIOUS_COUNTER] = track[m, TRK.LAST_COUNTER]
-        else:
-            track[m, TRK.PREVIOUS_COUNTER] = -1.0
-        track[m, TRK.LAST_COUNTER] = counter
-        track[m, TRK.LAST_RX_T] = tf
-        track[m, TRK.SKIPPED] = 0.0
+        lost = _track_counter(m, tf, counter, layout, track, counters)
         if tf < track[m, TRK.FLAGGED_UNTIL]:
             counters[CNT.INTRUSION_FRAMES] += 1
             continue
-        if not expected_ok:
-            _reject(m, CNT.COUNTER_ERRORS, track, counters, bad_limit)
+        if lost < 0:
+            _reject(m, CNT.COUNTER_ERRORS, track, counters, layout.bad_limit)
             continue
         counters[CNT.LOST_FRAMES] += lost
-        out_of_range = decode_values(data, m, dec_msg, dec_sig, dec_scale, values, in_range)
-        rejected = False
-        for s in range(dec_msg[m, MSG.N_SIGNALS]):
-            if in_range[s] == 0.0 and dec_sig[m, s, SIG.OK_SLOT] == NO_SLOT:
-                rejected = True
-        if rejected:
-            _reject(m, CNT.RANGE_ERRORS, track, counters, bad_limit)
-            continue
-        if out_of_range:  # only values with a fallback are out of range: the frame is kept, they are not
-            counters[CNT.E2E_ERRORS] += 1
-            counters[CNT.RANGE_ERRORS] += 1
-        for s in range(dec_msg[m, MSG.N_SIGNALS]):
-            ok_slot = dec_sig[m, s, SIG.OK_SLOT]
-            if ok_slot != NO_SLOT:
-                inputs[ok_slot] = in_range[s]
-            if in_range[s] != 0.0:
-                inputs[dec_sig[m, s, SIG.SLOT]] = values[s]
-        track[m, TRK.LAST_GOOD_T] = tf
-        track[m, TRK.BAD_RUN] = 0.0
-        counters[CNT.ACCEPTED_FRAMES] += 1
+        _accept_values(m, tf, data, layout, tracking, inputs)
 
 
 @njit(cache=True)
