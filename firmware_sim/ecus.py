@@ -142,15 +142,35 @@ class Ecu:
         stream (seed, frame id) and fault randomness from another, so a fault never changes other noise."""
         rng = np.random.default_rng([seed, 1, self.frame_id])
         fault_rng = np.random.default_rng([seed, 2, self.frame_id])
+        sample_t, stamps = self._schedule(rng, duration_s, vehicle)
+        mine = [f for f in faults if f.applies_to(self.name)]
+        windows = {id(f): (sample_t >= f.start_s) & (sample_t < f.end_s) for f in mine}
+        steps = self._sample_steps(sample_t, dt, sensors.shape[0], options, mine, windows)
+        phys = self._physical_values(sensors[steps], vehicle, options, rng, sample_t)
+        self._apply_value_faults(phys, sample_t, mine, windows)
+        payload = self._payloads(phys, mine, windows)
+        keep, corrupt, dlc = self._transport_faults(sample_t.shape[0], mine, windows, fault_rng)
+        out = self._messages(payload, stamps, keep, corrupt, dlc)
+        for f in mine:
+            if f.kind == "flood":
+                out.extend(self._flood(f, out))
+        return out
+
+    def _schedule(self, rng: np.random.Generator, duration_s: float, vehicle: Vehicle) -> tuple:
+        """(sample times [s], bus timestamps [s]): one sample per cycle from a random phase, each stamped
+        latency + jitter [s] later (rounded to 1 us)."""
         phase = rng.uniform(0.0, self.cycle_s)
         sample_t = phase + self.cycle_s * np.arange(int(math.ceil((duration_s - phase) / self.cycle_s)))
         sample_t = sample_t[sample_t < duration_s - 1e-12]
+        latency = vehicle.sensors["latency_s"] + rng.uniform(0.0, vehicle.sensors["latency_jitter_s"],
+                                                             sample_t.shape[0])
+        return sample_t, np.round(sample_t + latency, 6)
+
+    def _sample_steps(self, sample_t: np.ndarray, dt: float, n_steps: int, options: SensorOptions,
+                      mine: list[Fault], windows: dict) -> np.ndarray:
+        """The plant step [-] (of dt [s], n_steps in all) each sample reads, delay faults and options applied."""
         n = sample_t.shape[0]
-        steps = np.minimum((sample_t / dt + 1e-9).astype(np.int64), sensors.shape[0] - 1)
-        latency = vehicle.sensors["latency_s"] + rng.uniform(0.0, vehicle.sensors["latency_jitter_s"], n)
-        stamps = np.round(sample_t + latency, 6)
-        mine = [f for f in faults if f.applies_to(self.name)]
-        windows = {id(f): (sample_t >= f.start_s) & (sample_t < f.end_s) for f in mine}
+        steps = np.minimum((sample_t / dt + 1e-9).astype(np.int64), n_steps - 1)
         # latency beyond the transport: the frame carries the value sampled `cycles` of its own cycles earlier
         delay = np.full(n, options.delay_cycles(self.name), dtype=np.int64)
         for f in mine:
@@ -158,11 +178,20 @@ class Ecu:
                 delay[windows[id(f)]] += int(f.param("cycles"))
         if delay.any():
             steps = np.maximum(steps - np.round(delay * self.cycle_s / dt).astype(np.int64), 0)
-        sampled = sensors[steps]
-        phys = np.empty((n, len(self.data_signals)))
+        return steps
+
+    def _physical_values(self, sampled: np.ndarray, vehicle: Vehicle, options: SensorOptions,
+                         rng: np.random.Generator, sample_t: np.ndarray) -> np.ndarray:
+        """float64[n, data signals]: each data signal's sensor reading in its DBC unit."""
+        phys = np.empty((sample_t.shape[0], len(self.data_signals)))
         for j, sig in enumerate(self.data_signals):
             phys[:, j] = signal_source(self.name, sig.name, sampled, vehicle, options, rng,
                                        sample_t) * _unit_factor(sig.unit)
+        return phys
+
+    def _apply_value_faults(self, phys: np.ndarray, sample_t: np.ndarray, mine: list[Fault],
+                            windows: dict) -> None:
+        """bias, gain, drift (value per second since start_s) and freeze faults on phys, in place."""
         for f in mine:
             inside = windows[id(f)]
             if f.kind in ("bias", "gain", "drift"):
@@ -180,6 +209,11 @@ class Ecu:
                 first = int(np.argmax(inside))
                 held = phys[first, cols] if f.param("value") is None else float(f.param("value"))
                 phys[np.ix_(inside, cols)] = held
+
+    def _payloads(self, phys: np.ndarray, mine: list[Fault], windows: dict) -> np.ndarray:
+        """uint8[n, DBC length]: the packed frames, the counter (stuck_counter faults applied) in bits 8..11
+        and the CRC byte left 0."""
+        n = phys.shape[0]
         word = np.zeros(n, dtype=np.uint64)
         for j, sig in enumerate(self.data_signals):
             word |= self._raw(sig, phys[:, j])
@@ -190,7 +224,11 @@ class Ecu:
                 if inside.any():
                     counter[inside] = counter[int(np.argmax(inside))]
         word |= counter.astype(np.uint64) << np.uint64(8)
-        payload = word.astype("<u8").view(np.uint8).reshape(n, 8)[:, : self.message.length]
+        return word.astype("<u8").view(np.uint8).reshape(n, 8)[:, : self.message.length]
+
+    def _transport_faults(self, n: int, mine: list[Fault], windows: dict, fault_rng: np.random.Generator) -> tuple:
+        """(keep, corrupt: bool[n], dlc: int64[n] [byte]) of the n frames under the silence, drop, bad_crc and
+        wrong_dlc faults."""
         keep = np.ones(n, dtype=bool)
         corrupt = np.zeros(n, dtype=bool)
         dlc = np.full(n, self.message.length, dtype=np.int64)
@@ -204,9 +242,15 @@ class Ecu:
                 corrupt |= inside
             elif f.kind == "wrong_dlc":
                 dlc[inside] = int(f.param("dlc"))
+        return keep, corrupt, dlc
+
+    def _messages(self, payload: np.ndarray, stamps: np.ndarray, keep: np.ndarray, corrupt: np.ndarray,
+                  dlc: np.ndarray) -> list[can.Message]:
+        """The kept frames as can.Messages stamped stamps [s], with their E2E Profile 2 CRC (inverted where
+        corrupt), cut to dlc [byte]."""
         data_id = self.frame_id & 0xFF
         out: list[can.Message] = []
-        for i in range(n):
+        for i in range(payload.shape[0]):
             if not keep[i]:
                 continue
             row = bytearray(payload[i].tobytes())
@@ -214,9 +258,6 @@ class Ecu:
             row[0] = crc ^ 0xFF if corrupt[i] else crc
             out.append(can.Message(timestamp=float(stamps[i]), arbitration_id=self.frame_id,
                                    is_extended_id=False, data=bytes(row[: dlc[i]])))
-        for f in mine:
-            if f.kind == "flood":
-                out.extend(self._flood(f, out))
         return out
 
     def _raw(self, sig, values: np.ndarray) -> np.ndarray:
