@@ -152,18 +152,12 @@ def resistance_force(vp, vx):
 
 
 @njit(cache=True)
-def derivatives(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kappa, xw, yw, gx, gy, gn):
-    """dx/dt of the two-track model; fills per-wheel force/slip arrays; returns the specific forces
-    (a_x, a_y) at the CG in the road plane (what a level accelerometer on the car reads: forces / m).
-
-    Road frame: x along the car's heading in the road plane, z normal to it. Gravity there is
-    (g_x, g_y, -g_n): g_x = -g sin(grade), g_y = g cos(grade) sin(bank), g_n = g cos(grade) cos(bank). It
-    acts on the kinematics (v_y' = a_y - gamma v_x + g_y) but not on the accelerometer, which measures
-    the specific force. The load transfers and the roll are driven by the specific forces."""
-    m = vp[VP.MASS]
+def _wheel_forces(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kappa, xw, yw):
+    """Per wheel: the kinematic slip angle alpha_kin [rad] and slip ratio kappa [-], the tire forces fx, fy [N]
+    (wheel frame) and the derivatives of the relaxed slip angle and the spin speed; returns the forces'
+    sum on the body (F_x, F_y [N], M_z [N m])."""
     radius = vp[VP.WHEEL_RADIUS]
     vx, vy, r = x[X.VX], x[X.VY], x[X.YAW_RATE]
-    wheel_loads(vp, x, fz, gn)
     sum_fx = 0.0
     sum_fy = 0.0
     sum_mz = 0.0
@@ -188,11 +182,14 @@ def derivatives(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kapp
         sum_fy += fby
         sum_mz += xw[w] * fby - yw[w] * fbx
         dx[X.OMEGA_FL + w] = (torque[w] - radius * f_long) / vp[VP.WHEEL_INERTIA]  # I_w w' = T - r Fx
-    ax = (sum_fx - resistance_force(vp, vx)) / m
-    ay = sum_fy / m
-    dx[X.VX] = ax + gx + r * vy
-    dx[X.VY] = ay + gy - r * vx
-    dx[X.YAW_RATE] = sum_mz / vp[VP.YAW_INERTIA]
+    return sum_fx, sum_fy, sum_mz
+
+
+@njit(cache=True)
+def _load_and_roll_rates(vp, x, ax, ay, gn, dx):
+    """dx/dt of the lagged load transfers and of the roll angle and rate, driven by the specific forces
+    a_x, a_y [m/s^2] (g_n [m/s^2]: the gravity normal to the road)."""
+    m = vp[VP.MASS]
     tau = vp[VP.LOAD_TAU]
     h = vp[VP.CG_HEIGHT]
     share = vp[VP.ROLL_SHARE_FRONT]
@@ -214,11 +211,40 @@ def derivatives(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kapp
     dx[X.LOAD_LONG] = (m * ax * h / (vp[VP.LF] + vp[VP.LR]) - x[X.LOAD_LONG]) / tau
     dx[X.LOAD_LAT_F] = (share * lat_moment / vp[VP.TRACK] - x[X.LOAD_LAT_F]) / tau
     dx[X.LOAD_LAT_R] = ((1.0 - share) * lat_moment / vp[VP.TRACK] - x[X.LOAD_LAT_R]) / tau
+
+
+@njit(cache=True)
+def _pose_rates(x, dx):
+    """dx/dt of the pose (X, Y [m], heading [rad]) and the travelled distance [m]."""
+    vx, vy = x[X.VX], x[X.VY]
     psi = x[X.HEADING]
     dx[X.POS_X] = vx * math.cos(psi) - vy * math.sin(psi)
     dx[X.POS_Y] = vx * math.sin(psi) + vy * math.cos(psi)
-    dx[X.HEADING] = r
+    dx[X.HEADING] = x[X.YAW_RATE]
     dx[X.DISTANCE] = math.sqrt(vx * vx + vy * vy)
+
+
+@njit(cache=True)
+def derivatives(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kappa, xw, yw, gx, gy, gn):
+    """dx/dt of the two-track model; fills per-wheel force/slip arrays; returns the specific forces
+    (a_x, a_y) at the CG in the road plane (what a level accelerometer on the car reads: forces / m).
+
+    Road frame: x along the car's heading in the road plane, z normal to it. Gravity there is
+    (g_x, g_y, -g_n): g_x = -g sin(grade), g_y = g cos(grade) sin(bank), g_n = g cos(grade) cos(bank). It
+    acts on the kinematics (v_y' = a_y - gamma v_x + g_y) but not on the accelerometer, which measures
+    the specific force. The load transfers and the roll are driven by the specific forces."""
+    m = vp[VP.MASS]
+    vx, vy, r = x[X.VX], x[X.VY], x[X.YAW_RATE]
+    wheel_loads(vp, x, fz, gn)
+    sum_fx, sum_fy, sum_mz = _wheel_forces(vp, x, steer, torque, mu_w, k_w, dx, fx, fy, fz, alpha_kin, kappa,
+                                           xw, yw)
+    ax = (sum_fx - resistance_force(vp, vx)) / m
+    ay = sum_fy / m
+    dx[X.VX] = ax + gx + r * vy
+    dx[X.VY] = ay + gy - r * vx
+    dx[X.YAW_RATE] = sum_mz / vp[VP.YAW_INERTIA]
+    _load_and_roll_rates(vp, x, ax, ay, gn, dx)
+    _pose_rates(x, dx)
     return ax, ay
 
 
