@@ -198,14 +198,16 @@ def markdown_table(table: dict, model: dict) -> str:
     return "\n".join(lines)
 
 
-def _figures(out: Path, keep: dict, truths: dict) -> list[str]:
-    """Figures analogous to the paper's Figs 7-14 and 23-24 (seed 0)."""
+_MODE_STYLES = {"paper": {"color": "tab:red", "lw": 1.1}, "coupled": {"color": "tab:orange", "lw": 1.0, "ls": "--"},
+                "robust": {"color": "tab:blue", "lw": 1.2}}
+
+
+def _stiffness_figures(out: Path, keep: dict, truth: dict) -> list[str]:
+    """Figs 7-9 (C_f) and 11-13 (C_r) analogues, paper's case: estimate, absolute and relative error per mode."""
     from estimator import plot as plotting
 
     written = []
-    styles = {"paper": {"color": "tab:red", "lw": 1.1}, "coupled": {"color": "tab:orange", "lw": 1.0, "ls": "--"},
-              "robust": {"color": "tab:blue", "lw": 1.2}}
-    truth = truths["paper_case"]
+    styles = _MODE_STYLES
     t = keep["paper_case"]["paper"].t  # every mode publishes on the same cycle grid
     for axle, column, first in (("cf", "cf_n_per_rad", 7), ("cr", "cr_n_per_rad", 11)):
         label = "C_f" if axle == "cf" else "C_r"
@@ -225,12 +227,25 @@ def _figures(out: Path, keep: dict, truths: dict) -> list[str]:
         for name, title, panel in panels:
             plotting.plot_lines(out / name, [panel], title=title)
             written.append(name)
+    return written
+
+
+def _yaw_rate_figure(out: Path, truth: dict) -> str:
+    """Figs 5 and 10 analogue: the paper's case's steering angle and yaw rate."""
+    from estimator import plot as plotting
+
     t = truth["t"]
     plotting.plot_lines(out / "fig10_yaw_rate.png", [
         {"ylabel": "yaw rate γ [deg/s]", "lines": [(t, truth["yaw_rate_deg_s"], "truth", {"color": "k"})]},
         {"ylabel": "road-wheel angle δ_f [deg]", "lines": [(t, np.degrees(truth["steer_rad"]), "truth", {"color": "k"})]}],
         title="Figs 5 and 10 analogue: steering angle and yaw rate (paper's case)")
-    written.append("fig10_yaw_rate.png")
+    return "fig10_yaw_rate.png"
+
+
+def _speed_figure(out: Path, keep: dict, truths: dict) -> str:
+    """Fig 14 analogue: C_r of the paper and robust modes in the four lane changes, against their truth."""
+    from estimator import plot as plotting
+
     colors = {"lc60": "tab:green", "lc90": "tab:blue", "lc120": "tab:orange", "lc150": "tab:red"}
     speed_panels = []
     for mode in ("paper", "robust"):
@@ -243,10 +258,18 @@ def _figures(out: Path, keep: dict, truths: dict) -> list[str]:
         speed_panels.append({"ylabel": f"C_r [N/rad], {MODE_LABEL[mode]}", "lines": lines})
     plotting.plot_lines(out / "fig14_cr_speeds.png", speed_panels,
                         title="Fig 14 analogue: rear stiffness estimates at 60/90/120/150 km/h")
-    written.append("fig14_cr_speeds.png")
+    return "fig14_cr_speeds.png"
+
+
+def _beta_figures(out: Path, keep: dict, truth: dict) -> list[str]:
+    """Figs 23 and 24 analogues, paper's case: β of the paper and robust modes (DD1 raw and low-pass (51))
+    and its error."""
+    from estimator import plot as plotting
+
+    t = truth["t"]
     beta_lines, error_lines = [(t, truth["beta_deg"], "truth", {"color": "k", "lw": 1.8})], []
-    for mode, style_raw, style_lpf in (("paper", {"color": "tab:red", "lw": 0.7, "ls": ":"}, styles["paper"]),
-                                       ("robust", {"color": "tab:cyan", "lw": 0.7, "ls": ":"}, styles["robust"])):
+    for mode, style_raw, style_lpf in (("paper", {"color": "tab:red", "lw": 0.7, "ls": ":"}, _MODE_STYLES["paper"]),
+                                       ("robust", {"color": "tab:cyan", "lw": 0.7, "ls": ":"}, _MODE_STYLES["robust"])):
         est = keep["paper_case"][mode]
         beta_lines += [(est.t, est.beta_raw_deg, f"{MODE_LABEL[mode]}: DD1 raw", style_raw),
                        (est.t, est.beta_deg, f"{MODE_LABEL[mode]}: low-pass (51)", style_lpf)]
@@ -258,8 +281,14 @@ def _figures(out: Path, keep: dict, truths: dict) -> list[str]:
     plotting.plot_lines(out / "fig24_beta_error.png", [{"ylabel": "β error [deg]", "lines": error_lines,
                                                         "hlines": [0.0]}],
                         title="Fig 24 analogue: sideslip estimation error")
-    written += ["fig23_beta.png", "fig24_beta_error.png"]
-    return written
+    return ["fig23_beta.png", "fig24_beta_error.png"]
+
+
+def _figures(out: Path, keep: dict, truths: dict) -> list[str]:
+    """Figures analogous to the paper's Figs 7-14 and 23-24 (seed 0)."""
+    truth = truths["paper_case"]
+    return (_stiffness_figures(out, keep, truth) + [_yaw_rate_figure(out, truth), _speed_figure(out, keep, truths)]
+            + _beta_figures(out, keep, truth))
 
 
 def _bias_figure(out: Path, table: dict, model: dict) -> str:
@@ -309,27 +338,16 @@ def errata_citations() -> list[tuple[str, str]]:
     return found
 
 
-def docs_summary(table: dict, model: dict, seeds: int, thresholds: list, elapsed_s: float) -> str:
-    """docs/paper-results.md: a short statement of where the paper stands, generated from the run."""
+def _speed_bias_lines(table: dict, model: dict) -> list[str]:
+    """The paper mode's C_f / C_r bias [%] of (13)/(14) at the four lane-change speeds, against the models' own
+    bias on noise-free truth, and the coupled and robust modes beside them."""
     lc = {k: table[k]["paper"] for k in LANE_CHANGES}
     cf = {k: v["cf_bias_pct"] for k, v in lc.items()}
     cr = {k: v["cr_bias_pct"] for k, v in lc.items()}
-    met = sum(1 for r in thresholds if r[3])
-    failed = [r for r in thresholds if not r[3]]
     coupled_cf = sorted(table[k]["coupled"]["cf_bias_pct"] for k in LANE_CHANGES)[::3]
     coupled_cr = sorted(table[k]["coupled"]["cr_bias_pct"] for k in LANE_CHANGES)[::3]
     robust_worst = max(abs(table[k]["robust"][f"{axle}_bias_pct"]) for k in LANE_CHANGES for axle in ("cf", "cr"))
-    lines = [
-        "# Paper reproduction: results",
-        "",
-        f"Generated by `estimator paper --seeds {seeds} --docs docs/paper-results.md` (seeds 0..{seeds - 1}, "
-        "firmware_sim at 100 Hz with its "
-        f"sensor noise, every estimator started cold at 30 kN/rad; {elapsed_s:.0f} s). Do not edit by hand: rerun "
-        "the command. Figures, the full table and the JSON are in `paper-out/` (not committed). Each figure is the "
-        "worst case over the seeds (bias: the signed value of largest magnitude). Windows as in "
-        "`estimator/metrics.py`: errors from 1 s after steering starts; β over the excited samples "
-        "(|a_y| > 0.5 m/s² or |δ| > 0.005 rad).",
-        "",
+    return [
         "## Where the paper's simplified models are biased",
         "",
         "The `paper` mode runs RLS on (13) `F_f = 2 C_f δ` and (14) `F_r = 2 C_r l γ / v_x` as printed (errata "
@@ -352,16 +370,16 @@ def docs_summary(table: dict, model: dict, seeds: int, thresholds: list, elapsed
         f"{_fmt(coupled_cr[1], 1, signed=True)} % over the four speeds); the default `robust` mode stays within "
         f"{_fmt(robust_worst, 1)} % there.",
         "",
-        "## All three modes side by side",
-        "",
-        "Bias, mean |e| and max |e| in %, β in degrees; recovery = time to within 10 % after steering resumes "
-        "on the wet road; drift = largest change of an estimate on a straight section.",
-        "",
-        markdown_table(table, model),
-        "",
-        f"## The default mode against the thresholds of the beyond-the-paper issue: {met} of {len(thresholds)} met",
-        "",
     ]
+
+
+def _threshold_and_errata_lines(thresholds: list) -> list[str]:
+    """The default mode against the issue's thresholds (the ones not met listed), then where each erratum's fix
+    is cited in the sources."""
+    met = sum(1 for r in thresholds if r[3])
+    failed = [r for r in thresholds if not r[3]]
+    lines = [f"## The default mode against the thresholds of the beyond-the-paper issue: {met} of {len(thresholds)} met",
+             ""]
     if failed:
         lines += ["Not met:", ""] + [f"- {key}: {text} (measured {_fmt(value, 3)})" for key, text, value, _ in failed]
     else:
@@ -370,6 +388,32 @@ def docs_summary(table: dict, model: dict, seeds: int, thresholds: list, elapsed
               "Every misprint listed in [paper-notes.md](paper-notes.md) is fixed in the code. Where a comment "
               "cites the fix next to the equation, `estimator paper` lists the place it found in the sources:", ""]
     lines += [f"- {erratum}: {where}" for erratum, where in errata_citations()]
+    return lines
+
+
+def docs_summary(table: dict, model: dict, seeds: int, thresholds: list, elapsed_s: float) -> str:
+    """docs/paper-results.md: a short statement of where the paper stands, generated from the run."""
+    lines = [
+        "# Paper reproduction: results",
+        "",
+        f"Generated by `estimator paper --seeds {seeds} --docs docs/paper-results.md` (seeds 0..{seeds - 1}, "
+        "firmware_sim at 100 Hz with its "
+        f"sensor noise, every estimator started cold at 30 kN/rad; {elapsed_s:.0f} s). Do not edit by hand: rerun "
+        "the command. Figures, the full table and the JSON are in `paper-out/` (not committed). Each figure is the "
+        "worst case over the seeds (bias: the signed value of largest magnitude). Windows as in "
+        "`estimator/metrics.py`: errors from 1 s after steering starts; β over the excited samples "
+        "(|a_y| > 0.5 m/s² or |δ| > 0.005 rad).",
+        "",
+        *_speed_bias_lines(table, model),
+        "## All three modes side by side",
+        "",
+        "Bias, mean |e| and max |e| in %, β in degrees; recovery = time to within 10 % after steering resumes "
+        "on the wet road; drift = largest change of an estimate on a straight section.",
+        "",
+        markdown_table(table, model),
+        "",
+        *_threshold_and_errata_lines(thresholds),
+    ]
     return "\n".join(lines) + "\n"
 
 
