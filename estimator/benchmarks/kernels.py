@@ -2,7 +2,8 @@
 
 ``run(quick=False)`` returns, all measured in this one run (medians):
   dd1_step_us           one DD1 step of the 6-state (31)/(32), inside a jitted loop
-  cycle_step_us         the full per-cycle step called from Python
+  cycle_step_us         the full per-cycle step called from Python (paper mode, as the figures above)
+  cycle_step_robust_us  the same in the default robust mode (hub forces in the rows)
   dd1_numpy_step_us     the plain numpy reference DD1 on the same model
   ukf_filterpy_step_us  filterpy's UnscentedKalmanFilter (predict + update) on the same model
   batch_1h_s            360,000 full steps (1 h at 100 Hz) in run_batch
@@ -233,6 +234,7 @@ def run(quick: bool = False) -> dict[str, float]:
                                                                     for _ in range(repeats)]))
     figures["dd1_step_us"] = dd1_numba_us(params, 1_000, 11 if quick else 51)
     figures["cycle_step_us"] = cycle_step_us(params, 1_000, 5 if quick else 21)
+    figures["cycle_step_robust_us"] = cycle_step_us(config.default_params(Mode.ROBUST), 1_000, 5 if quick else 21)
     figures["dd1_numpy_step_us"] = dd1_numpy_us(params, 100 if quick else 1_000)
     skipped = filterpy_figure(figures, params, 100 if quick else 1_000)
     figures["batch_1h_s"] = batch_s(params, 360_000, 1 if quick else 3)

@@ -41,6 +41,7 @@ GOALS = {
     "fleet_2w_over_1w": ("x", ">= 1.7", lambda f: f["fleet_2w_over_1w"] >= 1.7),
     "fleet_overhead_pct": ("%", "<= 10", lambda f: f["fleet_overhead_pct"] <= 10.0),
     "cycle_step_us": ("us", "", None),
+    "cycle_step_robust_us": ("us", "", None),
     "dd1_numpy_step_us": ("us", "", None),
     "ukf_filterpy_step_us": ("us", "", None),
     "cold_compile_s": ("s", "", None),
