@@ -211,7 +211,8 @@ class FrameQueue:
     ``records``: one ``record_size``-byte record per frame, ``pack(records, k * record_size, t, arbitration_id,
     dlc, flags, data)`` writing record k (t [s], dlc [byte], flags: the ingest.FLAG bits, data: bytes or
     bytearray, its first 8 bytes kept and zero-padded); ``queued`` records are taken, at most ``capacity``;
-    ``drop(n)`` counts n frames that did not fit (DROPPED_FRAMES).
+    ``drop(n)`` counts n frames that did not fit (DROPPED_FRAMES); ``put`` queues one frame (the Estimator's
+    per-frame entries).
     """
 
     __slots__ = ("records", "pack", "record_size", "capacity", "queued", "_counters")
@@ -226,6 +227,19 @@ class FrameQueue:
 
     def drop(self, n: int) -> None:
         self._counters[_DROPPED_FRAMES] += n
+
+    def put(self, t: float, arbitration_id: int, flags: int, data) -> None:
+        """Queue one frame received at t [s] (flags: the ingest.FLAG bits; data: any bytes-like payload, its
+        length the DLC), or count it dropped when the queue is full."""
+        n = self.queued
+        if n >= self.capacity:
+            self.drop(1)
+            return
+        try:
+            self.pack(self.records, n * self.record_size, t, arbitration_id, len(data), flags, data)
+        except struct.error:  # a payload that is neither bytes nor bytearray
+            self.pack(self.records, n * self.record_size, t, arbitration_id, len(data), flags, bytes(data))
+        self.queued = n + 1
 
 
 def _intrusion_words(input_mask: int, output_mask: int) -> str:
@@ -271,11 +285,9 @@ class Estimator:
         # the frame queue of the current cycle: one record per frame (t, id, dlc, flags, data: _RECORD), written
         # from Python with one struct.pack_into per frame and seen by the kernel through strided numpy views
         self.frame_queue = FrameQueue(QUEUE_CAPACITY, self._counters)
-        self._records = self.frame_queue.records
-        words = np.frombuffer(self._records, dtype=np.int64).reshape(QUEUE_CAPACITY, _RECORD_SIZE // 8)
+        words = np.frombuffer(self.frame_queue.records, dtype=np.int64).reshape(QUEUE_CAPACITY, _RECORD_SIZE // 8)
         self._queue = Frames(t=words[:, 0].view(np.float64), ids=words[:, 1], dlcs=words[:, 2], flags=words[:, 3],
                              data=words[:, 4:].view(np.uint8))
-        self._pack_record = _RECORD.pack_into
         self._masks = self._live.masks
         self._last_valid = self._live.last_valid
         self._prior: tuple[float, float, float, float] | None = None
@@ -383,38 +395,20 @@ class Estimator:
     def handle_frame(self, t: float, arbitration_id: int, data: bytes, *, is_extended: bool = False,
                      is_fd: bool = False, is_error: bool = False, is_remote: bool = False) -> None:
         """Queue one received frame (checked in the next run_cycle). t [s] on the caller's clock."""
-        queue = self.frame_queue
-        n = queue.queued
-        if n >= QUEUE_CAPACITY:
-            self._counters[_DROPPED_FRAMES] += 1
-            return
         flags = ((EXTENDED if is_extended else 0) | (FD if is_fd else 0) | (ERROR if is_error else 0)
                  | (REMOTE if is_remote else 0))
-        self._pack_record(self._records, n * _RECORD_SIZE, t, arbitration_id, len(data), flags,
-                          data if isinstance(data, (bytes, bytearray)) else bytes(data))
-        queue.queued = n + 1
+        self.frame_queue.put(t, arbitration_id, flags, data)
 
     def handle_message(self, t: float, message) -> None:
         """Queue one python-can Message (duck-typed: arbitration_id, data, is_* flags) received at t [s]; same as
         handle_frame (``CanLink.drain``'s sink; the daemon drains with ``CanLink.drain_records`` into
         ``frame_queue``, the same records without a call per message)."""
-        queue = self.frame_queue
-        n = queue.queued
-        if n >= QUEUE_CAPACITY:
-            self._counters[_DROPPED_FRAMES] += 1
-            return
         if message.is_extended_id or message.is_fd or message.is_error_frame or message.is_remote_frame:
             flags = ((EXTENDED if message.is_extended_id else 0) | (FD if message.is_fd else 0)
                      | (ERROR if message.is_error_frame else 0) | (REMOTE if message.is_remote_frame else 0))
         else:
             flags = 0
-        data = message.data  # a bytearray from python-can; any other bytes-like payload is copied to bytes
-        try:
-            self._pack_record(self._records, n * _RECORD_SIZE, t, message.arbitration_id, len(data), flags, data)
-        except struct.error:
-            self._pack_record(self._records, n * _RECORD_SIZE, t, message.arbitration_id, len(data), flags,
-                              bytes(data))
-        queue.queued = n + 1
+        self.frame_queue.put(t, message.arbitration_id, flags, message.data)
 
     def queue_frames(self, t: np.ndarray, ids: np.ndarray, dlcs: np.ndarray, flags: np.ndarray, data: np.ndarray,
                      n: int) -> None:
@@ -433,7 +427,7 @@ class Estimator:
         q.dlcs[start:stop] = dlcs[:taken]
         q.flags[start:stop] = flags[:taken]
         q.data[start:stop] = data[:taken]
-        self._counters[CNT.DROPPED_FRAMES] += n - taken
+        self.frame_queue.drop(n - taken)
         self.frame_queue.queued = stop
 
     def cycle(self, t: float) -> None:
