@@ -893,8 +893,9 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
             threads = worker_threads(dask_client, submit.get("workers"))  # the logs that run at once
             rows.update(_run_jobs(dask_client, pending, todo, out_dir, every, progress, len(done), submit, threads))
             logs_s = time.perf_counter() - logs_started
+        fsync_started = time.perf_counter()
         fsync_dir(out_dir / "logs")  # the workers' renames, once for the run
-        fsync_s = time.perf_counter() - logs_started - logs_s
+        fsync_s = time.perf_counter() - fsync_started
     ordered = [rows[job.name] for job in jobs]
     summary_started = time.perf_counter()
     paths = write_summary(ordered, out_dir)
