@@ -400,15 +400,20 @@ def table_rows(report: dict) -> list[tuple[str, str]]:
 
 def print_table(report: dict, title: str = "accuracy against truth", console=None) -> None:
     """The metrics as a rich table."""
+    _print_rows(table_rows(report), title, console)
+
+
+def _print_rows(rows: list[tuple[str, str]], title: str, console=None, width: int | None = None) -> None:
+    """(figure, value) rows as a two-column rich table, on console or a new one ``width`` wide."""
     from rich.console import Console
     from rich.table import Table
 
     table = Table(title=title)
     table.add_column("figure")
     table.add_column("value", justify="right")
-    for name, value in table_rows(report):
+    for name, value in rows:
         table.add_row(name, value)
-    (console or Console()).print(table)
+    (console or Console(width=width)).print(table)
 
 
 # ---------------------------------------------------------------- real data (a measured run, truth = beta only)
@@ -535,13 +540,5 @@ def real_data_rows(report: dict) -> list[tuple[str, str]]:
 
 
 def print_real_data_table(report: dict, title: str = "accuracy on real data", console=None) -> None:
-    """The real-data metrics as a rich table."""
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table(title=title)
-    table.add_column("figure")
-    table.add_column("value", justify="right")
-    for name, value in real_data_rows(report):
-        table.add_row(name, value)
-    (console or Console(width=160)).print(table)
+    """The real-data metrics as a rich table (160 columns wide on a new console)."""
+    _print_rows(real_data_rows(report), title, console, width=160)
