@@ -28,6 +28,82 @@ def robust_config(**vehicle):
     return cfg.with_values("vehicle", **vehicle) if vehicle else cfg
 
 
+class LinearBicycle:
+    """The exact linear model: the bicycle (4)/(5) with the linear tires (6)/(7) and the relaxation lag (23), its
+    double lane change, and optional stiffness and axle-load steps (see linear_vehicle_run)."""
+
+    def __init__(self, params, speed_mps, front_stiffness, rear_stiffness, steer_amplitude_rad, steer_start_s,
+                 steer_period_s, stiffness_step_time_s, stiffness_step_factor, load_step_time_s, load_step_factors,
+                 load_exponent):
+        self.m, self.lf, self.lr, self.iz = params[P.MASS], params[P.LF], params[P.LR], params[P.YAW_INERTIA]
+        self.v = speed_mps
+        self.tau = params[P.RELAXATION_LENGTH] / speed_mps
+        self.stiffness0 = (front_stiffness, rear_stiffness)
+        self.steer_amplitude, self.steer_start, self.steer_period = steer_amplitude_rad, steer_start_s, steer_period_s
+        self.stiffness_step = (stiffness_step_time_s, stiffness_step_factor)
+        self.load_step = (load_step_time_s, load_step_factors)
+        self.load_exponent = load_exponent
+
+    def steer(self, t):
+        s = t - self.steer_start
+        if s < 0.0:
+            return 0.0
+        cycles = s / self.steer_period
+        if cycles < 2.0:  # two full sine periods: a double lane change
+            return self.steer_amplitude * math.sin(2.0 * math.pi * cycles)
+        return 0.0
+
+    def load_factors(self, t):
+        step_time, factors = self.load_step
+        return factors if (step_time is not None and t >= step_time) else (1.0, 1.0)
+
+    def stiffness(self, t):
+        step_time, step_factor = self.stiffness_step
+        factor = step_factor if (step_time is not None and t >= step_time) else 1.0
+        front_load, rear_load = self.load_factors(t)
+        return (self.stiffness0[0] * factor * front_load ** self.load_exponent,
+                self.stiffness0[1] * factor * rear_load ** self.load_exponent)
+
+    def deriv(self, t, x):
+        beta, gamma, ff, fr = x
+        m, lf, lr, v, tau = self.m, self.lf, self.lr, self.v, self.tau
+        d = self.steer(t)
+        cf, cr = self.stiffness(t)
+        alpha_f = d - beta - lf * gamma / v  # (6)
+        alpha_r = -beta + lr * gamma / v  # (7)
+        return np.array([(ff + fr) / (m * v) - gamma,  # (4) small angles
+                         (lf * ff - lr * fr) / self.iz,  # (5)
+                         (2 * cf * alpha_f - ff) / tau,  # (24)
+                         (2 * cr * alpha_r - fr) / tau])
+
+    def rk4(self, t, x, h):
+        """One RK4 step of h [s] from (t, x)."""
+        k1 = self.deriv(t, x)
+        k2 = self.deriv(t + h / 2, x + h / 2 * k1)
+        k3 = self.deriv(t + h / 2, x + h / 2 * k2)
+        k4 = self.deriv(t + h, x + h * k3)
+        return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _sensor_row(params, model, t, x, row, rng, force_noise_rel, force_noise_abs, gyro_bias, gyro_noise):
+    """One 100 Hz input row at (t, x): hub forces and loads per tire, gyro, IMU a_y, every input valid."""
+    m, lf, lr = model.m, model.lf, model.lr
+    _, gamma, ff, fr = x
+    row[IN.DT] = params[P.DT]
+    for name in ("FL", "FR", "RL", "RR"):
+        force = (ff if name[0] == "F" else fr) / 2.0
+        noise = force_noise_rel * abs(force) + force_noise_abs
+        row[IN[f"FY_{name}"]] = force + noise * rng.standard_normal()
+        load = model.load_factors(t)[0 if name[0] == "F" else 1]
+        row[IN[f"FZ_{name}"]] = load * m * params[P.GRAVITY] * (lr if name[0] == "F" else lf) / (lf + lr) / 2.0
+        row[IN[f"TIRE_{name}_OK"]] = 1.0
+        row[IN[f"MOTOR_{name}_OK"]] = 1.0
+    row[IN.YAW_RATE] = gamma + gyro_bias + gyro_noise * rng.standard_normal()
+    row[IN.LAT_ACCEL] = (ff + fr) / m
+    row[IN.STEERING_OK] = 1.0
+    row[IN.IMU_OK] = 1.0
+
+
 def linear_vehicle_run(params, *, speed_mps, front_stiffness, rear_stiffness, duration_s=12.0,
                        steer_amplitude_rad=0.04, steer_start_s=3.0, steer_period_s=2.5, gyro_bias=0.0,
                        force_noise_rel=0.0, force_noise_abs=0.0, gyro_noise=0.0, steer_noise=0.0,
@@ -38,43 +114,11 @@ def linear_vehicle_run(params, *, speed_mps, front_stiffness, rear_stiffness, du
     From load_step_time_s the front and rear axle loads are load_step_factors times the static ones (a pitch
     load transfer), and each axle's stiffness is load_factor^load_exponent times its own."""
     rng = np.random.default_rng(seed)
-    m, lf, lr, iz = params[P.MASS], params[P.LF], params[P.LR], params[P.YAW_INERTIA]
-    sigma = params[P.RELAXATION_LENGTH]
+    model = LinearBicycle(params, speed_mps, front_stiffness, rear_stiffness, steer_amplitude_rad, steer_start_s,
+                          steer_period_s, stiffness_step_time_s, stiffness_step_factor, load_step_time_s,
+                          load_step_factors, load_exponent)
     dt_out = params[P.DT]
-    sub = 10
-    h = dt_out / sub
-    v = speed_mps
-    tau = sigma / v
-
-    def steer(t):
-        s = t - steer_start_s
-        if s < 0.0:
-            return 0.0
-        cycles = s / steer_period_s
-        if cycles < 2.0:  # two full sine periods: a double lane change
-            return steer_amplitude_rad * math.sin(2.0 * math.pi * cycles)
-        return 0.0
-
-    def load_factors(t):
-        return load_step_factors if (load_step_time_s is not None and t >= load_step_time_s) else (1.0, 1.0)
-
-    def stiffness(t):
-        factor = stiffness_step_factor if (stiffness_step_time_s is not None and t >= stiffness_step_time_s) else 1.0
-        front_load, rear_load = load_factors(t)
-        return (front_stiffness * factor * front_load ** load_exponent,
-                rear_stiffness * factor * rear_load ** load_exponent)
-
-    def deriv(t, x):
-        beta, gamma, ff, fr = x
-        d = steer(t)
-        cf, cr = stiffness(t)
-        alpha_f = d - beta - lf * gamma / v  # (6)
-        alpha_r = -beta + lr * gamma / v  # (7)
-        return np.array([(ff + fr) / (m * v) - gamma,  # (4) small angles
-                         (lf * ff - lr * fr) / iz,  # (5)
-                         (2 * cf * alpha_f - ff) / tau,  # (24)
-                         (2 * cr * alpha_r - fr) / tau])
-
+    sub = 10  # RK4 at 1 kHz, sampled at 100 Hz
     n = int(round(duration_s / dt_out))
     inputs = np.zeros((n, N_INPUTS))
     outputs = np.zeros((n, N_OUTPUTS))
@@ -84,33 +128,15 @@ def linear_vehicle_run(params, *, speed_mps, front_stiffness, rear_stiffness, du
     for k in range(n):
         if k > 0:
             for _ in range(sub):
-                k1 = deriv(t, x)
-                k2 = deriv(t + h / 2, x + h / 2 * k1)
-                k3 = deriv(t + h / 2, x + h / 2 * k2)
-                k4 = deriv(t + h, x + h * k3)
-                x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-                t += h
+                x = model.rk4(t, x, dt_out / sub)
+                t += dt_out / sub
         t = k * dt_out
-        beta, gamma, ff, fr = x
-        d = steer(t)
-        row = inputs[k]
-        row[IN.DT] = dt_out
-        for name in ("FL", "FR", "RL", "RR"):
-            force = (ff if name[0] == "F" else fr) / 2.0
-            noise = force_noise_rel * abs(force) + force_noise_abs
-            row[IN[f"FY_{name}"]] = force + noise * rng.standard_normal()
-            load = load_factors(t)[0 if name[0] == "F" else 1]
-            row[IN[f"FZ_{name}"]] = load * m * params[P.GRAVITY] * (lr if name[0] == "F" else lf) / (lf + lr) / 2.0
-            row[IN[f"TIRE_{name}_OK"]] = 1.0
-            row[IN[f"MOTOR_{name}_OK"]] = 1.0
-        row[IN.YAW_RATE] = gamma + gyro_bias + gyro_noise * rng.standard_normal()
-        row[IN.LAT_ACCEL] = (ff + fr) / m
-        row[IN.STEERING_OK] = 1.0
-        row[IN.IMU_OK] = 1.0
-        outputs[k, OUT.VX] = v
+        d = model.steer(t)
+        _sensor_row(params, model, t, x, inputs[k], rng, force_noise_rel, force_noise_abs, gyro_bias, gyro_noise)
+        outputs[k, OUT.VX] = speed_mps
         outputs[k, OUT.STEER_ANGLE] = d + steer_noise * rng.standard_normal()
-        cf, cr = stiffness(t)
-        truth["t"][k], truth["beta"][k], truth["gamma"][k] = t, beta, gamma
+        cf, cr = model.stiffness(t)
+        truth["t"][k], truth["beta"][k], truth["gamma"][k] = t, x[0], x[1]
         truth["cf"][k], truth["cr"][k], truth["steer"][k] = cf, cr, d
     return inputs, outputs, truth
 
