@@ -178,35 +178,35 @@ def _reject_unread(m, reason, track, counters, bad_limit):
 
 
 @njit(cache=True)
-def _count_rate(m, tf, layout, track, counters):
-    """One frame on input m's ID at tf [s] into its rate [1/s]; flags the input at the rate limit."""
-    window = layout.windows[m]
+def _count_rate(m, tf, window, rate_limit, hold, track, counters):
+    """One frame on input m's ID at tf [s] into its rate [1/s], weighted over window [s]; flags the input for
+    hold [s] at rate_limit [1/s]."""
     since = max(tf - track[m, TRK.RATE_T], 0.0)  # a frame stamped before the last one (clock step): no decay
     rate = track[m, TRK.RATE] * math.exp(-since / window) + 1.0 / window
     track[m, TRK.RATE] = rate
     track[m, TRK.RATE_T] = tf
-    if rate >= layout.rate_limits[m]:
-        track[m, TRK.FLAGGED_UNTIL] = tf + layout.hold
+    if rate >= rate_limit:
+        track[m, TRK.FLAGGED_UNTIL] = tf + hold
         counters[CNT.RATE_DETECTIONS] += 1
 
 
 @njit(cache=True)
-def _count_interleave(m, tf, interleaved, layout, track, counters):
+def _count_interleave(m, tf, interleaved, window_frames, limit, hold, track, counters):
     """One CRC-valid frame on input m at tf [s] into its count of interleaved counters (interleaved: 1 or 0),
-    weighted over its last window_frames frames; flags the input at the limit."""
-    interleaves = track[m, TRK.INTERLEAVES] * (1.0 - 1.0 / layout.window_frames[m]) + interleaved
+    weighted over its last window_frames [-] frames; flags the input for hold [s] at limit [-]."""
+    interleaves = track[m, TRK.INTERLEAVES] * (1.0 - 1.0 / window_frames) + interleaved
     track[m, TRK.INTERLEAVES] = interleaves
-    if interleaved and interleaves >= layout.interleave_limit:
-        track[m, TRK.FLAGGED_UNTIL] = tf + layout.hold
+    if interleaved and interleaves >= limit:
+        track[m, TRK.FLAGGED_UNTIL] = tf + hold
         counters[CNT.INTERLEAVE_DETECTIONS] += 1
 
 
 @njit(cache=True)
-def _flag_foreign_output(ident, tf, layout, tracking):
-    """True (and that output's flag raised until tf + hold [s]) when ident is one of the output IDs."""
-    for k in range(layout.output_ids.shape[0]):
-        if layout.output_ids[k] == ident:
-            tracking.output_flagged_until[k] = tf + layout.hold
+def _flag_foreign_output(ident, tf, output_ids, hold, output_flagged_until):
+    """True (and that output's flag raised until tf + hold [s]) when ident is one of the output_ids."""
+    for k in range(output_ids.shape[0]):
+        if output_ids[k] == ident:
+            output_flagged_until[k] = tf + hold
             return True
     return False
 
@@ -220,49 +220,50 @@ def _input_of(ident, flags, id_to_input):
 
 
 @njit(cache=True)
-def _count_other_frame(ident, flags, tf, layout, tracking):
-    """Count a frame on no input ID, received at tf [s]: an error frame (and bus-off), a foreign frame on an
-    output ID, or an unknown one (extended, remote, not in vehicle.dbc)."""
-    counters = tracking.counters
+def _count_other_frame(ident, flags, tf, output_ids, hold, counters, output_flagged_until):
+    """Count a frame on no input ID, received at tf [s]: an error frame (and bus-off), a foreign frame on one of
+    the output_ids (flagged for hold [s]), or an unknown one (extended, remote, not in vehicle.dbc)."""
     if flags & FLAG.ERROR:
         counters[CNT.ERROR_FRAMES] += 1
         if ident & CAN_ERR_BUSOFF:
             counters[CNT.BUS_OFF] += 1
-    elif not flags & (FLAG.EXTENDED | FLAG.REMOTE) and _flag_foreign_output(ident, tf, layout, tracking):
+    elif not flags & (FLAG.EXTENDED | FLAG.REMOTE) and _flag_foreign_output(ident, tf, output_ids, hold,
+                                                                            output_flagged_until):
         counters[CNT.FOREIGN_OUTPUT_FRAMES] += 1
     else:
         counters[CNT.UNKNOWN_FRAMES] += 1
 
 
 @njit(cache=True)
-def _readable_counter(m, flags, dlc, data, layout, track, counters):
+def _readable_counter(m, flags, dlc, data, dbc_dlc, data_ids, crc_table, bad_limit, track, counters):
     """The E2E counter of a frame on input m, or -1 (the frame rejected as unreadable) for an FD frame, a DLC
-    [byte] other than the DBC's or a CRC that does not match (Profile 2: Data ID data_ids[m, counter])."""
-    bad_limit = layout.bad_limit
+    [byte] other than dbc_dlc or a CRC that does not match (Profile 2: Data ID data_ids[m, counter])."""
     if flags & FLAG.FD:
         _reject_unread(m, CNT.FD_FRAMES, track, counters, bad_limit)
         return -1
-    if dlc != layout.dec_msg[m, MSG.DLC]:
+    if dlc != dbc_dlc:
         _reject_unread(m, CNT.DLC_ERRORS, track, counters, bad_limit)
         return -1
     counter = data[1] & 0xF
-    if e2e_crc(data, layout.data_ids[m, counter], layout.crc_table) != data[0]:
+    if e2e_crc(data, data_ids[m, counter], crc_table) != data[0]:
         _reject_unread(m, CNT.CRC_ERRORS, track, counters, bad_limit)
         return -1
     return counter
 
 
 @njit(cache=True)
-def _track_counter(m, tf, counter, layout, track, counters):
-    """Step input m's counter tracking to a CRC-valid frame's counter at tf [s]; the frames lost before it
-    (>= 0), or -1 when its counter is no plausible step (rejected, once the intrusion flag is checked)."""
+def _track_counter(m, tf, counter, max_delta_counter, timeout, window_frames, interleave_limit, hold, track,
+                   counters):
+    """Step input m's counter tracking to a CRC-valid frame's counter at tf [s] (a resync after a silence of more
+    than timeout [s]; the interleave count weighted over window_frames [-], flagged for hold [s] at
+    interleave_limit [-]); the frames lost before it (>= 0), or -1 when its counter is no plausible step
+    (rejected, once the intrusion flag is checked)."""
     # counter: +1 per frame, counting the unreadable frames since the last one, plus up to
     # max_delta_counter - 1 frames lost; a repeat (stuck) or a bigger step (jump) is rejected. Resync on the
     # first frame after a silence longer than the timeout.
-    max_delta_counter = layout.max_delta_counter
     expected_ok = True
     lost = 0
-    if track[m, TRK.LAST_COUNTER] >= 0.0 and tf - track[m, TRK.LAST_RX_T] <= layout.timeouts[m]:
+    if track[m, TRK.LAST_COUNTER] >= 0.0 and tf - track[m, TRK.LAST_RX_T] <= timeout:
         delta = (counter - int(track[m, TRK.LAST_COUNTER])) % COUNTER_MODULO
         unexplained = (delta - int(track[m, TRK.SKIPPED])) % COUNTER_MODULO  # 1: the very next frame
         expected_ok = delta != 0 and 1 <= unexplained <= max_delta_counter
@@ -272,7 +273,8 @@ def _track_counter(m, tf, counter, layout, track, counters):
         delta_two_back = (counter - int(track[m, TRK.PREVIOUS_COUNTER])) % COUNTER_MODULO
         interleaved = (not expected_ok and not 1 <= delta <= max_delta_counter
                        and track[m, TRK.PREVIOUS_COUNTER] >= 0.0 and 1 <= delta_two_back <= max_delta_counter)
-        _count_interleave(m, tf, 1.0 if interleaved else 0.0, layout, track, counters)
+        _count_interleave(m, tf, 1.0 if interleaved else 0.0, window_frames, interleave_limit, hold, track,
+                          counters)
         track[m, TRK.PREVIOUS_COUNTER] = track[m, TRK.LAST_COUNTER]
     else:
         track[m, TRK.PREVIOUS_COUNTER] = -1.0
@@ -283,15 +285,14 @@ def _track_counter(m, tf, counter, layout, track, counters):
 
 
 @njit(cache=True)
-def _accept_values(m, tf, data, layout, tracking, inputs):
+def _accept_values(m, tf, data, dec_msg, dec_sig, dec_scale, bad_limit, track, counters, values, in_range,
+                   inputs):
     """Decode an E2E-valid frame on input m, received at tf [s], into inputs; rejected (RANGE_ERRORS) when a raw
     value without a fallback is outside the DBC range, kept minus the out-of-range values that have one."""
-    dec_msg, dec_sig = layout.dec_msg, layout.dec_sig
-    track, counters, values, in_range = tracking.track, tracking.counters, tracking.values, tracking.in_range
-    out_of_range = decode_values(data, m, dec_msg, dec_sig, layout.dec_scale, values, in_range)
+    out_of_range = decode_values(data, m, dec_msg, dec_sig, dec_scale, values, in_range)
     for s in range(dec_msg[m, MSG.N_SIGNALS]):
         if in_range[s] == 0.0 and dec_sig[m, s, SIG.OK_SLOT] == NO_SLOT:
-            _reject(m, CNT.RANGE_ERRORS, track, counters, layout.bad_limit)
+            _reject(m, CNT.RANGE_ERRORS, track, counters, bad_limit)
             return
     if out_of_range:  # only values with a fallback are out of range: the frame is kept, they are not
         counters[CNT.E2E_ERRORS] += 1
@@ -317,29 +318,40 @@ def check_frames(t, frames, first, end, layout, tracking, inputs):
     (AUTOSAR MaxDeltaCounter: the steps above 1 are frames lost, counted in LOST_FRAMES); a repeat or a bigger
     jump is rejected, and the next frame resyncs from it.
     """
-    track, counters = tracking.track, tracking.counters
+    # each array unpacked once: a jitted call costs a reference count increment and decrement per array it
+    # takes (whole named tuples: every array in them), so the per-frame helpers take only the arrays they use
+    track, counters, output_flagged_until = tracking.track, tracking.counters, tracking.output_flagged_until
+    values, in_range = tracking.values, tracking.in_range
+    id_to_input, dec_msg, dec_sig, dec_scale = layout.id_to_input, layout.dec_msg, layout.dec_sig, layout.dec_scale
+    crc_table, data_ids, output_ids = layout.crc_table, layout.data_ids, layout.output_ids
+    bad_limit, hold = layout.bad_limit, layout.hold
+    frame_t, frame_ids, frame_dlcs, frame_flags, frame_data = (frames.t, frames.ids, frames.dlcs, frames.flags,
+                                                               frames.data)
     for i in range(first, end):
-        flags = frames.flags[i]
-        ident = frames.ids[i]
-        tf = min(frames.t[i], t)
-        m = _input_of(ident, flags, layout.id_to_input)
+        flags = frame_flags[i]
+        ident = frame_ids[i]
+        tf = min(frame_t[i], t)
+        m = _input_of(ident, flags, id_to_input)
         if m < 0:
-            _count_other_frame(ident, flags, tf, layout, tracking)
+            _count_other_frame(ident, flags, tf, output_ids, hold, counters, output_flagged_until)
             continue
-        data = frames.data[i]
-        _count_rate(m, tf, layout, track, counters)
-        counter = _readable_counter(m, flags, frames.dlcs[i], data, layout, track, counters)
+        data = frame_data[i]
+        _count_rate(m, tf, layout.windows[m], layout.rate_limits[m], hold, track, counters)
+        counter = _readable_counter(m, flags, frame_dlcs[i], data, dec_msg[m, MSG.DLC], data_ids, crc_table,
+                                    bad_limit, track, counters)
         if counter < 0:
             continue
-        lost = _track_counter(m, tf, counter, layout, track, counters)
+        lost = _track_counter(m, tf, counter, layout.max_delta_counter, layout.timeouts[m], layout.window_frames[m],
+                              layout.interleave_limit, hold, track, counters)
         if tf < track[m, TRK.FLAGGED_UNTIL]:
             counters[CNT.INTRUSION_FRAMES] += 1
             continue
         if lost < 0:
-            _reject(m, CNT.COUNTER_ERRORS, track, counters, layout.bad_limit)
+            _reject(m, CNT.COUNTER_ERRORS, track, counters, bad_limit)
             continue
         counters[CNT.LOST_FRAMES] += lost
-        _accept_values(m, tf, data, layout, tracking, inputs)
+        _accept_values(m, tf, data, dec_msg, dec_sig, dec_scale, bad_limit, track, counters, values, in_range,
+                       inputs)
 
 
 @njit(cache=True)
