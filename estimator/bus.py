@@ -59,6 +59,12 @@ _EXTENDED, _FD, _ERROR, _REMOTE = (canframes.FLAG_EXTENDED, canframes.FLAG_FD, c
                                    canframes.FLAG_REMOTE)
 
 
+def _message_flags(message: can.Message) -> int:
+    """The frame queue's flag bits (EXTENDED | FD | ERROR | REMOTE) of a python-can message."""
+    return ((_EXTENDED if message.is_extended_id else 0) | (_FD if message.is_fd else 0)
+            | (_ERROR if message.is_error_frame else 0) | (_REMOTE if message.is_remote_frame else 0))
+
+
 def enable_drop_count(sock: socket.socket) -> bool:
     """SO_RXQ_OVFL: every received frame then carries the socket's cumulative drop count; False if refused."""
     try:
@@ -404,25 +410,18 @@ class CanLink:
                     t = oldest
                 elif t > now:
                     t = now
-                if sink is not None:
-                    try:
-                        sink(t, message)
-                    except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
-                        if on_error is None:
-                            raise
-                        on_error(message)
-                    continue
-                if queued >= capacity:
-                    dropped += 1
-                    continue
-                if message.is_extended_id or message.is_fd or message.is_error_frame or message.is_remote_frame:
-                    flags = ((_EXTENDED if message.is_extended_id else 0) | (_FD if message.is_fd else 0)
-                             | (_ERROR if message.is_error_frame else 0)
-                             | (_REMOTE if message.is_remote_frame else 0))
-                else:
-                    flags = 0
-                data = message.data  # a bytearray from python-can
                 try:
+                    if sink is not None:
+                        sink(t, message)
+                        continue
+                    if queued >= capacity:
+                        dropped += 1
+                        continue
+                    if message.is_extended_id or message.is_fd or message.is_error_frame or message.is_remote_frame:
+                        flags = _message_flags(message)
+                    else:
+                        flags = 0
+                    data = message.data  # a bytearray from python-can
                     try:
                         pack(records, queued * size, t, arbitration_id, len(data), flags, data)
                     except struct.error:

@@ -249,6 +249,58 @@ def _intrusion_words(input_mask: int, output_mask: int) -> str:
     return "+".join(flagged) if flagged else "none"
 
 
+def _check_arrays(expected: tuple, bundles: tuple, records: set[int]) -> None:
+    """Every array in the named-tuple bundles is one of expected's (name, array, dtype, shape), and each has its
+    dtype, shape and C order (records: the ids of the frame queue's strided views, strided by design)."""
+    checked = {id(value) for _name, value, _dtype, _shape in expected}
+    for bundle in bundles:
+        for field, value in zip(bundle._fields, bundle):
+            if isinstance(value, np.ndarray) and id(value) not in checked:
+                raise KernelArrayError(f"{type(bundle).__name__}.{field}: an array the kernel boundary "
+                                       "does not check")
+    for name, value, dtype, shape in expected:
+        if not isinstance(value, np.ndarray):
+            raise KernelArrayError(f"{name}: expected a numpy array, got {type(value).__name__}")
+        contiguous = value.flags.c_contiguous or id(value) in records
+        if value.dtype != dtype or value.shape != shape or not contiguous:
+            raise KernelArrayError(
+                f"{name}: expected {np.dtype(dtype).name}{list(shape)} C-contiguous, got "
+                f"{value.dtype.name}{list(value.shape)}{'' if contiguous else ' non-contiguous'}")
+
+
+def _check_index_values(layout: ingest.InputLayout, c: Codec, n_in: int) -> None:
+    """The values the kernels use to address other arrays: Data IDs, MaxDeltaCounter, the intrusion windows (the
+    measures divide by them), id_to_input and the codec's signal tables."""
+    if layout.data_ids.min() < 0 or layout.data_ids.max() > 255:
+        raise KernelArrayError("e2e data_ids: Data IDs must be 0 .. 255")
+    if not 1 <= layout.max_delta_counter < COUNTER_MODULO:
+        raise KernelArrayError(f"e2e max_delta_counter: expected 1 .. 15, got {layout.max_delta_counter}")
+    if not layout.windows.min() > 0.0 or not layout.window_frames.min() >= 1.0:
+        raise KernelArrayError("intrusion windows: expected > 0 s and >= 1 frame (the measures divide by them)")
+    if c.id_to_input.min() < -1 or c.id_to_input.max() >= n_in:
+        raise KernelArrayError(f"codec id_to_input: values must be -1 or 0 .. {n_in - 1}")
+    _check_signal_table("dec", c.dec_msg, c.dec_sig, N_INPUTS)
+    _check_signal_table("enc", c.enc_msg, c.enc_sig, N_SOURCES)
+
+
+def _check_signal_table(name: str, msg: np.ndarray, sig: np.ndarray, slots: int) -> None:
+    """One codec table pair (name dec or enc): N_SIGNALS within MAX_SIGNALS, every used bit field inside the
+    64-bit frame, its SLOT below slots and (dec) its OK_SLOT NO_SLOT or an IN slot."""
+    n_signals = msg[:, codec_module.MSG.N_SIGNALS]
+    if n_signals.min() < 0 or n_signals.max() > MAX_SIGNALS:
+        raise KernelArrayError(f"codec {name}_msg: N_SIGNALS must be 0 .. {MAX_SIGNALS}")
+    for k in range(msg.shape[0]):
+        used = sig[k, :n_signals[k]]
+        start, length = used[:, codec_module.SIG.START], used[:, codec_module.SIG.LENGTH]
+        slot, ok_slot = used[:, codec_module.SIG.SLOT], used[:, codec_module.SIG.OK_SLOT]
+        if used.size and (start.min() < 0 or length.min() < 1 or (start + length).max() > 64):
+            raise KernelArrayError(f"codec {name}_sig[{k}]: bit field outside the 64-bit frame")
+        if used.size and (slot.min() < 0 or slot.max() >= slots):
+            raise KernelArrayError(f"codec {name}_sig[{k}]: SLOT outside 0 .. {slots - 1}")
+        if name == "dec" and used.size and ((ok_slot != NO_SLOT) & ((ok_slot < 0) | (ok_slot >= N_INPUTS))).any():
+            raise KernelArrayError(f"codec dec_sig[{k}]: OK_SLOT outside 0 .. {N_INPUTS - 1}")
+
+
 class Estimator:
     """Frames in, EST_* frames out, one jitted call per cycle (see the module docstring).
 
@@ -302,14 +354,25 @@ class Estimator:
     def _check_kernel_boundary(self) -> None:
         """Check once, at start-up, every array the kernels will index (numba does no bounds checks: a short
         or mistyped array would corrupt memory silently). Raises KernelArrayError naming the array."""
-        c = self.codec
-        n_in, n_out = len(INPUT_MESSAGES), len(c.output_ids)
+        n_in, n_out = len(INPUT_MESSAGES), len(self.codec.output_ids)
         if n_out != len(OUTPUT_MESSAGES):
             raise KernelArrayError(f"codec: expected {len(OUTPUT_MESSAGES)} output messages, got {n_out}")
+        expected = self._kernel_arrays(n_in, n_out)
+        if len(self._live.out_rows) != n_out:
+            raise KernelArrayError(f"out_rows: expected {n_out} payload rows, got {len(self._live.out_rows)}")
+        bundles = (self._queue, self._input_layout, self._output_layout, self._tracking, self._model,
+                   self._cycle_state, self._live)
+        _check_arrays(expected, bundles, records={id(value) for value in self._queue})
+        if FIRST_OK_SLOT + n_in > N_INPUTS:
+            raise KernelArrayError(f"inputs: {n_in} availability slots from {FIRST_OK_SLOT} exceed {N_INPUTS}")
+        _check_index_values(self._input_layout, self.codec, n_in)
+
+    def _kernel_arrays(self, n_in: int, n_out: int) -> tuple:
+        """(name, array, dtype, shape) of every array the kernels take, as _check_kernel_boundary expects it."""
         cols_msg, cols_sig, cols_scale = len(codec_module.MSG), len(codec_module.SIG), len(codec_module.SCALE)
         q, layout, out, tracking, model, cycle = (self._queue, self._input_layout, self._output_layout,
                                                   self._tracking, self._model, self._cycle_state)
-        expected = (
+        return (
             ("frame queue t", q.t, np.float64, (QUEUE_CAPACITY,)),
             ("frame queue id", q.ids, np.int64, (QUEUE_CAPACITY,)),
             ("frame queue dlc", q.dlcs, np.int64, (QUEUE_CAPACITY,)),
@@ -347,49 +410,6 @@ class Estimator:
             ("last_valid", self._live.last_valid, np.float64, (2, _LAST_VALID_COLUMNS)),
             *((f"out_rows[{k}]", row, np.uint8, (FRAME_LENGTH,)) for k, row in enumerate(self._live.out_rows)),
         )
-        if len(self._live.out_rows) != n_out:
-            raise KernelArrayError(f"out_rows: expected {n_out} payload rows, got {len(self._live.out_rows)}")
-        checked = {id(value) for _name, value, _dtype, _shape in expected}
-        records = {id(value) for value in q}  # strided views of the record buffer, by design
-        for bundle in (q, layout, out, tracking, model, cycle, self._live):
-            for field, value in zip(bundle._fields, bundle):
-                if isinstance(value, np.ndarray) and id(value) not in checked:
-                    raise KernelArrayError(f"{type(bundle).__name__}.{field}: an array the kernel boundary "
-                                           "does not check")
-        for name, value, dtype, shape in expected:
-            if not isinstance(value, np.ndarray):
-                raise KernelArrayError(f"{name}: expected a numpy array, got {type(value).__name__}")
-            contiguous = value.flags.c_contiguous or id(value) in records
-            if value.dtype != dtype or value.shape != shape or not contiguous:
-                raise KernelArrayError(
-                    f"{name}: expected {np.dtype(dtype).name}{list(shape)} C-contiguous, got "
-                    f"{value.dtype.name}{list(value.shape)}{'' if contiguous else ' non-contiguous'}")
-        if FIRST_OK_SLOT + n_in > N_INPUTS:
-            raise KernelArrayError(f"inputs: {n_in} availability slots from {FIRST_OK_SLOT} exceed {N_INPUTS}")
-        # the index values the kernels use to address other arrays
-        if layout.data_ids.min() < 0 or layout.data_ids.max() > 255:
-            raise KernelArrayError("e2e data_ids: Data IDs must be 0 .. 255")
-        if not 1 <= layout.max_delta_counter < COUNTER_MODULO:
-            raise KernelArrayError(f"e2e max_delta_counter: expected 1 .. 15, got {layout.max_delta_counter}")
-        if not layout.windows.min() > 0.0 or not layout.window_frames.min() >= 1.0:
-            raise KernelArrayError("intrusion windows: expected > 0 s and >= 1 frame (the measures divide by them)")
-        if c.id_to_input.min() < -1 or c.id_to_input.max() >= n_in:
-            raise KernelArrayError(f"codec id_to_input: values must be -1 or 0 .. {n_in - 1}")
-        for name, msg, sig, slots in (("dec", c.dec_msg, c.dec_sig, N_INPUTS), ("enc", c.enc_msg, c.enc_sig,
-                                                                                 N_SOURCES)):
-            n_signals = msg[:, codec_module.MSG.N_SIGNALS]
-            if n_signals.min() < 0 or n_signals.max() > MAX_SIGNALS:
-                raise KernelArrayError(f"codec {name}_msg: N_SIGNALS must be 0 .. {MAX_SIGNALS}")
-            for k in range(msg.shape[0]):
-                used = sig[k, :n_signals[k]]
-                start, length = used[:, codec_module.SIG.START], used[:, codec_module.SIG.LENGTH]
-                slot, ok_slot = used[:, codec_module.SIG.SLOT], used[:, codec_module.SIG.OK_SLOT]
-                if used.size and (start.min() < 0 or length.min() < 1 or (start + length).max() > 64):
-                    raise KernelArrayError(f"codec {name}_sig[{k}]: bit field outside the 64-bit frame")
-                if used.size and (slot.min() < 0 or slot.max() >= slots):
-                    raise KernelArrayError(f"codec {name}_sig[{k}]: SLOT outside 0 .. {slots - 1}")
-                if name == "dec" and used.size and ((ok_slot != NO_SLOT) & ((ok_slot < 0) | (ok_slot >= N_INPUTS))).any():
-                    raise KernelArrayError(f"codec dec_sig[{k}]: OK_SLOT outside 0 .. {N_INPUTS - 1}")
 
     # ---------------------------------------------------------------- frames and cycles
     def handle_frame(self, t: float, arbitration_id: int, data: bytes, *, is_extended: bool = False,
