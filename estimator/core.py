@@ -21,8 +21,8 @@ from collections import namedtuple
 from enum import IntEnum, unique
 
 import numpy as np
-from numba import njit, typeof
-from numba.typed import List
+from numba import njit, typeof, types
+from numba.experimental import structref
 
 from estimator import codec as codec_module
 from estimator import ingest, kernelcache
@@ -151,13 +151,27 @@ LiveOutputs = namedtuple("LiveOutputs", "out_rows masks last_valid")
 _LAST_VALID_COLUMNS = 4  # valid flag, C, C_std, C_nominal
 
 
+@structref.register
+class HeldArgumentsType(types.StructRef):
+    """numba's type of a HeldArguments: one field, arguments, the tuple hold_arguments keeps."""
+
+    def preprocess_fields(self, fields):
+        return tuple((name, types.unliteral(typ)) for name, typ in fields)
+
+
+class HeldArguments(structref.StructRefProxy):
+    """cycle_kernel's arguments other than t and the frame range, and the LiveOutputs, in one native struct: a
+    call unboxes it with one attribute read (a typed List also unpickles its class to check the type, and its
+    getitem increments and decrements the count of every array it holds)."""
+
+
+structref.define_proxy(HeldArguments, HeldArgumentsType, ["arguments"])
+
+
 @njit(cache=True)
 def hold_arguments(frames, input_layout, output_layout, tracking, model, cycle_state, out_data, live):
-    """cycle_kernel's arguments other than t and the frame range, and the LiveOutputs, held natively in a one-item
-    typed List."""
-    held = List()
-    held.append((frames, input_layout, output_layout, tracking, model, cycle_state, out_data, live))
-    return held
+    """cycle_kernel's arguments other than t and the frame range, and the LiveOutputs, held in a HeldArguments."""
+    return HeldArguments((frames, input_layout, output_layout, tracking, model, cycle_state, out_data, live))
 
 
 @njit(cache=True)
@@ -174,7 +188,7 @@ def held_cycle_kernel(t, end, held):
     """cycle_kernel at t [s] over queued frames 0 .. end-1, with the arguments hold_arguments keeps in held; the
     EST_* payloads copied into live.out_rows, the masks into live.masks and the valid stiffness into
     live.last_valid."""
-    frames, input_layout, output_layout, tracking, model, cycle_state, out_data, live = held[0]
+    frames, input_layout, output_layout, tracking, model, cycle_state, out_data, live = held.arguments
     masks = cycle_kernel(t, frames, 0, end, input_layout, output_layout, tracking, model, cycle_state, out_data)
     out_rows = live.out_rows
     for k in range(out_data.shape[0]):
@@ -346,7 +360,8 @@ class Estimator:
         self._check_kernel_boundary()
         # a call unboxes every array argument (~36 here: 2.0 us hot, ~6 us more than one typed List after a
         # 10 ms sleep, measured in the 100 Hz loop): the arrays never change, so they are handed over once, held
-        # in a typed List, and the compiled cycle for exactly its type is looked up (or loaded) once
+        # in a HeldArguments struct (a no-op call taking it: 0.9 us hot, 3.0 in the bench cycle, against 1.8 and
+        # 4.5 for a typed List), and the compiled cycle for exactly its type is looked up (or loaded) once
         self._held = hold_arguments(self._queue, self._input_layout, self._output_layout, self._tracking,
                                     self._model, self._cycle_state, self._out_data, self._live)
         self._cycle_entry = held_cycle_kernel.compile((typeof(0.0), typeof(0), typeof(self._held)))
