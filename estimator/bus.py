@@ -449,13 +449,14 @@ class CanLink:
         On SocketCAN the frame is written to the raw socket with MSG_DONTWAIT, so a full queue is the
         kernel's errno (python-can's own send reports it as the text "Transmit buffer full", without errno).
         """
-        if not self.is_up:
+        sock, bus = self._sock, self._bus
+        if sock is None and bus is None:  # down (not is_up: the property costs a call per cycle)
             return False
         try:
-            if self._sock is not None:
-                self._tx.send(self._sock, frames)
+            if sock is not None:
+                self._tx.send(sock, frames)
             else:
-                self._send_python_can(self._bus, frames)
+                self._send_python_can(bus, frames)
         except (can.CanError, OSError) as exc:
             if error_errno(exc) in TRANSIENT_SEND_ERRNOS:
                 self.send_drops += 1
@@ -470,11 +471,12 @@ class CanLink:
     def _send_python_can(self, bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
         messages, send, payload = self._messages, bus.send, self._payload_copy
         for frame_id, data in frames:
-            message = messages.get(frame_id)
-            if message is None:
+            try:
+                message = messages[frame_id]
+            except KeyError:
                 message = messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
             message.data = payload(data)  # a copy: the caller may rewrite data (Estimator.out_frames)
-            send(message, timeout=0.0)
+            send(message, 0.0)
 
     def _note_rx_drops(self, drops: int) -> None:
         total = self._rx_drops_base + drops
