@@ -59,6 +59,12 @@ _EXTENDED, _FD, _ERROR, _REMOTE = (canframes.FLAG_EXTENDED, canframes.FLAG_FD, c
                                    canframes.FLAG_REMOTE)
 
 
+def _message_flags(message: can.Message) -> int:
+    """The frame queue's flag bits (EXTENDED | FD | ERROR | REMOTE) of a python-can message."""
+    return ((_EXTENDED if message.is_extended_id else 0) | (_FD if message.is_fd else 0)
+            | (_ERROR if message.is_error_frame else 0) | (_REMOTE if message.is_remote_frame else 0))
+
+
 def enable_drop_count(sock: socket.socket) -> bool:
     """SO_RXQ_OVFL: every received frame then carries the socket's cumulative drop count; False if refused."""
     try:
@@ -404,25 +410,18 @@ class CanLink:
                     t = oldest
                 elif t > now:
                     t = now
-                if sink is not None:
-                    try:
-                        sink(t, message)
-                    except Exception:  # noqa: BLE001 - one unreadable frame must not stop the drain
-                        if on_error is None:
-                            raise
-                        on_error(message)
-                    continue
-                if queued >= capacity:
-                    dropped += 1
-                    continue
-                if message.is_extended_id or message.is_fd or message.is_error_frame or message.is_remote_frame:
-                    flags = ((_EXTENDED if message.is_extended_id else 0) | (_FD if message.is_fd else 0)
-                             | (_ERROR if message.is_error_frame else 0)
-                             | (_REMOTE if message.is_remote_frame else 0))
-                else:
-                    flags = 0
-                data = message.data  # a bytearray from python-can
                 try:
+                    if sink is not None:
+                        sink(t, message)
+                        continue
+                    if queued >= capacity:
+                        dropped += 1
+                        continue
+                    if message.is_extended_id or message.is_fd or message.is_error_frame or message.is_remote_frame:
+                        flags = _message_flags(message)
+                    else:
+                        flags = 0
+                    data = message.data  # a bytearray from python-can
                     try:
                         pack(records, queued * size, t, arbitration_id, len(data), flags, data)
                     except struct.error:
@@ -450,13 +449,14 @@ class CanLink:
         On SocketCAN the frame is written to the raw socket with MSG_DONTWAIT, so a full queue is the
         kernel's errno (python-can's own send reports it as the text "Transmit buffer full", without errno).
         """
-        if not self.is_up:
+        sock, bus = self._sock, self._bus
+        if sock is None and bus is None:  # down (not is_up: the property costs a call per cycle)
             return False
         try:
-            if self._sock is not None:
-                self._tx.send(self._sock, frames)
+            if sock is not None:
+                self._tx.send(sock, frames)
             else:
-                self._send_python_can(self._bus, frames)
+                self._send_python_can(bus, frames)
         except (can.CanError, OSError) as exc:
             if error_errno(exc) in TRANSIENT_SEND_ERRNOS:
                 self.send_drops += 1
@@ -471,11 +471,12 @@ class CanLink:
     def _send_python_can(self, bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
         messages, send, payload = self._messages, bus.send, self._payload_copy
         for frame_id, data in frames:
-            message = messages.get(frame_id)
-            if message is None:
+            try:
+                message = messages[frame_id]
+            except KeyError:
                 message = messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
             message.data = payload(data)  # a copy: the caller may rewrite data (Estimator.out_frames)
-            send(message, timeout=0.0)
+            send(message, 0.0)
 
     def _note_rx_drops(self, drops: int) -> None:
         total = self._rx_drops_base + drops
