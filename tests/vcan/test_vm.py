@@ -87,6 +87,14 @@ def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
         wall = time.monotonic() - start
     output = (vm.stdout + vm.stderr)[-6000:]
     assert junit.exists(), f"the guest pytest wrote no JUnit XML (VM exit {vm.returncode}, {wall:.0f} s):\n{output}"
+    counts, passed, failed = _summarise(junit, tmp_path, wall, vm.returncode)
+    assert vm.returncode == 0 and not failed, f"inside the VM: {counts}, failed {failed}:\n{output}"
+    assert passed >= 1, f"inside the VM nothing passed: {counts}\n{output}"
+
+
+def _summarise(junit: Path, tmp_path: Path, wall: float, returncode: int) -> tuple[dict, int, list]:
+    """The guest's JUnit XML as (counts, passed, failed names), and its lines in vmkit.VM_SUMMARY (the wall time,
+    the guest clocksource, every skip and every recorded property)."""
     suite = ET.parse(junit).getroot()
     suite = suite if suite.tag == "testsuite" else suite.find("testsuite")
     counts = {key: int(suite.get(key, 0)) for key in ("tests", "failures", "errors", "skipped")}
@@ -94,12 +102,11 @@ def test_vcan_tests_inside_one_vm(vcan_access, tmp_path):
     failed = [case.get("name") for case in suite.iter("testcase")
               if case.find("failure") is not None or case.find("error") is not None]
     clock = (tmp_path / "clocksource").read_text().strip() if (tmp_path / "clocksource").exists() else "?"
-    vmkit.VM_SUMMARY.append(f"VM wall time {wall:.0f} s (boot + guest pytest), exit {vm.returncode}: {passed} passed, "
+    vmkit.VM_SUMMARY.append(f"VM wall time {wall:.0f} s (boot + guest pytest), exit {returncode}: {passed} passed, "
                             f"{counts['skipped']} skipped, {len(failed)} failed {failed}; guest clocksource {clock}, "
                             f"host load at the end {os.getloadavg()[0]:.1f}")
     vmkit.VM_SUMMARY.extend(f"  skipped in the VM: {case.get('name')}: {case.find('skipped').get('message')}"
                             for case in suite.iter("testcase") if case.find("skipped") is not None)
     vmkit.VM_SUMMARY.extend(f"  {case.get('name')}: {prop.get('name')} = {prop.get('value')}"
                             for case in suite.iter("testcase") for prop in case.iter("property"))
-    assert vm.returncode == 0 and not failed, f"inside the VM: {counts}, failed {failed}:\n{output}"
-    assert passed >= 1, f"inside the VM nothing passed: {counts}\n{output}"
+    return counts, passed, failed
