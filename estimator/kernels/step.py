@@ -456,35 +456,47 @@ def _step(params, inputs, state, outputs):
     hub_check(params, inputs, state, outputs)  # OUT.HUB_FAULTS, read by robust_update's choice of force source
     usable = (speed_measured and _lateral_inputs_valid(inputs) and outputs[OUT.VX] >= params[P.MIN_SPEED])
     if mode == _ROBUST:
-        if speed_measured:
-            robust_update(params, inputs, state, outputs)
-        else:  # no wheel speed: v_x is a held guess, so the filter neither runs nor learns
-            outputs[OUT.CF_VALID] = 0.0
-            outputs[OUT.CR_VALID] = 0.0
-            outputs[OUT.BETA_VALID] = 0.0
-            for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.CF_NOMINAL, OUT.CR_NOMINAL, OUT.BETA_RAW,
-                         OUT.BETA_STD):
-                outputs[slot] = held[slot]
-            outputs[OUT.FRONT_SOURCE] = _FORCE_HELD  # this cycle's sources, not the last cycle's
-            outputs[OUT.REAR_SOURCE] = _FORCE_HELD
-        if not _robust_region_finite(state):
-            robust_reset(params, state)
-            state[L.RESETS] += 1.0
-            outputs[OUT.CF_VALID] = 0.0
-            outputs[OUT.CR_VALID] = 0.0
-            outputs[OUT.BETA_VALID] = 0.0
+        _robust_filter(params, inputs, state, outputs, held, speed_measured)
     else:
         _paper_filters(params, inputs, state, outputs, dt, usable)
-    # every mode: published stiffness within the configured physical bounds [C_min, C_max]
+    _publish(params, state, outputs, held, mode == _ROBUST and speed_measured, dt)
+
+
+@njit(cache=True)
+def _robust_filter(params, inputs, state, outputs, held, speed_measured):
+    """Mode.ROBUST's filter for one cycle: it runs only on a measured v_x, and a non-finite region restarts it."""
+    if speed_measured:
+        robust_update(params, inputs, state, outputs)
+    else:  # no wheel speed: v_x is a held guess, so the filter neither runs nor learns
+        outputs[OUT.CF_VALID] = 0.0
+        outputs[OUT.CR_VALID] = 0.0
+        outputs[OUT.BETA_VALID] = 0.0
+        for slot in (OUT.CF, OUT.CR, OUT.CF_STD, OUT.CR_STD, OUT.CF_NOMINAL, OUT.CR_NOMINAL, OUT.BETA_RAW,
+                     OUT.BETA_STD):
+            outputs[slot] = held[slot]
+        outputs[OUT.FRONT_SOURCE] = _FORCE_HELD  # this cycle's sources, not the last cycle's
+        outputs[OUT.REAR_SOURCE] = _FORCE_HELD
+    if not _robust_region_finite(state):
+        robust_reset(params, state)
+        state[L.RESETS] += 1.0
+        outputs[OUT.CF_VALID] = 0.0
+        outputs[OUT.CR_VALID] = 0.0
+        outputs[OUT.BETA_VALID] = 0.0
+
+
+@njit(cache=True)
+def _publish(params, state, outputs, held, robust_measured, dt):
+    """Every mode's published outputs from the filters' (robust_measured: the robust filter ran on a measured
+    v_x): stiffness within its clamps, (51) on beta, never NaN, CONVERGED; then held for the next cycle."""
     for slot in (OUT.CF, OUT.CR):
         outputs[slot] = within_stiffness_clamps(params, outputs[slot])
-    if mode != _ROBUST:  # the paper's filters have no load model: their stiffness is the nominal one
+    if int(params[P.MODE]) != _ROBUST:  # the paper's filters have no load model: their stiffness is the nominal one
         outputs[OUT.CF_NOMINAL] = outputs[OUT.CF]
         outputs[OUT.CR_NOMINAL] = outputs[OUT.CR]
     # (51) on the raw sideslip; an invalid beta holds, except while the robust filter runs on some lateral-force
     # source: its BETA_RAW is then its own best estimate with its std, and a stale hold would be worse
-    robust_runs = mode == _ROBUST and speed_measured and (outputs[OUT.FRONT_SOURCE] != _FORCE_HELD or
-                                                          outputs[OUT.REAR_SOURCE] != _FORCE_HELD)
+    robust_runs = robust_measured and (outputs[OUT.FRONT_SOURCE] != _FORCE_HELD or
+                                       outputs[OUT.REAR_SOURCE] != _FORCE_HELD)
     tracks = outputs[OUT.BETA_VALID] > 0.5 or robust_runs
     if tracks and math.isfinite(outputs[OUT.BETA_RAW]):
         outputs[OUT.BETA] = lowpass51(held[OUT.BETA], outputs[OUT.BETA_RAW], params[P.BETA_LPF_TIME_CONSTANT], dt)
