@@ -983,10 +983,65 @@ def written_in_run(name: str, out_dir: Path, stamp: dict | None, run: str, since
     return None if row is None else dict(row, recovered=True)
 
 
+class _Tasks:
+    """One run's Dask tasks: their logs by key, and the logs of failed tasks, tried again alone one at a time."""
+
+    def __init__(self, client, stamps: dict[str, dict | None], out_dir: Path, every: int, submit: dict):
+        self.client, self.stamps, self.out_dir, self.every, self.submit = client, stamps, out_dir, every, submit
+        self.token, self.since_ns = uuid.uuid4().hex, time.time_ns()  # this run's id, in each table's metadata
+        self.by_key: dict[str, list[LogJob]] = {}
+        self.lost: list[LogJob] = []  # logs of failed tasks, to try again alone
+        self.alone: set[str] = set()  # keys of those tries
+
+    def map(self, tasks: list[list[LogJob]]) -> list:
+        """Every task in one ``Client.map`` call: one graph sent to the scheduler."""
+        keys = [f"estimator-fleet-{task[0].name}-{len(task)}-{self.token[:8]}" for task in tasks]
+        self.by_key.update(zip(keys, tasks))
+        count = len(tasks)
+        return self.client.map(process_logs, tasks, [str(self.out_dir)] * count, [self.every] * count,
+                               [[self.stamps[job.name] for job in task] for task in tasks], [self.token] * count,
+                               [self.since_ns] * count, key=keys, pure=False, retries=0, **self.submit)
+
+    def results(self, batch: list) -> list[tuple[object, list[dict]]]:
+        """(future, rows) of each finished task, fetched with one ``gather``; one by one if one of them failed."""
+        try:
+            return list(zip(batch, self.client.gather(batch)))
+        except Exception:  # noqa: BLE001 - e.g. KilledWorker after Dask's own retries: find which
+            return [(future, self._rows_of(future)) for future in batch]
+
+    def _rows_of(self, future) -> list[dict]:
+        """A task's rows; for a failed one, those its tables hold (:func:`written_in_run`), its other logs lost
+        (or failed rows, when the task was already a try alone)."""
+        try:
+            return future.result()
+        except Exception as exc:  # noqa: BLE001
+            task_rows = []
+            for job in self.by_key[future.key]:
+                row = written_in_run(job.name, self.out_dir, self.stamps[job.name], self.token, self.since_ns)
+                if row is not None:
+                    task_rows.append(row)
+                elif future.key in self.alone:
+                    task_rows.append(failed_row(job, f"worker lost: {_one_line(exc)}"))
+                else:
+                    self.lost.append(job)
+            return task_rows
+
+    def try_lost_alone(self):
+        """The next lost log in a task of its own, when none is being tried alone: its future, else None."""
+        if not self.lost or self.alone:
+            return None
+        job = self.lost.pop(0)
+        key = f"estimator-fleet-{job.name}-alone-{self.token[:8]}"
+        self.by_key[key] = [job]
+        self.alone.add(key)
+        return self.client.submit(process_logs, [job], str(self.out_dir), self.every, [self.stamps[job.name]],
+                                  self.token, self.since_ns, key=key, pure=False, retries=0, **self.submit)
+
+
 def _run_jobs(client, jobs: list[LogJob], stamps: dict[str, dict | None], out_dir: Path, every: int,
               progress: bool, skipped: int, submit: dict, threads: int) -> dict[str, dict]:
-    """The jobs in tasks of a few logs (:func:`task_batches`, one ``Client.map`` call: one graph sent to the
-    scheduler), rows gathered in batches of finished tasks.
+    """The jobs in tasks of a few logs (:func:`task_batches`, :class:`_Tasks`), rows gathered in batches of
+    finished tasks.
 
     Each batch is what has finished since the last one, fetched with one ``gather``; a batch holding a task that
     failed (Dask gave up on it after its workers died) is fetched one by one. A log of a failed task whose table
@@ -996,53 +1051,24 @@ def _run_jobs(client, jobs: list[LogJob], stamps: dict[str, dict | None], out_di
     """
     from distributed import as_completed
 
-    token, since_ns = uuid.uuid4().hex, time.time_ns()  # this run's id, in each table's metadata
-    tasks = task_batches(jobs, threads)
-    keys = [f"estimator-fleet-{task[0].name}-{len(task)}-{token[:8]}" for task in tasks]
-    futures = client.map(process_logs, tasks, [str(out_dir)] * len(tasks), [every] * len(tasks),
-                         [[stamps[job.name] for job in task] for task in tasks], [token] * len(tasks),
-                         [since_ns] * len(tasks), key=keys, pure=False, retries=0, **submit)
-    by_key = dict(zip(keys, tasks))
-    lost: list[LogJob] = []  # logs of failed tasks, to try again alone
-    alone: set[str] = set()  # keys of those tries
+    run = _Tasks(client, stamps, out_dir, every, submit)
+    futures = run.map(task_batches(jobs, threads))
     rows: dict[str, dict] = {}
     bar = _Progress(len(jobs), skipped) if progress else None
     cycles, first = 0, time.perf_counter()
     finished = as_completed(futures)
     try:
         for batch in finished.batches():
-            try:
-                results = list(zip(batch, client.gather(batch)))
-            except Exception:  # noqa: BLE001 - e.g. KilledWorker after Dask's own retries: find which
-                results = []
-                for future in batch:
-                    try:
-                        results.append((future, future.result()))
-                    except Exception as exc:  # noqa: BLE001
-                        task_rows = []
-                        for job in by_key[future.key]:
-                            row = written_in_run(job.name, out_dir, stamps[job.name], token, since_ns)
-                            if row is not None:
-                                task_rows.append(row)
-                            elif future.key in alone:
-                                task_rows.append(failed_row(job, f"worker lost: {_one_line(exc)}"))
-                            else:
-                                lost.append(job)
-                        results.append((future, task_rows))
-            for future, task_rows in results:
-                alone.discard(future.key)
+            for future, task_rows in run.results(batch):
+                run.alone.discard(future.key)
                 for row in task_rows:
                     rows[row["log"]] = row
                     cycles += int(row.get("cycles") or 0)
                     if bar is not None:
                         bar.update(row, cycles / max(time.perf_counter() - first, 1e-9))
-            if lost and not alone:
-                job = lost.pop(0)
-                key = f"estimator-fleet-{job.name}-alone-{token[:8]}"
-                by_key[key] = [job]
-                alone.add(key)
-                finished.add(client.submit(process_logs, [job], str(out_dir), every, [stamps[job.name]], token,
-                                           since_ns, key=key, pure=False, retries=0, **submit))
+            retry = run.try_lost_alone()
+            if retry is not None:
+                finished.add(retry)
     finally:
         if bar is not None:
             bar.close()

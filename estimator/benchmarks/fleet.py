@@ -172,13 +172,107 @@ def _threads_ratio(corpus, tmp: Path, cfg, rounds: int) -> float:
         cluster.close()
 
 
-def run(quick: bool = False) -> dict[str, float]:
-    from estimator import config, fleet
+def _phases() -> tuple[str, ...]:
+    """The timings [s] of each log measured inside the worker, as the rows carry them."""
+    from estimator import fleet
+
+    return (*fleet.PHASES, "estimate_s")
+
+
+def _round(k: int, corpus, logs, truths, jobs, cfg, tmp: Path, client, shapes, results, note, samples) -> None:
+    """One interleaved round: replay() without and with its output, the fleet's own work in this process, then
+    run_fleet on 1 and on 2 workers (order reversed every other round); its figures noted."""
+    from estimator import fleet
     from estimator.replay import replay
 
-    phases = (*fleet.PHASES, "estimate_s")  # [s] per log, measured inside the worker
-    fleet.quiet_dask()
+    n = len(logs)
+    wall, cpu = {}, {}
+    wall["replay"], cpu["replay"] = _timed(
+        lambda: [replay(p, cfg, truth=truths[p], progress=False) for p in logs])
+    wall["replay_out"], _ = _timed(lambda: [replay(p, cfg, output=tmp / "replay-out.log",
+                                                   truth=truths[p], progress=False) for p in logs])
+    wall["in_process"], cpu["in_process"] = _timed(lambda: _in_process(jobs, tmp / "in-process"))
+    for shape in (("1w", "2w") if k % 2 == 0 else ("2w", "1w")):
+        client_cpu, workers_cpu = _cpu_s(), _workers_cpu_s(client)
+        result = fleet.run_fleet(corpus, tmp / f"out-{shape}", config=cfg, client=client, plots=False,
+                                 force=True, report=None, submit=shapes[shape])
+        workers_cpu = _workers_cpu_s(client) - workers_cpu  # before this process's own CPU is read
+        note(f"client_cpu_{shape}", (_cpu_s() - client_cpu) / n)
+        note(f"worker_cpu_{shape}", workers_cpu / n)
+        results[shape].append(result)
+    one, two = results["1w"][-1], results["2w"][-1]
+    processing = one.wall_s - one.summary_s
+    ok = [r for r in one.rows if r["status"] == "ok"]
+    writes = sum(r["parquet_s"] + r["fsync_s"] for r in ok) + one.fsync_s
+    note("2w_over_1w", one.logs_s / two.logs_s)
+    note("overhead", 100.0 * ((processing - writes) / wall["replay"] - 1.0))
+    note("overhead_with_writes", 100.0 * (processing / wall["replay_out"] - 1.0))
+    note("dask_overhead", 100.0 * (processing / wall["in_process"] - 1.0))
+    note("cpu_overhead", 100.0 * ((samples["client_cpu_1w"][-1] + samples["worker_cpu_1w"][-1]) * n
+                                  / cpu["in_process"] - 1.0))
+    note("replay_s_per_log", wall["replay"] / n)
+    note("replay_cpu", cpu["replay"] / n)
+    note("process_log_cpu", cpu["in_process"] / n)
+    note("s_per_log_1w", processing / n)
+    note("2w_cpu_bound", min(2.0, 2.0 * samples["worker_cpu_1w"][-1] / (samples["client_cpu_2w"][-1]
+                                                                      + samples["worker_cpu_2w"][-1])))
+    for shape in shapes:
+        note(f"logs_s_{shape}", results[shape][-1].logs_s)
+        rows = [r for r in results[shape][-1].rows if r["status"] == "ok"]
+        note(f"task_cpu_{shape}", sum(r["cpu_s"] for r in rows) / n)
+    for phase in _phases():
+        note(phase, sum(r[phase] for r in ok) / n)
+    note("dask", (one.logs_s - sum(r["wall_s"] for r in one.rows)) / n)
+    note("dir_fsync", one.fsync_s / n)
+
+
+def _figures(samples, results, warmups, loads, n: int, rounds: int) -> dict[str, float]:
+    """The medians over the rounds as the module's figures (throughput, overheads, CPU, warm-up, phases, load)."""
     figures: dict[str, float] = {}
+    med = {key: statistics.median(values) for key, values in samples.items()}
+    ok = [r for r in results["1w"][0].rows if r["status"] == "ok"]
+    cycles = sum(r["cycles"] for r in ok)
+    for shape in ("1w", "2w"):
+        figures[f"fleet_{shape}_logs_per_s"] = n / med[f"logs_s_{shape}"]
+        figures[f"fleet_{shape}_cycles_per_s"] = cycles / med[f"logs_s_{shape}"]
+        for what in ("worker", "task", "client"):
+            figures[f"fleet_{what}_cpu_ms_per_log_{shape}"] = 1000.0 * med[f"{what}_cpu_{shape}"]
+    figures.update({
+        "fleet_logs": float(n), "fleet_failed_logs": float(n - len(ok)),
+        "fleet_cycles": float(cycles), "fleet_rounds": float(rounds),
+        "fleet_2w_over_1w": med["2w_over_1w"], "fleet_2w_cpu_bound": med["2w_cpu_bound"],
+        "fleet_replay_s_per_log": med["replay_s_per_log"], "fleet_s_per_log_1w": med["s_per_log_1w"],
+        "fleet_overhead_pct": med["overhead"], "fleet_overhead_with_writes_pct": med["overhead_with_writes"],
+        "fleet_dask_overhead_pct": med["dask_overhead"], "fleet_cpu_overhead_pct": med["cpu_overhead"],
+        "fleet_replay_cpu_ms_per_log": 1000.0 * med["replay_cpu"],
+        "fleet_process_log_cpu_ms_per_log": 1000.0 * med["process_log_cpu"],
+        "fleet_worker_warmup_s": statistics.median(w["ready_s"] for w in warmups),
+        "fleet_worker_import_s": statistics.median(w["import_s"] for w in warmups),
+        "fleet_worker_kernels_s": statistics.median(w["kernels_s"] for w in warmups),
+        "fleet_dask_ms_per_log": 1000.0 * med["dask"], "fleet_dir_fsync_ms_per_log": 1000.0 * med["dir_fsync"],
+        "fleet_loadavg_1m": statistics.median(loads), "fleet_loadavg_1m_min": min(loads),
+        "fleet_loadavg_1m_max": max(loads),
+    })
+    for phase in _phases():
+        figures[f"fleet_{phase.removesuffix('_s')}_ms_per_log"] = 1000.0 * med[phase]
+    return figures
+
+
+def _summary_times(rows: list[dict], out_dir: Path, rounds: int) -> dict[str, float]:
+    """The summary tables' and the trend plots' wall time, medians of ``rounds`` writes of the same rows."""
+    from estimator import fleet
+
+    summaries, plots = [], []
+    for _ in range(rounds):
+        summaries.append(_timed(lambda: fleet.write_summary(rows, out_dir))[0])
+        plots.append(_timed(lambda: fleet.plot_trends(rows, out_dir))[0])
+    return {"fleet_summary_s": statistics.median(summaries), "fleet_trend_plots_s": statistics.median(plots)}
+
+
+def run(quick: bool = False) -> dict[str, float]:
+    from estimator import config, fleet
+
+    fleet.quiet_dask()
     cfg = config.default()
     fleet.warm_kernels(cfg)
     rounds = 2 if quick else 5
@@ -188,7 +282,6 @@ def run(quick: bool = False) -> dict[str, float]:
         corpus = [tmp / "corpus"]
         jobs = fleet.plan_jobs(corpus, config=cfg)
         truths = {Path(job.path): job.truth for job in jobs}
-        n = len(logs)
         samples: dict[str, list[float]] = {}
         loads: list[float] = []
 
@@ -203,91 +296,24 @@ def run(quick: bool = False) -> dict[str, float]:
                                     submit=shapes["1w"])
             idle = (_cpu_s(), _workers_cpu_s(client), time.perf_counter())
             time.sleep(1.0 if quick else 5.0)
-            figures["fleet_idle_cpu_ms_per_s"] = 1000.0 * (
+            idle_cpu_ms_per_s = 1000.0 * (
                 _cpu_s() - idle[0] + _workers_cpu_s(client) - idle[1]) / (time.perf_counter() - idle[2])
             results: dict[str, list] = {shape: [] for shape in shapes}
             for k in range(rounds):
                 loads.append(os.getloadavg()[0])
-                wall, cpu = {}, {}
-                wall["replay"], cpu["replay"] = _timed(
-                    lambda: [replay(p, cfg, truth=truths[p], progress=False) for p in logs])
-                wall["replay_out"], _ = _timed(lambda: [replay(p, cfg, output=tmp / "replay-out.log",
-                                                               truth=truths[p], progress=False) for p in logs])
-                wall["in_process"], cpu["in_process"] = _timed(lambda: _in_process(jobs, tmp / "in-process"))
-                for shape in (("1w", "2w") if k % 2 == 0 else ("2w", "1w")):
-                    client_cpu, workers_cpu = _cpu_s(), _workers_cpu_s(client)
-                    result = fleet.run_fleet(corpus, tmp / f"out-{shape}", config=cfg, client=client, plots=False,
-                                             force=True, report=None, submit=shapes[shape])
-                    workers_cpu = _workers_cpu_s(client) - workers_cpu  # before this process's own CPU is read
-                    note(f"client_cpu_{shape}", (_cpu_s() - client_cpu) / n)
-                    note(f"worker_cpu_{shape}", workers_cpu / n)
-                    results[shape].append(result)
+                _round(k, corpus, logs, truths, jobs, cfg, tmp, client, shapes, results, note, samples)
                 loads.append(os.getloadavg()[0])
-                one, two = results["1w"][-1], results["2w"][-1]
-                processing = one.wall_s - one.summary_s
-                ok = [r for r in one.rows if r["status"] == "ok"]
-                writes = sum(r["parquet_s"] + r["fsync_s"] for r in ok) + one.fsync_s
-                note("2w_over_1w", one.logs_s / two.logs_s)
-                note("overhead", 100.0 * ((processing - writes) / wall["replay"] - 1.0))
-                note("overhead_with_writes", 100.0 * (processing / wall["replay_out"] - 1.0))
-                note("dask_overhead", 100.0 * (processing / wall["in_process"] - 1.0))
-                note("cpu_overhead", 100.0 * ((samples["client_cpu_1w"][-1] + samples["worker_cpu_1w"][-1]) * n
-                                              / cpu["in_process"] - 1.0))
-                note("replay_s_per_log", wall["replay"] / n)
-                note("replay_cpu", cpu["replay"] / n)
-                note("process_log_cpu", cpu["in_process"] / n)
-                note("s_per_log_1w", processing / n)
-                note("2w_cpu_bound", min(2.0, 2.0 * samples["worker_cpu_1w"][-1] / (samples["client_cpu_2w"][-1]
-                                                                                  + samples["worker_cpu_2w"][-1])))
-                for shape in shapes:
-                    note(f"logs_s_{shape}", results[shape][-1].logs_s)
-                    rows = [r for r in results[shape][-1].rows if r["status"] == "ok"]
-                    note(f"task_cpu_{shape}", sum(r["cpu_s"] for r in rows) / n)
-                for phase in phases:
-                    note(phase, sum(r[phase] for r in ok) / n)
-                note("dask", (one.logs_s - sum(r["wall_s"] for r in one.rows)) / n)
-                note("dir_fsync", one.fsync_s / n)
         finally:
             client.close()
             cluster.close()
-        figures["fleet_1w2t_over_1w"] = _threads_ratio(corpus, tmp, cfg, rounds)
+        threads_ratio = _threads_ratio(corpus, tmp, cfg, rounds)
         loads.append(os.getloadavg()[0])
-        med = {key: statistics.median(values) for key, values in samples.items()}
-        ok = [r for r in results["1w"][0].rows if r["status"] == "ok"]
-        cycles = sum(r["cycles"] for r in ok)
-        for shape in ("1w", "2w"):
-            figures[f"fleet_{shape}_logs_per_s"] = n / med[f"logs_s_{shape}"]
-            figures[f"fleet_{shape}_cycles_per_s"] = cycles / med[f"logs_s_{shape}"]
-            for what in ("worker", "task", "client"):
-                figures[f"fleet_{what}_cpu_ms_per_log_{shape}"] = 1000.0 * med[f"{what}_cpu_{shape}"]
-        figures.update({
-            "fleet_logs": float(n), "fleet_failed_logs": float(n - len(ok)),
-            "fleet_cycles": float(cycles), "fleet_rounds": float(rounds),
-            "fleet_2w_over_1w": med["2w_over_1w"], "fleet_2w_cpu_bound": med["2w_cpu_bound"],
-            "fleet_replay_s_per_log": med["replay_s_per_log"], "fleet_s_per_log_1w": med["s_per_log_1w"],
-            "fleet_overhead_pct": med["overhead"], "fleet_overhead_with_writes_pct": med["overhead_with_writes"],
-            "fleet_dask_overhead_pct": med["dask_overhead"], "fleet_cpu_overhead_pct": med["cpu_overhead"],
-            "fleet_replay_cpu_ms_per_log": 1000.0 * med["replay_cpu"],
-            "fleet_process_log_cpu_ms_per_log": 1000.0 * med["process_log_cpu"],
-            "fleet_worker_warmup_s": statistics.median(w["ready_s"] for w in warmups),
-            "fleet_worker_import_s": statistics.median(w["import_s"] for w in warmups),
-            "fleet_worker_kernels_s": statistics.median(w["kernels_s"] for w in warmups),
-            "fleet_dask_ms_per_log": 1000.0 * med["dask"], "fleet_dir_fsync_ms_per_log": 1000.0 * med["dir_fsync"],
-            "fleet_loadavg_1m": statistics.median(loads), "fleet_loadavg_1m_min": min(loads),
-            "fleet_loadavg_1m_max": max(loads),
-        })
-        for phase in phases:
-            figures[f"fleet_{phase.removesuffix('_s')}_ms_per_log"] = 1000.0 * med[phase]
+        figures = {"fleet_idle_cpu_ms_per_s": idle_cpu_ms_per_s, "fleet_1w2t_over_1w": threads_ratio,
+                   **_figures(samples, results, warmups, loads, len(logs), rounds)}
         overheads = _first_log_overhead(first.rows)
         if overheads:
             figures["fleet_first_log_after_warmup_s"] = statistics.median(overheads)
-        summaries, plots = [], []
-        rows = results["1w"][-1].rows
-        for _ in range(rounds):
-            summaries.append(_timed(lambda: fleet.write_summary(rows, tmp / "out-1w"))[0])
-            plots.append(_timed(lambda: fleet.plot_trends(rows, tmp / "out-1w"))[0])
-        figures["fleet_summary_s"] = statistics.median(summaries)
-        figures["fleet_trend_plots_s"] = statistics.median(plots)
+        figures.update(_summary_times(results["1w"][-1].rows, tmp / "out-1w", rounds))
     return figures
 
 
