@@ -33,6 +33,7 @@ import socket
 import time
 import tomllib
 import uuid
+import weakref
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from functools import lru_cache
@@ -636,7 +637,7 @@ class FleetResult:
     summary_s: float  # [s] writing the summary tables and the trend plots
     paths: dict[str, Path] = field(default_factory=dict)
     dashboard: str | None = None
-    warmup: list[dict] = field(default_factory=list)  # warm_workers(): one dict per worker
+    warmup: list[dict] = field(default_factory=list)  # warm_workers(): one dict per worker this run warmed
     logs_s: float = 0.0  # [s] from the first log submitted to the last row back (workers already warm)
     fsync_s: float = 0.0  # [s] the logs/ folder's fsync after the workers' renames
 
@@ -733,16 +734,32 @@ async def _warm_worker_beside_the_loop() -> dict:
     return await asyncio.get_running_loop().run_in_executor(None, warm_worker)
 
 
-def warm_workers(client) -> list[dict]:
-    """:func:`warm_worker` once on every worker the scheduler has now, all at once (``Client.run``, not a task:
-    one broadcast, ~5 ms on warm workers against ~20 for a task on each); one dict per worker, with ready_s [s]:
-    the broadcast's round trip from this client (the slowest worker importing and loading, all replying).
+_WARMED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # Client -> {worker_identity} it has warmed
 
-    A worker that joins later, or fails now, warms up on its first log instead.
+
+def worker_identity(address: str, info: dict) -> tuple[str, str | None]:
+    """A worker process as the scheduler lists it: its address and its own scratch folder (a worker restarted at
+    the same address gets a new one)."""
+    return address, info.get("local_directory")
+
+
+def warm_workers(client, workers: dict | None = None) -> list[dict]:
+    """:func:`warm_worker` once on every worker of ``workers`` this client has not warmed yet, all at once
+    (``Client.run``, not a task: one broadcast, ~5 ms on warm workers against ~20 for a task on each); one dict per
+    worker, with ready_s [s]: the broadcast's round trip from this client (the slowest worker importing and
+    loading, all replying).
+
+    workers: the scheduler's worker list (``scheduler_info()["workers"]``), by default fetched now. A worker that
+    joins later, or fails now, warms up on its first log instead.
     """
+    workers = (client.scheduler_info().get("workers") or {}) if workers is None else workers
+    warmed = _WARMED.setdefault(client, set())
+    cold = sorted(address for address, info in workers.items() if worker_identity(address, info) not in warmed)
+    if not cold:
+        return []
     started = time.perf_counter()
     try:
-        replies = client.run(_warm_worker_beside_the_loop, on_error="return")
+        replies = client.run(_warm_worker_beside_the_loop, workers=cold, on_error="return")
     except Exception as exc:  # noqa: BLE001 - e.g. the scheduler lost a worker meanwhile: its logs go to the others
         log.warning("the workers failed to warm up: %s", _one_line(exc))
         return []
@@ -753,6 +770,7 @@ def warm_workers(client) -> list[dict]:
             log.warning("worker %s failed to warm up: %s", address, _one_line(info))
         else:
             ready.append(dict(info, ready_s=ready_s))
+            warmed.add(worker_identity(address, workers[address]))
     return ready
 
 
@@ -840,16 +858,13 @@ class _Cluster:
         return False
 
 
-def dashboard_link(client) -> str | None:
-    """The Dask dashboard's address, when the scheduler serves one (it needs bokeh)."""
+def dashboard_link(client, info: dict) -> str | None:
+    """The Dask dashboard's address, when the scheduler serves one (it needs bokeh); info: ``scheduler_info()``."""
     from estimator.benchmarks import missing
 
-    if missing("bokeh"):
+    if missing("bokeh") or "dashboard" not in (info.get("services") or {}):
         return None
     try:
-        info = client.scheduler_info()
-        if "dashboard" not in (info.get("services") or {}):
-            return None
         return client.dashboard_link
     except Exception:  # noqa: BLE001
         return None
@@ -880,17 +895,19 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
     pending = [job for job in jobs if job.name in todo]
     if pending:
         with _Cluster(workers, scheduler, client) as dask_client:
-            dashboard = dashboard_link(dask_client)
+            info = dask_client.scheduler_info()  # one round trip for the dashboard, the warm-up and the threads
+            dashboard = dashboard_link(dask_client, info)
             if dashboard and report:
                 report(f"Dask dashboard: {dashboard}")
-            warmup = warm_workers(dask_client)
+            worker_list = info.get("workers") or {}
+            warmup = warm_workers(dask_client, worker_list)
             if report and warmup:
                 report(f"{len(warmup)} workers ready in {max(w['ready_s'] for w in warmup):.1f} s (importing "
                        f"{max(w['import_s'] for w in warmup):.1f} s, loading the cached kernels "
                        f"{max(w['kernels_s'] for w in warmup):.1f} s)")
             logs_started = time.perf_counter()
             submit = submit or {}
-            threads = worker_threads(dask_client, submit.get("workers"))  # the logs that run at once
+            threads = worker_threads(worker_list, submit.get("workers"))  # the logs that run at once
             rows.update(_run_jobs(dask_client, pending, todo, out_dir, every, progress, len(done), submit, threads))
             logs_s = time.perf_counter() - logs_started
         fsync_started = time.perf_counter()
@@ -907,8 +924,9 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
                        fsync_s=fsync_s)
 
 
-def worker_threads(client, only=None) -> int:
-    """The threads of the scheduler's workers, i.e. how many tasks run at once (at least 1).
+def worker_threads(workers: dict, only=None) -> int:
+    """The threads of the scheduler's workers (``scheduler_info()["workers"]``), i.e. how many tasks run at once
+    (at least 1).
 
     only: ``Client.submit(workers=...)``'s restriction (addresses, names or hosts): those workers' threads only.
     """
@@ -916,7 +934,7 @@ def worker_threads(client, only=None) -> int:
         only = [only]
     wanted = None if only is None else {str(w) for w in only}
     total = 0
-    for address, info in (client.scheduler_info().get("workers") or {}).items():
+    for address, info in (workers or {}).items():
         if wanted is None or wanted & {address, str(info.get("name")), _address_host(address)}:
             total += int(info.get("nthreads") or 1)
     return max(total, 1)

@@ -196,6 +196,25 @@ def test_workers_are_warmed_once_from_numbas_cache_without_compiling(cluster):
     assert all(hits >= 1 and misses == 0 for _, hits, misses in stats), stats  # loaded, never compiled
 
 
+def test_a_client_warms_each_worker_once_and_a_restarted_worker_again(corpus, cluster, tmp_path):
+    """The warm-up broadcast reaches only workers this client has not warmed: none in a run on warm workers, the
+    new process of a restarted worker, and every worker again for another client."""
+    from distributed import Client
+
+    with Client(cluster) as client:
+        assert len(fleet.warm_workers(client)) == 2
+        assert fleet.warm_workers(client) == []
+        result = fleet.run_fleet([corpus / "carA"], tmp_path / "out", client=client, plots=False, report=None)
+        assert result.warmup == [] and result.ran == len(result.rows)
+        restarted = sorted(client.scheduler_info()["workers"])[0]
+        client.restart_workers([restarted])
+        again = fleet.warm_workers(client)
+        assert len(again) == 1 and again[0]["kernels_s"] > 0
+        assert again[0]["worker"] not in {row["worker"] for row in result.rows if row["status"] == "ok"}
+    with Client(cluster) as other:
+        assert len(fleet.warm_workers(other)) == 2
+
+
 def test_the_embedded_cluster_is_light_and_logs_can_be_kept_on_one_of_its_workers(corpus, reference, tmp_path):
     """local_cluster's workers run with the profiler off and slow monitors; submit=workers=[one] (what the bench's
     1-worker run does on its 2-worker cluster) runs every log on that worker, with the same outputs."""
@@ -426,9 +445,10 @@ def test_tasks_are_sized_by_all_the_workers_threads(corpus, reference, tmp_path)
     assert len(by_threads) != len(by_processes)
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None) as local, \
             Client(local) as client:
-        (address,) = client.scheduler_info()["workers"]
-        assert fleet.worker_threads(client) == 2 and fleet.worker_threads(client, [address]) == 2
-        assert fleet.worker_threads(client, address) == 2 and fleet.worker_threads(client, ["tcp://elsewhere:1"]) == 1
+        workers = client.scheduler_info()["workers"]
+        (address,) = workers
+        assert fleet.worker_threads(workers) == 2 and fleet.worker_threads(workers, [address]) == 2
+        assert fleet.worker_threads(workers, address) == 2 and fleet.worker_threads(workers, ["tcp://elsewhere:1"]) == 1
         with get_task_stream(client) as stream:
             result = fleet.run_fleet([corpus], tmp_path / "out", scheduler=local.scheduler_address, plots=False,
                                      report=None)
