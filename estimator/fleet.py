@@ -968,14 +968,33 @@ def task_batches(jobs: list[LogJob], threads: int, most: int = LOGS_PER_TASK) ->
     return tasks
 
 
+class TaskRows(list):
+    """A task's summary rows: a list whose size Dask reads from :data:`ROW_BYTES` (:func:`size_task_rows_cheaply`)
+    instead of walking every value of every row each time it stores or sends them."""
+
+
+ROW_BYTES = 7_300  # dask.sizeof of one summary row (58.5 kB for the 8 rows of a bench task)
+
+
+@lru_cache(maxsize=1)
+def size_task_rows_cheaply() -> None:
+    """Register :class:`TaskRows`' size with dask.sizeof, once per process. Walking 8 rows costs ~0.5 ms of Python,
+    and a worker did it ~4 times per task (the result, its store, each message sending it), much of it in the
+    event-loop thread, holding the GIL against the next task."""
+    from dask.sizeof import sizeof
+
+    sizeof.register(TaskRows)(lambda rows: ROW_BYTES * len(rows))
+
+
 def process_logs(jobs: list[LogJob], out_dir: str, every: int, stamps: list[dict | None], run: str | None = None,
-                 since_ns: int = 0) -> list[dict]:
+                 since_ns: int = 0) -> TaskRows:
     """:func:`process_log` of each job in turn (one Dask task): one row per job, each table written atomically.
 
     A task that Dask runs again after its worker died finds the tables its lost attempt had finished: a job whose
     table this run wrote already (:func:`written_in_run`) is not run again, its row comes from the table.
     """
-    rows = []
+    size_task_rows_cheaply()
+    rows = TaskRows()
     for job, stamp in zip(jobs, stamps):
         row = written_in_run(job.name, Path(out_dir), stamp, run, since_ns) if run else None
         rows.append(process_log(job, out_dir, every, stamp, run) if row is None else row)

@@ -349,6 +349,24 @@ def test_logs_share_tasks_large_ones_first_and_the_last_two_per_worker_go_one_pe
     assert many == [[8] * 6 + [4, 2, 1, 1], [8] * 4 + [6, 4, 3, 2, 2] + [1] * 7]  # at most LOGS_PER_TASK
 
 
+def test_dask_sizes_a_tasks_rows_without_walking_them(corpus, cluster):
+    """A task's rows come back as TaskRows, a list whose size the worker takes from ROW_BYTES (registered with
+    dask.sizeof in the worker process), not from walking every value of every row."""
+    from dask.sizeof import sizeof
+    from distributed import Client
+
+    jobs = [j for j in fleet.plan_jobs([corpus / "carA"]) if j.name.endswith(".log")][:2]
+    with Client(cluster) as client:
+        future = client.submit(fleet.process_logs, jobs, str(corpus.parent / "sized"), 1, [None] * len(jobs),
+                               pure=False)
+        rows = future.result()
+        nbytes = client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.tasks[future.key].nbytes)
+    assert type(rows) is fleet.TaskRows and [row["log"] for row in rows] == [job.name for job in jobs]
+    assert nbytes == fleet.ROW_BYTES * len(jobs)  # in the worker, where the task ran
+    fleet.size_task_rows_cheaply()
+    assert sizeof(rows) == nbytes  # here, once registered
+
+
 @pytest.mark.parametrize("folder, target, shares_a_task", [("carB", "road_change_90", False),
                                                             ("", "lane_change_60", True)])
 def test_a_worker_killed_during_a_log_is_retried_and_the_table_is_complete(corpus, reference, cluster, tmp_path,
