@@ -428,18 +428,23 @@ def _one_line(exc: BaseException, path: str | None = None) -> str:
 
 
 class _quiet:
-    """Per-frame warnings of a bad log stay out of the worker's log: they are counted in the row."""
+    """Per-frame warnings of a bad log stay out of the worker's log: they are counted in the row.
+
+    A logger already at ERROR is left alone: each setLevel clears the cache of every logger (~35 us with 88), so
+    a task that is quiet as a whole (:func:`process_logs`) makes the quiet of each of its logs free.
+    """
 
     NAMES = ("estimator.logio", "estimator.replay")
 
     def __enter__(self):
-        self.levels = [logging.getLogger(n).level for n in self.NAMES]
-        for name in self.NAMES:
-            logging.getLogger(name).setLevel(logging.ERROR)
+        self.changed = [(logger, logger.level) for logger in map(logging.getLogger, self.NAMES)
+                        if logger.level != logging.ERROR]
+        for logger, _ in self.changed:
+            logger.setLevel(logging.ERROR)
 
     def __exit__(self, *exc):
-        for name, level in zip(self.NAMES, self.levels):
-            logging.getLogger(name).setLevel(level)
+        for logger, level in self.changed:
+            logger.setLevel(level)
         return False
 
 
@@ -995,9 +1000,10 @@ def process_logs(jobs: list[LogJob], out_dir: str, every: int, stamps: list[dict
     """
     size_task_rows_cheaply()
     rows = TaskRows()
-    for job, stamp in zip(jobs, stamps):
-        row = written_in_run(job.name, Path(out_dir), stamp, run, since_ns) if run else None
-        rows.append(process_log(job, out_dir, every, stamp, run) if row is None else row)
+    with _quiet():
+        for job, stamp in zip(jobs, stamps):
+            row = written_in_run(job.name, Path(out_dir), stamp, run, since_ns) if run else None
+            rows.append(process_log(job, out_dir, every, stamp, run) if row is None else row)
     return rows
 
 

@@ -367,6 +367,24 @@ def test_dask_sizes_a_tasks_rows_without_walking_them(corpus, cluster):
     assert sizeof(rows) == nbytes  # here, once registered
 
 
+def test_a_task_quiets_the_replay_loggers_once_and_restores_them(corpus, tmp_path, monkeypatch):
+    """process_logs sets the replay loggers to ERROR once for the task, not once per log (each setLevel clears the
+    cache of every logger), and puts their levels back after it."""
+    import logging
+
+    calls = []
+    set_level = logging.Logger.setLevel
+    monkeypatch.setattr(logging.Logger, "setLevel", lambda logger, level: (calls.append(logger.name),
+                                                                            set_level(logger, level))[1])
+    jobs = [j for j in fleet.plan_jobs([corpus / "carA"]) if "lane_change" in j.name]
+    levels = {name: logging.getLogger(name).level for name in fleet._quiet.NAMES}
+    rows = fleet.process_logs(jobs, str(tmp_path), 1, [None] * len(jobs))
+    assert len(jobs) == 2 and [row["status"] for row in rows] == ["ok", "ok"]
+    ours = sorted(name for name in calls if name in fleet._quiet.NAMES)  # not the loggers of lazy imports
+    assert ours == sorted(fleet._quiet.NAMES * 2)  # in and out, for the whole task
+    assert {name: logging.getLogger(name).level for name in fleet._quiet.NAMES} == levels
+
+
 @pytest.mark.parametrize("folder, target, shares_a_task", [("carB", "road_change_90", False),
                                                             ("", "lane_change_60", True)])
 def test_a_worker_killed_during_a_log_is_retried_and_the_table_is_complete(corpus, reference, cluster, tmp_path,
