@@ -33,6 +33,7 @@ import socket
 import time
 import tomllib
 import uuid
+import weakref
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from functools import lru_cache
@@ -427,18 +428,23 @@ def _one_line(exc: BaseException, path: str | None = None) -> str:
 
 
 class _quiet:
-    """Per-frame warnings of a bad log stay out of the worker's log: they are counted in the row."""
+    """Per-frame warnings of a bad log stay out of the worker's log: they are counted in the row.
+
+    A logger already at ERROR is left alone: each setLevel clears the cache of every logger (~35 us with 88), so
+    a task that is quiet as a whole (:func:`process_logs`) makes the quiet of each of its logs free.
+    """
 
     NAMES = ("estimator.logio", "estimator.replay")
 
     def __enter__(self):
-        self.levels = [logging.getLogger(n).level for n in self.NAMES]
-        for name in self.NAMES:
-            logging.getLogger(name).setLevel(logging.ERROR)
+        self.changed = [(logger, logger.level) for logger in map(logging.getLogger, self.NAMES)
+                        if logger.level != logging.ERROR]
+        for logger, _ in self.changed:
+            logger.setLevel(logging.ERROR)
 
     def __exit__(self, *exc):
-        for name, level in zip(self.NAMES, self.levels):
-            logging.getLogger(name).setLevel(level)
+        for logger, level in self.changed:
+            logger.setLevel(level)
         return False
 
 
@@ -636,7 +642,7 @@ class FleetResult:
     summary_s: float  # [s] writing the summary tables and the trend plots
     paths: dict[str, Path] = field(default_factory=dict)
     dashboard: str | None = None
-    warmup: list[dict] = field(default_factory=list)  # warm_workers(): one dict per worker
+    warmup: list[dict] = field(default_factory=list)  # warm_workers(): one dict per worker this run warmed
     logs_s: float = 0.0  # [s] from the first log submitted to the last row back (workers already warm)
     fsync_s: float = 0.0  # [s] the logs/ folder's fsync after the workers' renames
 
@@ -733,16 +739,32 @@ async def _warm_worker_beside_the_loop() -> dict:
     return await asyncio.get_running_loop().run_in_executor(None, warm_worker)
 
 
-def warm_workers(client) -> list[dict]:
-    """:func:`warm_worker` once on every worker the scheduler has now, all at once (``Client.run``, not a task:
-    one broadcast, ~5 ms on warm workers against ~20 for a task on each); one dict per worker, with ready_s [s]:
-    the broadcast's round trip from this client (the slowest worker importing and loading, all replying).
+_WARMED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # Client -> {worker_identity} it has warmed
 
-    A worker that joins later, or fails now, warms up on its first log instead.
+
+def worker_identity(address: str, info: dict) -> tuple[str, str | None]:
+    """A worker process as the scheduler lists it: its address and its own scratch folder (a worker restarted at
+    the same address gets a new one)."""
+    return address, info.get("local_directory")
+
+
+def warm_workers(client, workers: dict | None = None) -> list[dict]:
+    """:func:`warm_worker` once on every worker of ``workers`` this client has not warmed yet, all at once
+    (``Client.run``, not a task: one broadcast, ~5 ms on warm workers against ~20 for a task on each); one dict per
+    worker, with ready_s [s]: the broadcast's round trip from this client (the slowest worker importing and
+    loading, all replying).
+
+    workers: the scheduler's worker list (``scheduler_info()["workers"]``), by default fetched now. A worker that
+    joins later, or fails now, warms up on its first log instead.
     """
+    workers = (client.scheduler_info().get("workers") or {}) if workers is None else workers
+    warmed = _WARMED.setdefault(client, set())
+    cold = sorted(address for address, info in workers.items() if worker_identity(address, info) not in warmed)
+    if not cold:
+        return []
     started = time.perf_counter()
     try:
-        replies = client.run(_warm_worker_beside_the_loop, on_error="return")
+        replies = client.run(_warm_worker_beside_the_loop, workers=cold, on_error="return")
     except Exception as exc:  # noqa: BLE001 - e.g. the scheduler lost a worker meanwhile: its logs go to the others
         log.warning("the workers failed to warm up: %s", _one_line(exc))
         return []
@@ -753,6 +775,7 @@ def warm_workers(client) -> list[dict]:
             log.warning("worker %s failed to warm up: %s", address, _one_line(info))
         else:
             ready.append(dict(info, ready_s=ready_s))
+            warmed.add(worker_identity(address, workers[address]))
     return ready
 
 
@@ -840,16 +863,13 @@ class _Cluster:
         return False
 
 
-def dashboard_link(client) -> str | None:
-    """The Dask dashboard's address, when the scheduler serves one (it needs bokeh)."""
+def dashboard_link(client, info: dict) -> str | None:
+    """The Dask dashboard's address, when the scheduler serves one (it needs bokeh); info: ``scheduler_info()``."""
     from estimator.benchmarks import missing
 
-    if missing("bokeh"):
+    if missing("bokeh") or "dashboard" not in (info.get("services") or {}):
         return None
     try:
-        info = client.scheduler_info()
-        if "dashboard" not in (info.get("services") or {}):
-            return None
         return client.dashboard_link
     except Exception:  # noqa: BLE001
         return None
@@ -880,17 +900,19 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
     pending = [job for job in jobs if job.name in todo]
     if pending:
         with _Cluster(workers, scheduler, client) as dask_client:
-            dashboard = dashboard_link(dask_client)
+            info = dask_client.scheduler_info()  # one round trip for the dashboard, the warm-up and the threads
+            dashboard = dashboard_link(dask_client, info)
             if dashboard and report:
                 report(f"Dask dashboard: {dashboard}")
-            warmup = warm_workers(dask_client)
+            worker_list = info.get("workers") or {}
+            warmup = warm_workers(dask_client, worker_list)
             if report and warmup:
                 report(f"{len(warmup)} workers ready in {max(w['ready_s'] for w in warmup):.1f} s (importing "
                        f"{max(w['import_s'] for w in warmup):.1f} s, loading the cached kernels "
                        f"{max(w['kernels_s'] for w in warmup):.1f} s)")
             logs_started = time.perf_counter()
             submit = submit or {}
-            threads = worker_threads(dask_client, submit.get("workers"))  # the logs that run at once
+            threads = worker_threads(worker_list, submit.get("workers"))  # the logs that run at once
             rows.update(_run_jobs(dask_client, pending, todo, out_dir, every, progress, len(done), submit, threads))
             logs_s = time.perf_counter() - logs_started
         fsync_started = time.perf_counter()
@@ -907,8 +929,9 @@ def run_fleet(inputs, out_dir, *, config=None, vehicles: list[VehicleEntry] | No
                        fsync_s=fsync_s)
 
 
-def worker_threads(client, only=None) -> int:
-    """The threads of the scheduler's workers, i.e. how many tasks run at once (at least 1).
+def worker_threads(workers: dict, only=None) -> int:
+    """The threads of the scheduler's workers (``scheduler_info()["workers"]``), i.e. how many tasks run at once
+    (at least 1).
 
     only: ``Client.submit(workers=...)``'s restriction (addresses, names or hosts): those workers' threads only.
     """
@@ -916,7 +939,7 @@ def worker_threads(client, only=None) -> int:
         only = [only]
     wanted = None if only is None else {str(w) for w in only}
     total = 0
-    for address, info in (client.scheduler_info().get("workers") or {}).items():
+    for address, info in (workers or {}).items():
         if wanted is None or wanted & {address, str(info.get("name")), _address_host(address)}:
             total += int(info.get("nthreads") or 1)
     return max(total, 1)
@@ -950,17 +973,37 @@ def task_batches(jobs: list[LogJob], threads: int, most: int = LOGS_PER_TASK) ->
     return tasks
 
 
+class TaskRows(list):
+    """A task's summary rows: a list whose size Dask reads from :data:`ROW_BYTES` (:func:`size_task_rows_cheaply`)
+    instead of walking every value of every row each time it stores or sends them."""
+
+
+ROW_BYTES = 7_300  # dask.sizeof of one summary row (58.5 kB for the 8 rows of a bench task)
+
+
+@lru_cache(maxsize=1)
+def size_task_rows_cheaply() -> None:
+    """Register :class:`TaskRows`' size with dask.sizeof, once per process. Walking 8 rows costs ~0.5 ms of Python,
+    and a worker did it ~4 times per task (the result, its store, each message sending it), much of it in the
+    event-loop thread, holding the GIL against the next task."""
+    from dask.sizeof import sizeof
+
+    sizeof.register(TaskRows)(lambda rows: ROW_BYTES * len(rows))
+
+
 def process_logs(jobs: list[LogJob], out_dir: str, every: int, stamps: list[dict | None], run: str | None = None,
-                 since_ns: int = 0) -> list[dict]:
+                 since_ns: int = 0) -> TaskRows:
     """:func:`process_log` of each job in turn (one Dask task): one row per job, each table written atomically.
 
     A task that Dask runs again after its worker died finds the tables its lost attempt had finished: a job whose
     table this run wrote already (:func:`written_in_run`) is not run again, its row comes from the table.
     """
-    rows = []
-    for job, stamp in zip(jobs, stamps):
-        row = written_in_run(job.name, Path(out_dir), stamp, run, since_ns) if run else None
-        rows.append(process_log(job, out_dir, every, stamp, run) if row is None else row)
+    size_task_rows_cheaply()
+    rows = TaskRows()
+    with _quiet():
+        for job, stamp in zip(jobs, stamps):
+            row = written_in_run(job.name, Path(out_dir), stamp, run, since_ns) if run else None
+            rows.append(process_log(job, out_dir, every, stamp, run) if row is None else row)
     return rows
 
 
@@ -983,10 +1026,65 @@ def written_in_run(name: str, out_dir: Path, stamp: dict | None, run: str, since
     return None if row is None else dict(row, recovered=True)
 
 
+class _Tasks:
+    """One run's Dask tasks: their logs by key, and the logs of failed tasks, tried again alone one at a time."""
+
+    def __init__(self, client, stamps: dict[str, dict | None], out_dir: Path, every: int, submit: dict):
+        self.client, self.stamps, self.out_dir, self.every, self.submit = client, stamps, out_dir, every, submit
+        self.token, self.since_ns = uuid.uuid4().hex, time.time_ns()  # this run's id, in each table's metadata
+        self.by_key: dict[str, list[LogJob]] = {}
+        self.lost: list[LogJob] = []  # logs of failed tasks, to try again alone
+        self.alone: set[str] = set()  # keys of those tries
+
+    def map(self, tasks: list[list[LogJob]]) -> list:
+        """Every task in one ``Client.map`` call: one graph sent to the scheduler."""
+        keys = [f"estimator-fleet-{task[0].name}-{len(task)}-{self.token[:8]}" for task in tasks]
+        self.by_key.update(zip(keys, tasks))
+        count = len(tasks)
+        return self.client.map(process_logs, tasks, [str(self.out_dir)] * count, [self.every] * count,
+                               [[self.stamps[job.name] for job in task] for task in tasks], [self.token] * count,
+                               [self.since_ns] * count, key=keys, pure=False, retries=0, **self.submit)
+
+    def results(self, batch: list) -> list[tuple[object, list[dict]]]:
+        """(future, rows) of each finished task, fetched with one ``gather``; one by one if one of them failed."""
+        try:
+            return list(zip(batch, self.client.gather(batch)))
+        except Exception:  # noqa: BLE001 - e.g. KilledWorker after Dask's own retries: find which
+            return [(future, self._rows_of(future)) for future in batch]
+
+    def _rows_of(self, future) -> list[dict]:
+        """A task's rows; for a failed one, those its tables hold (:func:`written_in_run`), its other logs lost
+        (or failed rows, when the task was already a try alone)."""
+        try:
+            return future.result()
+        except Exception as exc:  # noqa: BLE001
+            task_rows = []
+            for job in self.by_key[future.key]:
+                row = written_in_run(job.name, self.out_dir, self.stamps[job.name], self.token, self.since_ns)
+                if row is not None:
+                    task_rows.append(row)
+                elif future.key in self.alone:
+                    task_rows.append(failed_row(job, f"worker lost: {_one_line(exc)}"))
+                else:
+                    self.lost.append(job)
+            return task_rows
+
+    def try_lost_alone(self):
+        """The next lost log in a task of its own, when none is being tried alone: its future, else None."""
+        if not self.lost or self.alone:
+            return None
+        job = self.lost.pop(0)
+        key = f"estimator-fleet-{job.name}-alone-{self.token[:8]}"
+        self.by_key[key] = [job]
+        self.alone.add(key)
+        return self.client.submit(process_logs, [job], str(self.out_dir), self.every, [self.stamps[job.name]],
+                                  self.token, self.since_ns, key=key, pure=False, retries=0, **self.submit)
+
+
 def _run_jobs(client, jobs: list[LogJob], stamps: dict[str, dict | None], out_dir: Path, every: int,
               progress: bool, skipped: int, submit: dict, threads: int) -> dict[str, dict]:
-    """The jobs in tasks of a few logs (:func:`task_batches`, one ``Client.map`` call: one graph sent to the
-    scheduler), rows gathered in batches of finished tasks.
+    """The jobs in tasks of a few logs (:func:`task_batches`, :class:`_Tasks`), rows gathered in batches of
+    finished tasks.
 
     Each batch is what has finished since the last one, fetched with one ``gather``; a batch holding a task that
     failed (Dask gave up on it after its workers died) is fetched one by one. A log of a failed task whose table
@@ -996,53 +1094,24 @@ def _run_jobs(client, jobs: list[LogJob], stamps: dict[str, dict | None], out_di
     """
     from distributed import as_completed
 
-    token, since_ns = uuid.uuid4().hex, time.time_ns()  # this run's id, in each table's metadata
-    tasks = task_batches(jobs, threads)
-    keys = [f"estimator-fleet-{task[0].name}-{len(task)}-{token[:8]}" for task in tasks]
-    futures = client.map(process_logs, tasks, [str(out_dir)] * len(tasks), [every] * len(tasks),
-                         [[stamps[job.name] for job in task] for task in tasks], [token] * len(tasks),
-                         [since_ns] * len(tasks), key=keys, pure=False, retries=0, **submit)
-    by_key = dict(zip(keys, tasks))
-    lost: list[LogJob] = []  # logs of failed tasks, to try again alone
-    alone: set[str] = set()  # keys of those tries
+    run = _Tasks(client, stamps, out_dir, every, submit)
+    futures = run.map(task_batches(jobs, threads))
     rows: dict[str, dict] = {}
     bar = _Progress(len(jobs), skipped) if progress else None
     cycles, first = 0, time.perf_counter()
     finished = as_completed(futures)
     try:
         for batch in finished.batches():
-            try:
-                results = list(zip(batch, client.gather(batch)))
-            except Exception:  # noqa: BLE001 - e.g. KilledWorker after Dask's own retries: find which
-                results = []
-                for future in batch:
-                    try:
-                        results.append((future, future.result()))
-                    except Exception as exc:  # noqa: BLE001
-                        task_rows = []
-                        for job in by_key[future.key]:
-                            row = written_in_run(job.name, out_dir, stamps[job.name], token, since_ns)
-                            if row is not None:
-                                task_rows.append(row)
-                            elif future.key in alone:
-                                task_rows.append(failed_row(job, f"worker lost: {_one_line(exc)}"))
-                            else:
-                                lost.append(job)
-                        results.append((future, task_rows))
-            for future, task_rows in results:
-                alone.discard(future.key)
+            for future, task_rows in run.results(batch):
+                run.alone.discard(future.key)
                 for row in task_rows:
                     rows[row["log"]] = row
                     cycles += int(row.get("cycles") or 0)
                     if bar is not None:
                         bar.update(row, cycles / max(time.perf_counter() - first, 1e-9))
-            if lost and not alone:
-                job = lost.pop(0)
-                key = f"estimator-fleet-{job.name}-alone-{token[:8]}"
-                by_key[key] = [job]
-                alone.add(key)
-                finished.add(client.submit(process_logs, [job], str(out_dir), every, [stamps[job.name]], token,
-                                           since_ns, key=key, pure=False, retries=0, **submit))
+            retry = run.try_lost_alone()
+            if retry is not None:
+                finished.add(retry)
     finally:
         if bar is not None:
             bar.close()

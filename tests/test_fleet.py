@@ -196,6 +196,25 @@ def test_workers_are_warmed_once_from_numbas_cache_without_compiling(cluster):
     assert all(hits >= 1 and misses == 0 for _, hits, misses in stats), stats  # loaded, never compiled
 
 
+def test_a_client_warms_each_worker_once_and_a_restarted_worker_again(corpus, cluster, tmp_path):
+    """The warm-up broadcast reaches only workers this client has not warmed: none in a run on warm workers, the
+    new process of a restarted worker, and every worker again for another client."""
+    from distributed import Client
+
+    with Client(cluster) as client:
+        assert len(fleet.warm_workers(client)) == 2
+        assert fleet.warm_workers(client) == []
+        result = fleet.run_fleet([corpus / "carA"], tmp_path / "out", client=client, plots=False, report=None)
+        assert result.warmup == [] and result.ran == len(result.rows)
+        restarted = sorted(client.scheduler_info()["workers"])[0]
+        client.restart_workers([restarted])
+        again = fleet.warm_workers(client)
+        assert len(again) == 1 and again[0]["kernels_s"] > 0
+        assert again[0]["worker"] not in {row["worker"] for row in result.rows if row["status"] == "ok"}
+    with Client(cluster) as other:
+        assert len(fleet.warm_workers(other)) == 2
+
+
 def test_the_embedded_cluster_is_light_and_logs_can_be_kept_on_one_of_its_workers(corpus, reference, tmp_path):
     """local_cluster's workers run with the profiler off and slow monitors; submit=workers=[one] (what the bench's
     1-worker run does on its 2-worker cluster) runs every log on that worker, with the same outputs."""
@@ -330,6 +349,42 @@ def test_logs_share_tasks_large_ones_first_and_the_last_two_per_worker_go_one_pe
     assert many == [[8] * 6 + [4, 2, 1, 1], [8] * 4 + [6, 4, 3, 2, 2] + [1] * 7]  # at most LOGS_PER_TASK
 
 
+def test_dask_sizes_a_tasks_rows_without_walking_them(corpus, cluster):
+    """A task's rows come back as TaskRows, a list whose size the worker takes from ROW_BYTES (registered with
+    dask.sizeof in the worker process), not from walking every value of every row."""
+    from dask.sizeof import sizeof
+    from distributed import Client
+
+    jobs = [j for j in fleet.plan_jobs([corpus / "carA"]) if j.name.endswith(".log")][:2]
+    with Client(cluster) as client:
+        future = client.submit(fleet.process_logs, jobs, str(corpus.parent / "sized"), 1, [None] * len(jobs),
+                               pure=False)
+        rows = future.result()
+        nbytes = client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.tasks[future.key].nbytes)
+    assert type(rows) is fleet.TaskRows and [row["log"] for row in rows] == [job.name for job in jobs]
+    assert nbytes == fleet.ROW_BYTES * len(jobs)  # in the worker, where the task ran
+    fleet.size_task_rows_cheaply()
+    assert sizeof(rows) == nbytes  # here, once registered
+
+
+def test_a_task_quiets_the_replay_loggers_once_and_restores_them(corpus, tmp_path, monkeypatch):
+    """process_logs sets the replay loggers to ERROR once for the task, not once per log (each setLevel clears the
+    cache of every logger), and puts their levels back after it."""
+    import logging
+
+    calls = []
+    set_level = logging.Logger.setLevel
+    monkeypatch.setattr(logging.Logger, "setLevel", lambda logger, level: (calls.append(logger.name),
+                                                                            set_level(logger, level))[1])
+    jobs = [j for j in fleet.plan_jobs([corpus / "carA"]) if "lane_change" in j.name]
+    levels = {name: logging.getLogger(name).level for name in fleet._quiet.NAMES}
+    rows = fleet.process_logs(jobs, str(tmp_path), 1, [None] * len(jobs))
+    assert len(jobs) == 2 and [row["status"] for row in rows] == ["ok", "ok"]
+    ours = sorted(name for name in calls if name in fleet._quiet.NAMES)  # not the loggers of lazy imports
+    assert ours == sorted(fleet._quiet.NAMES * 2)  # in and out, for the whole task
+    assert {name: logging.getLogger(name).level for name in fleet._quiet.NAMES} == levels
+
+
 @pytest.mark.parametrize("folder, target, shares_a_task", [("carB", "road_change_90", False),
                                                             ("", "lane_change_60", True)])
 def test_a_worker_killed_during_a_log_is_retried_and_the_table_is_complete(corpus, reference, cluster, tmp_path,
@@ -426,9 +481,10 @@ def test_tasks_are_sized_by_all_the_workers_threads(corpus, reference, tmp_path)
     assert len(by_threads) != len(by_processes)
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None) as local, \
             Client(local) as client:
-        (address,) = client.scheduler_info()["workers"]
-        assert fleet.worker_threads(client) == 2 and fleet.worker_threads(client, [address]) == 2
-        assert fleet.worker_threads(client, address) == 2 and fleet.worker_threads(client, ["tcp://elsewhere:1"]) == 1
+        workers = client.scheduler_info()["workers"]
+        (address,) = workers
+        assert fleet.worker_threads(workers) == 2 and fleet.worker_threads(workers, [address]) == 2
+        assert fleet.worker_threads(workers, address) == 2 and fleet.worker_threads(workers, ["tcp://elsewhere:1"]) == 1
         with get_task_stream(client) as stream:
             result = fleet.run_fleet([corpus], tmp_path / "out", scheduler=local.scheduler_address, plots=False,
                                      report=None)
