@@ -14,6 +14,7 @@ The IMU a_y noise is measured online from its own first differences. A windowed 
 inflation near the friction limit is matched online to its rows' innovations.
 """
 import math
+from collections import namedtuple
 
 from numba import njit
 
@@ -201,62 +202,92 @@ def _tire_curve(stiffness, slip, curvature, axle_load):
     return math.copysign(peak * math.sin(_magic_angle(x)), linear)
 
 
+# This cycle's constants of the tire model and the a_y row, that no state changes, made once per update and handed
+# to each of the ~90 evaluations of f and g as floats: no reads of mem or params and no exp, cos, sin or division
+# that no state changes inside the sigma-point loops (run_batch 17.8 -> 16.0 us per cycle, the same outputs)
+_RowConstants = namedtuple("_RowConstants", ("curvature_cap", "front_load", "front_transfer2", "front_load_factor",
+                                             "rear_load", "rear_transfer2", "rear_load_factor", "cos_delta",
+                                             "fx_front_sin_delta", "mass"))
+# The same for the transition f of one time update: its midpoint inputs u and what follows from them and dt
+_StepConstants = namedtuple("_StepConstants", ("vx", "delta", "lat_accel", "long_accel", "yaw_moment", "cos_delta",
+                                               "fx_front_sin_delta", "lag_gain", "lf", "lr", "yaw_inertia", "dt"))
+
+
 @njit(cache=True)
-def _axle_force(mem, x, front):
-    """The tire model's lateral force [N] of the front (front = True) or rear axle at the state x (wheel frame)."""
+def _row_constants(params, mem):
+    """_RowConstants of this cycle (axle loads, load transfers and load factors set, grip tracked)."""
     # the curve may bend no more than lets it reach the friction the car has shown (a tire at its limit
     # gives the force it gives: a model peak below it would leave no slip that explains the force)
     grip = max(mem[_ST_GRIP_USED], 1.0e-3)
-    curvature = min(x[X_CURVATURE], CUBIC_PEAK_SHARE / (grip * grip))
-    if front:
-        stiffness = _axle_stiffness(x[X_LN_CF], x[X_LOAD_SENSITIVITY], mem[_ST_R2_FRONT], mem[_ST_LOAD_FACTOR_FRONT])
-        return _tire_curve(stiffness, x[X_ALPHA_F], curvature, mem[_ST_FZ_FRONT])
-    stiffness = _axle_stiffness(x[X_LN_CR], x[X_LOAD_SENSITIVITY], mem[_ST_R2_REAR], mem[_ST_LOAD_FACTOR_REAR])
-    return _tire_curve(stiffness, x[X_ALPHA_R], curvature, mem[_ST_FZ_REAR])
-
-
-@njit(cache=True)
-def _axle_forces(mem, x):
-    """The tire model's front and rear axle lateral forces [N] at the state x (wheel frame)."""
-    return _axle_force(mem, x, True), _axle_force(mem, x, False)
-
-
-@njit(cache=True)
-def _lat_accel_of(params, mem, front, rear):
-    """The IMU a_y [m/s^2] the axle forces [N] (wheel frame) and this cycle's front F_x give: sum F_y / m."""
     delta = mem[_ST_DELTA]
-    return (front * math.cos(delta) + mem[_ST_FX_FRONT] * math.sin(delta) + rear) / params[P.MASS]
+    return _RowConstants(CUBIC_PEAK_SHARE / (grip * grip), mem[_ST_FZ_FRONT], mem[_ST_R2_FRONT],
+                         mem[_ST_LOAD_FACTOR_FRONT], mem[_ST_FZ_REAR], mem[_ST_R2_REAR], mem[_ST_LOAD_FACTOR_REAR],
+                         math.cos(delta), mem[_ST_FX_FRONT] * math.sin(delta), params[P.MASS])
 
 
 @njit(cache=True)
-def _transition(params, mem, x, out, u, dt):
-    """x_{k+1} = f(x_k, u_k): the discretised model (33) of the module docstring's state.
+def _step_constants(params, u, dt):
+    """_StepConstants of the midpoint inputs u = (v_x, delta, a_y, a_x, M_z, F_x,f, F_x,r) over dt [s]."""
+    vx, delta, lat_accel, long_accel, yaw_moment, fx_front, _ = u
+    # relaxation (23) with tau = sigma_y / v_x, discretised exactly (zero-order hold)
+    lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
+    return _StepConstants(vx, delta, lat_accel, long_accel, yaw_moment, math.cos(delta), fx_front * math.sin(delta),
+                          lag_gain, params[P.LF], params[P.LR], params[P.YAW_INERTIA], dt)
+
+
+@njit(cache=True)
+def _axle_force(constants, x, front):
+    """The tire model's lateral force [N] of the front (front = True) or rear axle at the state x (wheel frame);
+    constants: _RowConstants."""
+    curvature = min(x[X_CURVATURE], constants.curvature_cap)
+    if front:
+        stiffness = _axle_stiffness(x[X_LN_CF], x[X_LOAD_SENSITIVITY], constants.front_transfer2,
+                                    constants.front_load_factor)
+        return _tire_curve(stiffness, x[X_ALPHA_F], curvature, constants.front_load)
+    stiffness = _axle_stiffness(x[X_LN_CR], x[X_LOAD_SENSITIVITY], constants.rear_transfer2, constants.rear_load_factor)
+    return _tire_curve(stiffness, x[X_ALPHA_R], curvature, constants.rear_load)
+
+
+@njit(cache=True)
+def _axle_forces(constants, x):
+    """The tire model's front and rear axle lateral forces [N] at the state x (wheel frame)."""
+    return _axle_force(constants, x, True), _axle_force(constants, x, False)
+
+
+@njit(cache=True)
+def _lat_accel_of(constants, front, rear):
+    """The IMU a_y [m/s^2] the axle forces [N] (wheel frame) and this cycle's front F_x give: sum F_y / m."""
+    return (front * constants.cos_delta + constants.fx_front_sin_delta + rear) / constants.mass
+
+
+@njit(cache=True)
+def _transition(constants, step, x, out):
+    """x_{k+1} = f(x_k, u_k): the discretised model (33) of the module docstring's state (step: _StepConstants).
 
     u = (v_x, delta, a_y, a_x, M_z, F_x,f, F_x,r) at the middle of the step; beta and gamma take a midpoint (Euler on
     midpoint inputs) step. The yaw moment (2) is that of the tire model's axle forces, with hubs or without:
     the gyro then teaches the tire states through the yaw dynamics (measured on the real run: with the hub
     forces in (2) instead, beta RMSE 1.38 deg, with the model's 0.66 deg).
     """
-    vx, delta, lat_accel, long_accel, yaw_moment, fx_front, _ = u
+    vx = step.vx
+    dt = step.dt
     beta = x[X_BETA]
     yaw_rate = x[X_YAW_RATE]
-    front, rear = _axle_forces(mem, x)
-    front_body = front * math.cos(delta) + fx_front * math.sin(delta)
-    yaw_accel = (params[P.LF] * front_body - params[P.LR] * rear + yaw_moment) / params[P.YAW_INERTIA]  # (2)
+    front, rear = _axle_forces(constants, x)
+    front_body = front * step.cos_delta + step.fx_front_sin_delta
+    yaw_accel = (step.lf * front_body - step.lr * rear + step.yaw_moment) / step.yaw_inertia  # (2)
     # kinematics of (1)/(4): the IMU's a_y less the disturbance b_y (bank, roll tilt, offset)
-    lateral = lat_accel - x[X_LAT_BIAS]
-    beta_rate = lateral / vx - yaw_rate - beta * long_accel / vx
+    lateral = step.lat_accel - x[X_LAT_BIAS]
+    beta_rate = lateral / vx - yaw_rate - beta * step.long_accel / vx
     # slip angles of (6)/(7) (front axle velocity angle beta + l_f gamma / v_x), at the step's midpoint
     beta_mid = beta + 0.5 * dt * beta_rate
     yaw_mid = yaw_rate + 0.5 * dt * yaw_accel
-    alpha_front = delta - math.atan(beta_mid + params[P.LF] * yaw_mid / vx)
-    alpha_rear = -math.atan(beta_mid - params[P.LR] * yaw_mid / vx)
-    # relaxation (23) with tau = sigma_y / v_x, discretised exactly (zero-order hold)
-    lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
-    out[X_BETA] = beta + dt * (lateral / vx - yaw_mid - beta * long_accel / vx)
+    alpha_front = step.delta - math.atan(beta_mid + step.lf * yaw_mid / vx)
+    alpha_rear = -math.atan(beta_mid - step.lr * yaw_mid / vx)
+    out[X_BETA] = beta + dt * (lateral / vx - yaw_mid - beta * step.long_accel / vx)
     out[X_YAW_RATE] = yaw_rate + dt * yaw_accel
-    out[X_ALPHA_F] = x[X_ALPHA_F] + lag_gain * (alpha_front - x[X_ALPHA_F])
-    out[X_ALPHA_R] = x[X_ALPHA_R] + lag_gain * (alpha_rear - x[X_ALPHA_R])
+    out[X_ALPHA_F] = x[X_ALPHA_F] + step.lag_gain * (alpha_front - x[X_ALPHA_F])  # (23)
+    out[X_ALPHA_R] = x[X_ALPHA_R] + step.lag_gain * (alpha_rear - x[X_ALPHA_R])
     for i in range(X_LN_CF, N_X):  # random walks (30): stiffness, gyro bias, tire shape, b_y
         out[i] = x[i]
 
@@ -264,14 +295,20 @@ def _transition(params, mem, x, out, u, dt):
 @njit(cache=True)
 def _observation(params, mem, x, which):
     """One row of g(x) (32): the gyro [rad/s], an axle's tire force [N] or the IMU a_y [m/s^2]."""
+    return _row_of_g(_row_constants(params, mem), x, which)
+
+
+@njit(cache=True)
+def _row_of_g(constants, x, which):
+    """_observation with this cycle's _RowConstants."""
     if which == Y_GYRO:
         return x[X_YAW_RATE] + x[X_GYRO_BIAS]
     if which == Y_FRONT:
-        return _axle_force(mem, x, True)
+        return _axle_force(constants, x, True)
     if which == Y_REAR:
-        return _axle_force(mem, x, False)
-    front, rear = _axle_forces(mem, x)
-    return _lat_accel_of(params, mem, front, rear)
+        return _axle_force(constants, x, False)
+    front, rear = _axle_forces(constants, x)
+    return _lat_accel_of(constants, front, rear)
 
 
 @njit(cache=True)
@@ -604,14 +641,16 @@ def _time_update(params, mem, u, dt):
     minus = _work_vector(mem, _W_FM)
     cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added below (dd1.triangularise_diagonal)
     work = _work_matrix(mem, cols)
+    constants = _row_constants(params, mem)
+    step = _step_constants(params, u, dt)
     for j in range(N_X):  # (44): column j from the j-th column of S_x
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
-        _transition(params, mem, point, plus, u, dt)
+        _transition(constants, step, point, plus)
         sigma_point(x, sqrt_cov, j, -INTERVAL, point)
-        _transition(params, mem, point, minus, u, dt)
+        _transition(constants, step, point, minus)
         for i in range(N_X):
             work[i, j] = divided_difference(plus[i], minus[i])
-    _transition(params, mem, x, plus, u, dt)  # (42)
+    _transition(constants, step, x, plus)  # (42)
     for i in range(N_X):
         x[i] = plus[i]
     _triangularise_into_sqrt_cov(work, sqrt_cov)  # (43) without S_v
@@ -722,7 +761,7 @@ def _lat_accel_std(params, outputs, mem, predicted, front, rear):
 @njit(cache=True)
 def _model_utilisation(params, mem, fx_front, fx_rear):
     """Friction utilisation (25) of the tire model's axle forces with the observer's F_x [-], the larger axle."""
-    front, rear = _axle_forces(mem, _estimate(mem))
+    front, rear = _axle_forces(_row_constants(params, mem), _estimate(mem))
     return _utilisation(params, mem, front, rear, fx_front, fx_rear)
 
 
@@ -743,24 +782,25 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
     work = _work_matrix(mem, N_X + 1)
     learn_front = learn and front_source != _HELD
     learn_rear = learn and rear_source != _HELD
-    _scalar_update(params, mem, sqrt_cov, work, Y_GYRO, gyro, _observation(params, mem, x, Y_GYRO),
+    constants = _row_constants(params, mem)
+    _scalar_update(constants, mem, sqrt_cov, work, Y_GYRO, gyro, _row_of_g(constants, x, Y_GYRO),
                    params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
     nis = 0.0
     rows = 0
     if front_source == _HUBS:
-        predicted = _observation(params, mem, x, Y_FRONT)
+        predicted = _row_of_g(constants, x, Y_FRONT)
         std, inflation = _axle_force_std(params, inputs, outputs, mem, predicted,
                                          IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR,
                                          mem[_ST_FRONT_NOISE_VAR])
-        nis += _inflated_update(params, mem, sqrt_cov, work, Y_FRONT, fy_front, predicted, std, inflation,
+        nis += _inflated_update(constants, mem, sqrt_cov, work, Y_FRONT, fy_front, predicted, std, inflation,
                                 learn_front, learn_rear, dt)
         rows += 1
     if rear_source == _HUBS:
-        predicted = _observation(params, mem, x, Y_REAR)
+        predicted = _row_of_g(constants, x, Y_REAR)
         std, inflation = _axle_force_std(params, inputs, outputs, mem, predicted,
                                          IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR,
                                          mem[_ST_REAR_NOISE_VAR])
-        nis += _inflated_update(params, mem, sqrt_cov, work, Y_REAR, fy_rear, predicted, std, inflation,
+        nis += _inflated_update(constants, mem, sqrt_cov, work, Y_REAR, fy_rear, predicted, std, inflation,
                                 learn_front, learn_rear, dt)
         rows += 1
     # the IMU a_y measures the summed tire forces in every mode: beside the hubs it is a second sensor of that
@@ -768,10 +808,10 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
     # modelled and biases the row: docs/estimator-design.md, session 6), hub-free the only one; not while an
     # axle is held (its tire model is not being followed)
     if front_source != _HELD and rear_source != _HELD:
-        front, rear = _axle_forces(mem, x)
-        predicted = _lat_accel_of(params, mem, front, rear)
+        front, rear = _axle_forces(constants, x)
+        predicted = _lat_accel_of(constants, front, rear)
         std, inflation = _lat_accel_std(params, outputs, mem, predicted, front, rear)
-        nis += _inflated_update(params, mem, sqrt_cov, work, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], predicted, std,
+        nis += _inflated_update(constants, mem, sqrt_cov, work, Y_LAT_ACCEL, inputs[IN.LAT_ACCEL], predicted, std,
                                 inflation, learn_front, learn_rear, dt)
         rows += 1
     if rows > 0:
@@ -780,11 +820,11 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
 
 
 @njit(cache=True)
-def _inflated_update(params, mem, sqrt_cov, work, which, measured, predicted, std, inflation, learn_front, learn_rear,
-                     dt):
+def _inflated_update(constants, mem, sqrt_cov, work, which, measured, predicted, std, inflation, learn_front,
+                     learn_rear, dt):
     """One force / a_y row with its std x the near-limit inflation, then lambda's matching; returns its NIS."""
-    nis, excess = _scalar_update(params, mem, sqrt_cov, work, which, measured, predicted, std * inflation, learn_front,
-                                 learn_rear)
+    nis, excess = _scalar_update(constants, mem, sqrt_cov, work, which, measured, predicted, std * inflation,
+                                 learn_front, learn_rear)
     _match_limit_inflation(mem, excess, inflation, dt)
     return nis
 
@@ -802,11 +842,12 @@ def _clamp_state(params, mem):
 
 
 @njit(cache=True)
-def _scalar_update(params, mem, sqrt_cov, work, which, measured, predicted, std, update_front_stiffness,
+def _scalar_update(constants, mem, sqrt_cov, work, which, measured, predicted, std, update_front_stiffness,
                    update_rear_stiffness):
     """DD1 measurement step (46)-(50), (34), (35), (40) of one scalar row in square-root Joseph form.
 
-    predicted is the row's g(x_bar) (the caller has it already: the row's std scales with it).
+    constants: this cycle's _RowConstants; predicted is the row's g(x_bar) (the caller has it already: the row's std
+    scales with it).
 
     The stiffness (and tire-shape) rows of the gain are zeroed outside the excitation gate. Returns the
     normalised innovation squared nu^2 / P_y and the excess (nu^2 - H P H^T) / R of _match_limit_inflation [-].
@@ -822,9 +863,9 @@ def _scalar_update(params, mem, sqrt_cov, work, which, measured, predicted, std,
             syx[j] = 0.0
             continue
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
-        plus = _observation(params, mem, point, which)
+        plus = _row_of_g(constants, point, which)
         sigma_point(x, sqrt_cov, j, -INTERVAL, point)
-        syx[j] = divided_difference(plus, _observation(params, mem, point, which))
+        syx[j] = divided_difference(plus, _row_of_g(constants, point, which))
     innovation_var = std * std  # (47): P_y = S_yx S_yx^T + S_w S_w^T
     for j in range(N_X):
         innovation_var += syx[j] * syx[j]
