@@ -274,12 +274,13 @@ def test_no_row_of_g_reads_a_state_past_its_last_observed_index():
     run_filter(params, inputs, outputs, state)
     mem = robust._memory(state)
     x = robust._estimate(mem).copy()
+    constants = robust._row_constants(params, mem)
     for which in (robust.Y_GYRO, robust.Y_FRONT, robust.Y_REAR, robust.Y_LAT_ACCEL):
-        base = robust._observation(params, mem, x, which)
+        base = robust._observation(constants, x, which)
         for i in range(robust._last_observed_state(which) + 1, robust.N_X):
             moved = x.copy()
             moved[i] += 0.1 * (abs(moved[i]) + 1.0)
-            assert robust._observation(params, mem, moved, which) == base, (which, i)
+            assert robust._observation(constants, moved, which) == base, (which, i)
 
 
 def test_the_nominal_stiffness_is_the_static_load_one_a_restart_needs():

@@ -293,14 +293,9 @@ def _transition(constants, step, x, out):
 
 
 @njit(cache=True)
-def _observation(params, mem, x, which):
-    """One row of g(x) (32): the gyro [rad/s], an axle's tire force [N] or the IMU a_y [m/s^2]."""
-    return _row_of_g(_row_constants(params, mem), x, which)
-
-
-@njit(cache=True)
-def _row_of_g(constants, x, which):
-    """_observation with this cycle's _RowConstants."""
+def _observation(constants, x, which):
+    """One row of g(x) (32): the gyro [rad/s], an axle's tire force [N] or the IMU a_y [m/s^2]; constants: this
+    cycle's _RowConstants."""
     if which == Y_GYRO:
         return x[X_YAW_RATE] + x[X_GYRO_BIAS]
     if which == Y_FRONT:
@@ -783,12 +778,12 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
     learn_front = learn and front_source != _HELD
     learn_rear = learn and rear_source != _HELD
     constants = _row_constants(params, mem)
-    _scalar_update(constants, mem, sqrt_cov, work, Y_GYRO, gyro, _row_of_g(constants, x, Y_GYRO),
+    _scalar_update(constants, mem, sqrt_cov, work, Y_GYRO, gyro, _observation(constants, x, Y_GYRO),
                    params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
     nis = 0.0
     rows = 0
     if front_source == _HUBS:
-        predicted = _row_of_g(constants, x, Y_FRONT)
+        predicted = _observation(constants, x, Y_FRONT)
         std, inflation = _axle_force_std(params, inputs, outputs, mem, predicted,
                                          IN.FY_FL, IN.FY_FR, IN.FZ_FL, IN.FZ_FR, OUT.FX_FL, OUT.FX_FR,
                                          mem[_ST_FRONT_NOISE_VAR])
@@ -796,7 +791,7 @@ def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_s
                                 learn_front, learn_rear, dt)
         rows += 1
     if rear_source == _HUBS:
-        predicted = _row_of_g(constants, x, Y_REAR)
+        predicted = _observation(constants, x, Y_REAR)
         std, inflation = _axle_force_std(params, inputs, outputs, mem, predicted,
                                          IN.FY_RL, IN.FY_RR, IN.FZ_RL, IN.FZ_RR, OUT.FX_RL, OUT.FX_RR,
                                          mem[_ST_REAR_NOISE_VAR])
@@ -863,9 +858,9 @@ def _scalar_update(constants, mem, sqrt_cov, work, which, measured, predicted, s
             syx[j] = 0.0
             continue
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
-        plus = _row_of_g(constants, point, which)
+        plus = _observation(constants, point, which)
         sigma_point(x, sqrt_cov, j, -INTERVAL, point)
-        syx[j] = divided_difference(plus, _row_of_g(constants, point, which))
+        syx[j] = divided_difference(plus, _observation(constants, point, which))
     innovation_var = std * std  # (47): P_y = S_yx S_yx^T + S_w S_w^T
     for j in range(N_X):
         innovation_var += syx[j] * syx[j]
