@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import functools
 import logging
 import math
 import os
@@ -225,9 +226,11 @@ class CanLink:
     ``native`` is True on SocketCAN, where ``drain_frames(sink, limit)`` hands batches of parsed arrays to
     ``sink(t, ids, dlcs, flags, data, n)``; elsewhere ``drain(sink, limit)`` hands every queued message to
     ``sink(t, message)``. ``send(frames)`` writes (frame_id, data) pairs; ``faults`` counts interface faults (each
-    reported once to the caller through ``take_new_faults``). ``monitor_ids`` pass the filters beside the
-    input IDs (the outputs, so that a frame another sender puts on one is seen). ``open_socket(channel,
-    can_ids)`` opens the native link's bound socket (``open_raw_can``; tests give a loopback stand-in).
+    reported once to the caller through ``take_new_faults``; ``new_faults`` is their count until then and
+    ``is_up`` whether the socket or bus is open: plain attributes, read every cycle). ``monitor_ids`` pass the
+    filters beside the input IDs (the outputs, so that a frame another sender puts on one is seen).
+    ``open_socket(channel, can_ids)`` opens the native link's bound socket (``open_raw_can``; tests give a
+    loopback stand-in).
     """
 
     def __init__(self, interface: str, channel: str, input_ids: Sequence[int], *, bitrate: int | None = None,
@@ -260,20 +263,19 @@ class CanLink:
         # bytearray payload costs that deepcopy ~4.5 us more per frame; the receiver still gets a bytearray, as
         # can.Message makes one), a bytearray (can.Message's type) elsewhere: gs_usb, for one, extends it
         self._payload_copy = bytes if interface == "virtual" else bytearray
+        self._planned_frames: Sequence[tuple[int, bytes]] | None = None  # the frames sent last, if a tuple,
+        self._send_plan: tuple = ()  # and their _plan_sends
         self._retry_at = 0.0
         self._opened_at = -math.inf
         self._drained_at = -math.inf
         self.faults = 0
-        self._new_faults = 0
+        self.new_faults = 0  # faults not yet taken by take_new_faults
+        self.is_up = False  # a socket or bus is open (set by open, cleared by close)
         self.send_drops = 0
         self.rx_drops = 0  # frames the kernel dropped from a full receive queue (SocketCAN, SO_RXQ_OVFL)
         self._rx_drops_base = 0
         self.down_reason: str | None = "not opened yet"  # why the link is not open (None while it is)
         self._last_reason: str | None = None
-
-    @property
-    def is_up(self) -> bool:
-        return self._bus is not None or self._sock is not None
 
     def open(self, *, required: bool = False) -> bool:
         """Open the link; with required=True a failure raises BusError, else it is retried later."""
@@ -293,6 +295,7 @@ class CanLink:
             self._schedule_retry(reason)
             return False
         self.down_reason = None
+        self.is_up = True
         self._opened_at = self._clock()
         self._rx_drops_base = self.rx_drops  # a new socket counts its drops from 0
         log.info("CAN %s:%s open, filters for %d IDs", self.interface, self.channel, len(self.passed_ids))
@@ -450,7 +453,7 @@ class CanLink:
         kernel's errno (python-can's own send reports it as the text "Transmit buffer full", without errno).
         """
         sock, bus = self._sock, self._bus
-        if sock is None and bus is None:  # down (not is_up: the property costs a call per cycle)
+        if sock is None and bus is None:  # down
             return False
         try:
             if sock is not None:
@@ -469,14 +472,36 @@ class CanLink:
         return True
 
     def _send_python_can(self, bus: can.BusABC, frames: Sequence[tuple[int, bytes]]) -> None:
-        messages, send, payload = self._messages, bus.send, self._payload_copy
-        for frame_id, data in frames:
-            try:
-                message = messages[frame_id]
-            except KeyError:
-                message = messages[frame_id] = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
-            message.data = payload(data)  # a copy: the caller may rewrite data (Estimator.out_frames)
+        plan = self._send_plan
+        if frames is not self._planned_frames:
+            plan = self._plan_sends(frames)
+            if type(frames) is tuple:  # an immutable sequence (Estimator.out_frames): the same plan every cycle
+                self._planned_frames, self._send_plan = frames, plan
+        send = bus.send
+        for message, copy in plan:
+            message.data = copy()  # a copy: the caller may rewrite data (Estimator.out_frames)
             send(message, 0.0)
+
+    def _plan_sends(self, frames: Sequence[tuple[int, bytes]]) -> tuple[tuple[can.Message, Callable[[], bytes]], ...]:
+        """(the reused Message of its ID, a zero-argument copy of its payload) for each frame."""
+        plan = []
+        for frame_id, data in frames:
+            message = self._messages.get(frame_id)
+            if message is None:
+                message = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
+                self._messages[frame_id] = message
+            plan.append((message, self._payload_copier(data)))
+        return tuple(plan)
+
+    def _payload_copier(self, data) -> Callable[[], bytes]:
+        """A zero-argument copy of data: bytes on the virtual bus, through a memoryview (``tobytes``: ~70 ns, where
+        ``bytes(bytearray)`` parses its arguments and looks up ``__bytes__``: ~260), else a bytearray."""
+        if self._payload_copy is bytes:
+            try:
+                return memoryview(data).tobytes
+            except TypeError:  # not a buffer (a list of ints): bytes() takes it as before
+                pass
+        return functools.partial(self._payload_copy, data)
 
     def _note_rx_drops(self, drops: int) -> None:
         total = self._rx_drops_base + drops
@@ -489,7 +514,7 @@ class CanLink:
 
     def take_new_faults(self) -> int:
         """Faults since the last call (the caller flags them in the status)."""
-        new, self._new_faults = self._new_faults, 0
+        new, self.new_faults = self.new_faults, 0
         return new
 
     def close(self) -> None:
@@ -502,10 +527,11 @@ class CanLink:
             except (can.CanError, OSError) as exc:
                 log.debug("shutdown of %s:%s: %s", self.interface, self.channel, exc)
             self._bus = None
+        self.is_up = False
 
     def _fault(self, what: str, exc: Exception) -> None:
         self.faults += 1
-        self._new_faults += 1
+        self.new_faults += 1
         self.close()
         if self._clock() - self._opened_at > HEALTHY_S:  # it had worked for a while: retry quickly
             self._backoff = self._backoff_min

@@ -357,6 +357,7 @@ class Estimator:
         self._masks = self._live.masks
         self._last_valid = self._live.last_valid
         self._prior: tuple[float, float, float, float] | None = None
+        self._bus_fault_set = False  # counters[BUS_FAULT] != 0 (only note_link_* set it, only status_sent clears it)
         self._check_kernel_boundary()
         # a call unboxes every array argument (~36 here: 2.0 us hot, ~6 us more than one typed List after a
         # 10 ms sleep, measured in the 100 Hz loop): the arrays never change, so they are handed over once, held
@@ -524,15 +525,18 @@ class Estimator:
         """The interface went down or away: counted as a bus error, BUS_FAULT until a status frame went out."""
         self._counters[CNT.LINK_ERRORS] += 1
         self._counters[CNT.BUS_FAULT] = 1
+        self._bus_fault_set = True
 
     def note_link_down(self) -> None:
         """The interface is still down: BUS_FAULT stays set."""
         self._counters[CNT.BUS_FAULT] = 1
+        self._bus_fault_set = True
 
     def status_sent(self) -> None:
         """The last EST_STATUS frame reached the bus: the BUS_FAULT it carried has been reported."""
-        if self._sources[_BUS_FAULT_SOURCE]:
+        if self._bus_fault_set and self._sources[_BUS_FAULT_SOURCE]:  # the flag first: no numpy read per cycle
             self._counters[_BUS_FAULT] = 0
+            self._bus_fault_set = False
 
     @property
     def status(self) -> dict[str, int]:

@@ -171,10 +171,11 @@ class Daemon:
     def cycle(self, now: float) -> None:
         """One full cycle at now [s]: reconnect if due, drain the bus, step, send the EST_* frames."""
         estimator, link = self.estimator, self.link
-        try:
-            link.poll()
-        except Exception:  # noqa: BLE001 - a driver raising something unexpected on open must not stop the loop
-            self._failed(f"reopening the interface in cycle {self.cycles}", None)
+        if not link.is_up:  # poll() reopens a link that is down once its backoff has elapsed
+            try:
+                link.poll()
+            except Exception:  # noqa: BLE001 - a driver raising something unexpected on open must not stop the loop
+                self._failed(f"reopening the interface in cycle {self.cycles}", None)
         try:
             if link.native:  # parsed arrays, one batch at a time, no Message per frame
                 link.drain_frames(estimator.queue_frames, QUEUE_CAPACITY)
@@ -193,6 +194,12 @@ class Daemon:
                 self.bus_cycles += 1  # a full cycle whose frames reached the open bus
         except Exception:  # noqa: BLE001 - a driver raising something unexpected must not stop the loop
             self._failed(f"send in cycle {self.cycles - 1}", None)
+        if link.new_faults or not link.is_up:  # plain attributes: nothing to note on a healthy link
+            self._note_link_faults()
+
+    def _note_link_faults(self) -> None:
+        """BUS_FAULT and the bus errors of the link's new faults, BUS_FAULT while it is down."""
+        estimator, link = self.estimator, self.link
         try:
             for _ in range(link.take_new_faults()):
                 estimator.note_link_error()
