@@ -122,6 +122,34 @@ def test_a_payload_may_be_rewritten_after_the_send():
         receiver.shutdown()
 
 
+def test_a_tuple_of_frames_sent_again_goes_out_as_it_is_now_and_a_list_may_change_between_sends():
+    """Estimator.out_frames is one tuple sent every cycle, its bytearrays rewritten in place: every send carries
+    the payloads as they are then; a list of frames may be changed in place between two sends."""
+    channel = f"python-can-send-{next(_channels)}"
+    receiver = can.Bus(interface="virtual", channel=channel)
+    link = CanLink("virtual", channel, CODEC.input_ids)
+    link.open(required=True)
+    try:
+        payloads = (bytearray(b"\x01" * 8), bytearray(b"\x02" * 8))
+        frames = ((0x300, payloads[0]), (0x301, payloads[1]))
+        sent = []
+        for k in range(3):
+            payloads[0][0], payloads[1][7] = k, 10 + k
+            assert link.send(frames)
+            sent += [(0x300, bytes(payloads[0])), (0x301, bytes(payloads[1]))]
+        changing = [(0x302, bytes(8))]
+        assert link.send(changing)
+        changing[0] = (0x303, [1, 2, 3])  # any payload can.Message takes: a list of ints too
+        assert link.send(changing)
+        assert link.send(frames)
+        sent += [(0x302, bytes(8)), (0x303, bytes([1, 2, 3])), (0x300, bytes(payloads[0])),
+                 (0x301, bytes(payloads[1]))]
+        assert [(m.arbitration_id, bytes(m.data)) for m in iter(lambda: receiver.recv(0.0), None)] == sent
+    finally:
+        link.close()
+        receiver.shutdown()
+
+
 class _PaddingBus:
     """A stand-in for python-can's gs_usb bus, whose send pads msg.data in place (msg.data.extend) before packing."""
 
@@ -140,6 +168,8 @@ def test_other_interfaces_get_bytearray_payloads_they_may_change_in_place():
     bus = _PaddingBus()
     payload = bytearray(b"\x05" * 6)
     link._send_python_can(bus, [(0x300, payload), (0x301, bytes(3))])
-    link._send_python_can(bus, [(0x300, payload), (0x301, bytes(3))])
-    assert bus.sent == [(0x300, b"\x05" * 6 + bytes(2)), (0x301, bytes(8))] * 2
+    frames = ((0x300, payload), (0x301, bytes(3)))  # a tuple: the plan kept for the next send
+    link._send_python_can(bus, frames)
+    link._send_python_can(bus, frames)
+    assert bus.sent == [(0x300, b"\x05" * 6 + bytes(2)), (0x301, bytes(8))] * 3
     assert payload == bytearray(b"\x05" * 6)  # the caller's payload is never the one padded

@@ -121,6 +121,25 @@ def test_status_frame_carries_the_mode(mode):
     assert decode_output(*frames[2])["MODE"] == int(mode)
 
 
+def test_bus_fault_stands_until_a_status_frame_carrying_it_was_sent():
+    """note_link_error / note_link_down set BUS_FAULT; status_sent clears it only once the last EST_STATUS sent
+    carried it (a fault noted after the cycle waits for the next frame)."""
+    estimator = Estimator(config.default())
+    estimator.run_cycle(0.0)
+    estimator.status_sent()
+    assert not estimator.status["bus_fault"]
+    for k, note in enumerate((estimator.note_link_error, estimator.note_link_down)):
+        note()
+        estimator.status_sent()  # the frame sent before the fault did not carry it
+        assert estimator.status["bus_fault"]
+        frames = estimator.run_cycle(0.01 * (2 * k + 1))
+        assert decode_output(*frames[2])["BUS_FAULT"] == 1
+        estimator.status_sent()
+        assert not estimator.status["bus_fault"]
+        assert decode_output(*estimator.run_cycle(0.01 * (2 * k + 2))[2])["BUS_FAULT"] == 0
+    assert estimator.status["link_errors"] == 1
+
+
 def test_run_log_is_the_same_code_path_as_run_cycle():
     kit = InputFrames()
     log = []
