@@ -151,7 +151,7 @@ def _lower_triangle_into_sqrt_cov(work, sqrt_cov):
             sqrt_cov[i, j] = work[i, j] if j <= i else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _axle_stiffness(log_stiffness, load_sensitivity, load_transfer2, load_factor):
     """Mean per-tire stiffness of an axle [N/rad] at its current load and left/right load split.
 
@@ -162,7 +162,7 @@ def _axle_stiffness(log_stiffness, load_sensitivity, load_transfer2, load_factor
     return math.exp(log_stiffness) * load_factor * (1.0 - load_sensitivity * load_transfer2)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _magic_angle(x):
     """The magic formula's angle B atan(z - E (z - atan z)), z = x / B, at x = 2 C alpha / F_peak >= 0 [rad];
     F / F_peak is its sine (slope 1 at 0)."""
@@ -185,7 +185,7 @@ def _magic_peak_x():
 TIRE_SHAPE_PEAK_X = _magic_peak_x()
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _tire_curve(stiffness, slip, curvature, axle_load):
     """Axle lateral force [N]: the linear (6)/(7), 2 C alpha, saturating on the magic formula's shape.
 
@@ -235,7 +235,7 @@ def _step_constants(params, u, dt):
                           lag_gain, params[P.LF], params[P.LR], params[P.YAW_INERTIA], dt)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _axle_force(constants, x, front):
     """The tire model's lateral force [N] of the front (front = True) or rear axle at the state x (wheel frame);
     constants: _RowConstants."""
@@ -248,13 +248,13 @@ def _axle_force(constants, x, front):
     return _tire_curve(stiffness, x[X_ALPHA_R], curvature, constants.rear_load)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _axle_forces(constants, x):
     """The tire model's front and rear axle lateral forces [N] at the state x (wheel frame)."""
     return _axle_force(constants, x, True), _axle_force(constants, x, False)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _lat_accel_of(constants, front, rear):
     """The IMU a_y [m/s^2] the axle forces [N] (wheel frame) and this cycle's front F_x give: sum F_y / m."""
     return (front * constants.cos_delta + constants.fx_front_sin_delta + rear) / constants.mass
