@@ -6,16 +6,22 @@ The corpus: CORPUS_LOGS drives recorded with firmware_sim (what ``firmware-sim r
 truth CSVs beside every third), over varied scenarios, speeds, seeds, both cars, with ECU faults in some.
 
 One embedded cluster (``fleet.local_cluster``: 2 worker processes x 1 thread, no dashboard) serves both
-measurements: the 1-worker run submits every log to its first worker only (``workers=[address]``), the
+measurements: the 1-worker run submits every log to one of them only (``workers=[address]``), the
 2-worker run to both, so no idle second cluster costs the client CPU and both runs share one client and one
 scheduler. Its workers are warmed (``fleet.warm_workers``: imports and cached kernels) before anything is timed;
-the warm-up is reported apart. Then REPEATS interleaved rounds (the machine is shared: neighbours in time see
-the same load), each round timing, on the same logs: ``replay()`` in this process without and with its
-``--output`` log, the fleet's own per-log work (``complete_rows`` + ``process_log``) in this process, and
-``run_fleet`` with ``force`` on 1 and on 2 workers (order reversed every other round). Every ratio is taken
-inside one round and the figure is the median over the rounds. Like with like, per log, both sides read the log,
-run the same jitted pass and compute the truth metrics where a truth file is beside the log; what differs is
-stated per figure.
+the warm-up is reported apart. Then 7 interleaved rounds (2 with quick) (the machine is shared: neighbours in time
+see the same load), each timing, on the same logs, every arm once (``ARMS``, reversed every other round):
+``replay()`` in this process without and with its ``--output`` log, ``run_fleet`` with ``force`` on 1 and on 2
+workers, the fleet's own per-log work (``complete_rows`` + ``process_log``) in this process, and ``replay()`` as
+one Dask task in the 1-worker run's worker. ``replay()`` and the 1-worker run are neighbours in both orders, as are
+the 1- and the 2-worker runs, and the 1-worker arms take the two workers in turn. Every ratio is taken inside one
+round; the figure is the median over the rounds, and the main ratios' range over the rounds is reported beside it
+(``<figure>_min``, ``<figure>_max``). Like with like, per log, every side reads the log, runs the same jitted pass
+and computes the truth metrics where a truth file is beside the log, timed as wall per log of the whole arm; what
+differs is stated per figure. The fleet's overhead against this process's ``replay()`` is, in each round, the
+product of two factors reported apart: the fleet against ``replay()`` in the same worker process (what the fleet
+path adds) and that worker's ``replay()`` against this process's (the same code in another process: the between-
+process spread of a shared machine, which no fleet code changes).
 The threads question is measured last, on its own cluster (1 worker process with 2 threads), so that no other
 cluster is alive meanwhile: the same worker runs the logs one at a time (each task holds both of its 2
 ``slot`` resources) and two at a time (one slot each).
@@ -30,7 +36,12 @@ cluster is alive meanwhile: the same worker runs the logs one at a time (each ta
   fleet_overhead_pct                           (fleet_s_per_log_1w - its writes: the Parquet write + fsync
                                                measured in the worker, the logs/ folder's fsync in this process)
                                                / fleet_replay_s_per_log - 1, in %: writes excluded on both sides
-                                               (goal <= 10)
+                                               (goal <= 10); _min, _max: its range over the rounds
+  fleet_overhead_vs_worker_replay_pct          the same against replay() run in the 1-worker run's worker
+                                               (one Dask task): the fleet path against replay in one process,
+                                               both in the worker process
+  fleet_worker_replay_over_replay              that worker's replay() / this process's replay(), wall
+  fleet_worker_replay_s_per_log                replay() in the worker, per log
   fleet_dir_fsync_ms_per_log                   the logs/ folder's fsync (once per run), per log
   fleet_overhead_with_writes_pct               fleet_s_per_log_1w / replay(log, output=..., truth=...) - 1:
                                                each side writes its EST_* output (Parquet + fsync / candump)
@@ -179,20 +190,33 @@ def _phases() -> tuple[str, ...]:
     return (*fleet.PHASES, "estimate_s")
 
 
-def _round(k: int, corpus, logs, truths, jobs, cfg, tmp: Path, client, shapes, results, note, samples) -> None:
-    """One interleaved round: replay() without and with its output, the fleet's own work in this process, then
-    run_fleet on 1 and on 2 workers (order reversed every other round); its figures noted."""
-    from estimator import fleet
+def _replays(logs, truths, cfg, output: Path | None = None) -> None:
+    """``replay()`` of every log, with its truth where there is one, writing its candump output or none."""
     from estimator.replay import replay
 
-    n = len(logs)
+    for path in logs:
+        replay(path, cfg, output=output, truth=truths[path], progress=False)
+
+
+def _timed_in_worker(logs, truths, cfg) -> float:
+    """(In a worker, as one Dask task) wall [s] of :func:`_replays` of every log, no output written."""
+    return _timed(lambda: _replays(logs, truths, cfg))[0]
+
+
+ARMS = ("replay", "fleet_1w", "fleet_2w", "replay_out", "in_process", "worker_replay")  # a round's order
+
+
+def _round(k: int, corpus, logs, truths, jobs, cfg, tmp: Path, client, addresses, results, note, samples) -> None:
+    """One interleaved round: every arm of :data:`ARMS` once, in that order on even rounds and reversed on odd
+    ones, so that the two sides of each ratio (``replay()`` and the fleet on 1 worker; 1 and 2 workers) run next
+    to each other in both orders. The 1-worker arms take the cluster's workers in turn, round by round."""
+    from estimator import fleet
+
+    n, worker = len(logs), addresses[k % len(addresses)]
+    shapes = {"1w": {"workers": [worker]}, "2w": {}}
     wall, cpu = {}, {}
-    wall["replay"], cpu["replay"] = _timed(
-        lambda: [replay(p, cfg, truth=truths[p], progress=False) for p in logs])
-    wall["replay_out"], _ = _timed(lambda: [replay(p, cfg, output=tmp / "replay-out.log",
-                                                   truth=truths[p], progress=False) for p in logs])
-    wall["in_process"], cpu["in_process"] = _timed(lambda: _in_process(jobs, tmp / "in-process"))
-    for shape in (("1w", "2w") if k % 2 == 0 else ("2w", "1w")):
+
+    def fleet_run(shape: str) -> None:
         client_cpu, workers_cpu = _cpu_s(), _workers_cpu_s(client)
         result = fleet.run_fleet(corpus, tmp / f"out-{shape}", config=cfg, client=client, plots=False,
                                  force=True, report=None, submit=shapes[shape])
@@ -200,30 +224,57 @@ def _round(k: int, corpus, logs, truths, jobs, cfg, tmp: Path, client, shapes, r
         note(f"client_cpu_{shape}", (_cpu_s() - client_cpu) / n)
         note(f"worker_cpu_{shape}", workers_cpu / n)
         results[shape].append(result)
+
+    arms = {
+        "replay": lambda: _timed(lambda: _replays(logs, truths, cfg)),
+        "replay_out": lambda: _timed(lambda: _replays(logs, truths, cfg, tmp / "replay-out.log")),
+        "in_process": lambda: _timed(lambda: _in_process(jobs, tmp / "in-process")),
+        "fleet_1w": lambda: fleet_run("1w"), "fleet_2w": lambda: fleet_run("2w"),
+        "worker_replay": lambda: (client.submit(_timed_in_worker, logs, truths, cfg, workers=[worker],
+                                                pure=False).result(), None),
+    }
+    for arm in (ARMS if k % 2 == 0 else ARMS[::-1]):
+        measured = arms[arm]()
+        if measured is not None:
+            wall[arm], cpu[arm] = measured
+    _note_round(n, wall, cpu, results, note, samples)
+
+
+def _note_round(n: int, wall, cpu, results, note, samples) -> None:
+    """One round's figures: each ratio from this round's arms (writes excluded, with writes, Dask, CPU)."""
     one, two = results["1w"][-1], results["2w"][-1]
     processing = one.wall_s - one.summary_s
     ok = [r for r in one.rows if r["status"] == "ok"]
     writes = sum(r["parquet_s"] + r["fsync_s"] for r in ok) + one.fsync_s
     note("2w_over_1w", one.logs_s / two.logs_s)
     note("overhead", 100.0 * ((processing - writes) / wall["replay"] - 1.0))
+    note("overhead_vs_worker_replay", 100.0 * ((processing - writes) / wall["worker_replay"] - 1.0))
+    note("worker_replay_over_replay", wall["worker_replay"] / wall["replay"])
     note("overhead_with_writes", 100.0 * (processing / wall["replay_out"] - 1.0))
     note("dask_overhead", 100.0 * (processing / wall["in_process"] - 1.0))
     note("cpu_overhead", 100.0 * ((samples["client_cpu_1w"][-1] + samples["worker_cpu_1w"][-1]) * n
                                   / cpu["in_process"] - 1.0))
     note("replay_s_per_log", wall["replay"] / n)
+    note("worker_replay_s_per_log", wall["worker_replay"] / n)
     note("replay_cpu", cpu["replay"] / n)
     note("process_log_cpu", cpu["in_process"] / n)
     note("s_per_log_1w", processing / n)
     note("2w_cpu_bound", min(2.0, 2.0 * samples["worker_cpu_1w"][-1] / (samples["client_cpu_2w"][-1]
                                                                       + samples["worker_cpu_2w"][-1])))
-    for shape in shapes:
-        note(f"logs_s_{shape}", results[shape][-1].logs_s)
-        rows = [r for r in results[shape][-1].rows if r["status"] == "ok"]
+    for shape, runs in results.items():
+        note(f"logs_s_{shape}", runs[-1].logs_s)
+        rows = [r for r in runs[-1].rows if r["status"] == "ok"]
         note(f"task_cpu_{shape}", sum(r["cpu_s"] for r in rows) / n)
     for phase in _phases():
         note(phase, sum(r[phase] for r in ok) / n)
     note("dask", (one.logs_s - sum(r["wall_s"] for r in one.rows)) / n)
     note("dir_fsync", one.fsync_s / n)
+
+
+SPREAD = {"overhead": "fleet_overhead_pct", "overhead_with_writes": "fleet_overhead_with_writes_pct",
+          "overhead_vs_worker_replay": "fleet_overhead_vs_worker_replay_pct",
+          "worker_replay_over_replay": "fleet_worker_replay_over_replay", "2w_over_1w": "fleet_2w_over_1w"}
+# ^ per-round figures whose range over the rounds is reported beside their median (<figure>_min, <figure>_max)
 
 
 def _figures(samples, results, warmups, loads, n: int, rounds: int) -> dict[str, float]:
@@ -244,6 +295,9 @@ def _figures(samples, results, warmups, loads, n: int, rounds: int) -> dict[str,
         "fleet_replay_s_per_log": med["replay_s_per_log"], "fleet_s_per_log_1w": med["s_per_log_1w"],
         "fleet_overhead_pct": med["overhead"], "fleet_overhead_with_writes_pct": med["overhead_with_writes"],
         "fleet_dask_overhead_pct": med["dask_overhead"], "fleet_cpu_overhead_pct": med["cpu_overhead"],
+        "fleet_overhead_vs_worker_replay_pct": med["overhead_vs_worker_replay"],
+        "fleet_worker_replay_over_replay": med["worker_replay_over_replay"],
+        "fleet_worker_replay_s_per_log": med["worker_replay_s_per_log"],
         "fleet_replay_cpu_ms_per_log": 1000.0 * med["replay_cpu"],
         "fleet_process_log_cpu_ms_per_log": 1000.0 * med["process_log_cpu"],
         "fleet_worker_warmup_s": statistics.median(w["ready_s"] for w in warmups),
@@ -255,6 +309,8 @@ def _figures(samples, results, warmups, loads, n: int, rounds: int) -> dict[str,
     })
     for phase in _phases():
         figures[f"fleet_{phase.removesuffix('_s')}_ms_per_log"] = 1000.0 * med[phase]
+    for key, figure in SPREAD.items():
+        figures[f"{figure}_min"], figures[f"{figure}_max"] = min(samples[key]), max(samples[key])
     return figures
 
 
@@ -275,7 +331,7 @@ def run(quick: bool = False) -> dict[str, float]:
     fleet.quiet_dask()
     cfg = config.default()
     fleet.warm_kernels(cfg)
-    rounds = 2 if quick else 5
+    rounds = 2 if quick else 7
     with tempfile.TemporaryDirectory(prefix="fleet-bench-") as tmp:
         tmp = Path(tmp)
         logs = make_corpus(tmp / "corpus", QUICK_LOGS if quick else CORPUS_LOGS)
@@ -291,17 +347,16 @@ def run(quick: bool = False) -> dict[str, float]:
         cluster, client, warmups = _cluster(2, 1)
         try:
             addresses = sorted(client.scheduler_info()["workers"])
-            shapes = {"1w": {"workers": addresses[:1]}, "2w": {}}
             first = fleet.run_fleet(corpus, tmp / "out-first", config=cfg, client=client, plots=False, report=None,
-                                    submit=shapes["1w"])
+                                    submit={"workers": addresses[:1]})
             idle = (_cpu_s(), _workers_cpu_s(client), time.perf_counter())
             time.sleep(1.0 if quick else 5.0)
             idle_cpu_ms_per_s = 1000.0 * (
                 _cpu_s() - idle[0] + _workers_cpu_s(client) - idle[1]) / (time.perf_counter() - idle[2])
-            results: dict[str, list] = {shape: [] for shape in shapes}
+            results: dict[str, list] = {"1w": [], "2w": []}
             for k in range(rounds):
                 loads.append(os.getloadavg()[0])
-                _round(k, corpus, logs, truths, jobs, cfg, tmp, client, shapes, results, note, samples)
+                _round(k, corpus, logs, truths, jobs, cfg, tmp, client, addresses, results, note, samples)
                 loads.append(os.getloadavg()[0])
         finally:
             client.close()
