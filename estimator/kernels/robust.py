@@ -572,10 +572,11 @@ def robust_update(params, inputs, state, outputs):
         _track_sensor_noises(mem, lat_accel, fy_front, fy_rear, front_source, rear_source, dt)
         _track_grip(params, mem, lat_accel, inputs[IN.LONG_ACCEL], dt)
         mid = _midpoint_inputs(mem, inputs, outputs, vx, delta, lat_accel, yaw_moment, fx_front)
-        _time_update(params, mem, mid, dt)
+        constants = _row_constants(params, mem)  # this cycle's, for every evaluation of f and g below
+        _time_update(params, mem, constants, mid, dt)
         mem[_ST_SINCE_EXCITATION] = 0.0 if excited else mem[_ST_SINCE_EXCITATION] + dt
         learn = excited and _in_transient(params, x, mid[2], vx)
-        _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_source, rear_source,
+        _measurements(params, inputs, outputs, mem, constants, gyro, fy_front, fy_rear, front_source, rear_source,
                       learn, dt)
     else:
         x[X_YAW_RATE] = gyro - x[X_GYRO_BIAS]
@@ -627,8 +628,9 @@ def _lat_accel_noise(params, mem):
 
 
 @njit(cache=True)
-def _time_update(params, mem, u, dt):
-    """DD1 a priori step (42)-(45): x_bar = f(x_hat, u), S_bar = tria([S_xx_hat, S_v])."""
+def _time_update(params, mem, constants, u, dt):
+    """DD1 a priori step (42)-(45): x_bar = f(x_hat, u), S_bar = tria([S_xx_hat, S_v]); constants: this cycle's
+    _RowConstants."""
     x = _estimate(mem)
     sqrt_cov = _sqrt_cov(mem)
     point = _work_vector(mem, _W_XP)
@@ -636,7 +638,6 @@ def _time_update(params, mem, u, dt):
     minus = _work_vector(mem, _W_FM)
     cols = N_X  # S_xx_hat is N_X x N_X; the diagonal S_v is added below (dd1.triangularise_diagonal)
     work = _work_matrix(mem, cols)
-    constants = _row_constants(params, mem)
     step = _step_constants(params, u, dt)
     for j in range(N_X):  # (44): column j from the j-th column of S_x
         sigma_point(x, sqrt_cov, j, INTERVAL, point)
@@ -649,11 +650,11 @@ def _time_update(params, mem, u, dt):
     for i in range(N_X):
         x[i] = plus[i]
     _triangularise_into_sqrt_cov(work, sqrt_cov)  # (43) without S_v
-    _add_process_noises(params, mem, sqrt_cov, u, dt)
+    _add_process_noises(params, mem, constants, sqrt_cov, u, dt)
 
 
 @njit(cache=True)
-def _add_process_noises(params, mem, sqrt_cov, u, dt):
+def _add_process_noises(params, mem, constants, sqrt_cov, u, dt):
     """(45): additive process noise, S_v diagonal.
 
     beta: its model-error density, scaled by the NIS (an inconsistent filter trusts its model less), plus the
@@ -666,8 +667,8 @@ def _add_process_noises(params, mem, sqrt_cov, u, dt):
     beta_rate_noise = _lat_accel_noise(params, mem) / vx  # the IMU a_y integrated by (1)
     beta_std = math.sqrt(params[P.ROBUST_Q_BETA] ** 2 * dt * _nis_scale(params, mem) + (dt * beta_rate_noise) ** 2)
     # the tire model's yaw moment is as good as the model: worse near the friction limit (25)
-    yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt * _utilisation_inflation(params, mem, _model_utilisation(params, mem,
-                                                                                                      u[5], u[6]))
+    utilisation = _model_utilisation(params, mem, constants, u[5], u[6])
+    yaw_std = params[P.DD1_Q_YAW_RATE] * sqrt_dt * _utilisation_inflation(params, mem, utilisation)
     lag_gain = 1.0 - math.exp(-dt * vx / params[P.RELAXATION_LENGTH])
     stiffness_walk = params[P.ROBUST_Q_STIFFNESS_REL] * sqrt_dt
     stiffness_cap2 = params[P.ROBUST_P0_STIFFNESS_REL] ** 2
@@ -754,9 +755,9 @@ def _lat_accel_std(params, outputs, mem, predicted, front, rear):
 
 
 @njit(cache=True)
-def _model_utilisation(params, mem, fx_front, fx_rear):
+def _model_utilisation(params, mem, constants, fx_front, fx_rear):
     """Friction utilisation (25) of the tire model's axle forces with the observer's F_x [-], the larger axle."""
-    front, rear = _axle_forces(_row_constants(params, mem), _estimate(mem))
+    front, rear = _axle_forces(constants, _estimate(mem))
     return _utilisation(params, mem, front, rear, fx_front, fx_rear)
 
 
@@ -770,14 +771,14 @@ def _utilisation(params, mem, front, rear, fx_front, fx_rear):
 
 
 @njit(cache=True)
-def _measurements(params, inputs, outputs, mem, gyro, fy_front, fy_rear, front_source, rear_source, learn, dt):
-    """The scalar updates of this cycle; the windowed NIS of the force and a_y rows."""
+def _measurements(params, inputs, outputs, mem, constants, gyro, fy_front, fy_rear, front_source, rear_source, learn,
+                  dt):
+    """The scalar updates of this cycle (constants: its _RowConstants); the windowed NIS of the force and a_y rows."""
     x = _estimate(mem)
     sqrt_cov = _sqrt_cov(mem)
     work = _work_matrix(mem, N_X + 1)
     learn_front = learn and front_source != _HELD
     learn_rear = learn and rear_source != _HELD
-    constants = _row_constants(params, mem)
     _scalar_update(constants, mem, sqrt_cov, work, Y_GYRO, gyro, _observation(constants, x, Y_GYRO),
                    params[P.DD1_R_YAW_RATE], learn_front, learn_rear)
     nis = 0.0
