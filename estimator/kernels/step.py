@@ -459,7 +459,7 @@ def _step(params, inputs, state, outputs):
         _robust_filter(params, inputs, state, outputs, held, speed_measured)
     else:
         _paper_filters(params, inputs, state, outputs, dt, usable)
-    _publish(params, state, outputs, held, mode == _ROBUST and speed_measured, dt)
+    _publish(params, state, outputs, held, speed_measured, dt)
 
 
 @njit(cache=True)
@@ -485,18 +485,19 @@ def _robust_filter(params, inputs, state, outputs, held, speed_measured):
 
 
 @njit(cache=True)
-def _publish(params, state, outputs, held, robust_measured, dt):
-    """Every mode's published outputs from the filters' (robust_measured: the robust filter ran on a measured
-    v_x): stiffness within its clamps, (51) on beta, never NaN, CONVERGED; then held for the next cycle."""
+def _publish(params, state, outputs, held, speed_measured, dt):
+    """Every mode's published outputs from the filters' (speed_measured: v_x is measured this cycle): stiffness
+    within its clamps, (51) on beta, never NaN, CONVERGED; then held for the next cycle."""
+    robust = int(params[P.MODE]) == _ROBUST
     for slot in (OUT.CF, OUT.CR):
         outputs[slot] = within_stiffness_clamps(params, outputs[slot])
-    if int(params[P.MODE]) != _ROBUST:  # the paper's filters have no load model: their stiffness is the nominal one
+    if not robust:  # the paper's filters have no load model: their stiffness is the nominal one
         outputs[OUT.CF_NOMINAL] = outputs[OUT.CF]
         outputs[OUT.CR_NOMINAL] = outputs[OUT.CR]
     # (51) on the raw sideslip; an invalid beta holds, except while the robust filter runs on some lateral-force
     # source: its BETA_RAW is then its own best estimate with its std, and a stale hold would be worse
-    robust_runs = robust_measured and (outputs[OUT.FRONT_SOURCE] != _FORCE_HELD or
-                                       outputs[OUT.REAR_SOURCE] != _FORCE_HELD)
+    robust_runs = robust and speed_measured and (outputs[OUT.FRONT_SOURCE] != _FORCE_HELD or
+                                                 outputs[OUT.REAR_SOURCE] != _FORCE_HELD)
     tracks = outputs[OUT.BETA_VALID] > 0.5 or robust_runs
     if tracks and math.isfinite(outputs[OUT.BETA_RAW]):
         outputs[OUT.BETA] = lowpass51(held[OUT.BETA], outputs[OUT.BETA_RAW], params[P.BETA_LPF_TIME_CONSTANT], dt)
