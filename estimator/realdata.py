@@ -11,9 +11,13 @@ the same files.
 from __future__ import annotations
 
 import argparse
+import csv
+import dataclasses
+import gzip
 import math
 import re
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +34,7 @@ TRUTH = "beta_true_rad"
 KF_COLUMNS = ("t_s", "delta_rad", "vx_mps", "yaw_rate_rad_s", "ay_mps2")
 BANDS = ("<4", "4-8", ">8")
 UNFAIR_SCALE = 0.7
+COLD_START_OFFSETS_S = (25.0, 50.0, 75.0, 100.0, 125.0, 150.0, 175.0, 200.0)  # [s] after the table's first row
 
 # the data README's anchors on this half [deg]: RMSE all, |a_y| < 4, 4-8, > 8, max |e|
 README_ANCHORS = {
@@ -116,6 +121,92 @@ def compute(table_path=TABLE, config_path=CONFIG, map_hubs=MAP_HUBS, map_nohubs=
         comp.methods.append(Method(key, label, score(est), True, est,
                                    note="`estimator.reference.linear_kf.run_linear_kf`"))
     return comp
+
+
+@dataclass
+class ColdStart:
+    """The project started cold offset_s into the table, against the whole run over the same samples."""
+
+    key: str  # the map's method key: "hubs" or "nohubs"
+    offset_s: float
+    cold: dict  # metrics.real_data_metrics of the run that starts there
+    warm: dict  # the same of the whole run's estimates from that instant on
+
+
+def _write_rows_from(table_path, t_start: float, out_path: Path) -> None:
+    """A copy of the gzip CSV table_path with only its rows at t_s >= t_start [s]: a log that begins mid-run."""
+    with gzip.open(table_path, "rt", newline="") as src, gzip.open(out_path, "wt", newline="") as dst:
+        reader, writer = csv.reader(src), csv.writer(dst)
+        header = next(reader)
+        time_column = header.index("t_s")
+        writer.writerow(header)
+        writer.writerows(row for row in reader if float(row[time_column]) >= t_start)
+
+
+def _from(estimates, t_start: float):
+    """The metrics.Estimates at t >= t_start [s]."""
+    keep = estimates.t >= t_start - 1e-9
+    return dataclasses.replace(estimates, **{f.name: getattr(estimates, f.name)[keep]
+                                             for f in dataclasses.fields(estimates)})
+
+
+def cold_starts(comp: Computation, config_path=CONFIG, maps=(("hubs", MAP_HUBS), ("nohubs", MAP_NOHUBS)),
+                offsets_s=COLD_START_OFFSETS_S) -> list[ColdStart]:
+    """The project replayed from a cold start at each offset [s] into comp's table (as a log that begins
+    mid-run, in a corner or on a straight), scored like the band table, beside the whole run's (warm) estimates
+    over the same samples: what not having seen the car's tires and sensors before costs."""
+    from estimator import config, metrics, signals
+
+    cfg = config.load(config_path)
+    table = signals.read_table(comp.table_path, ["ay_mps2"])
+    truth_rad, lat_accel = np.radians(comp.truth_deg), table.columns["ay_mps2"]
+    starts = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for offset in offsets_s:
+            t_start = float(comp.t[0]) + offset
+            sliced = Path(tmp) / f"from_{offset:g}s.csv.gz"
+            _write_rows_from(comp.table_path, t_start, sliced)
+            for key, map_path in maps:
+                cold = signals.replay_table(sliced, map_path, cfg, truth_column=TRUTH)
+                warm = metrics.real_data_metrics(_from(comp.method(key).estimates, t_start), comp.t, truth_rad,
+                                                 lat_accel)
+                starts.append(ColdStart(key, offset, cold.report["real_data"], warm))
+    return starts
+
+
+def cold_start_rows(starts: list[ColdStart]) -> list[list[str]]:
+    """One row per cold start: map, offset, then RMSE, > 8, max |e|, valid, within 3 std, cold and warm."""
+    def cells(rep):
+        beta = rep["beta"]
+        return [_f(beta["rmse_deg"]), _f(rep["beta_bands_lat_accel_mps2"][">8"]["rmse_deg"]),
+                _f(beta["max_abs_deg"], 2), _pct(beta["valid_fraction"]), _pct(beta["within_3std_of_valid"])]
+
+    return [["virtual hubs" if s.key == "hubs" else "no hubs", f"{s.offset_s:g}", *cells(s.cold), *cells(s.warm)]
+            for s in starts]
+
+
+def _cold_start_lines(starts: list[ColdStart]) -> list[str]:
+    if not starts:
+        return []
+    return [
+        "## Cold starts mid-run",
+        "",
+        "A log need not begin on a straight, as this one does: the project replayed from a cold start at each",
+        "offset into the table (its rows from there on, the shipped defaults, nothing carried over), against the",
+        "whole run's estimates over the same samples (*warm*). Scored as the band table; β error in degrees.",
+        "",
+        *_markdown_table(["map", "start [s]", "cold RMSE", "cold > 8", "cold max", "cold valid", "cold ≤ 3σ",
+                          "warm RMSE", "warm > 8", "warm max", "warm valid", "warm ≤ 3σ"],
+                         cold_start_rows(starts)),
+        "",
+        "A cold start inside a limit corner costs the most: the stiffness starts at the config's",
+        "`stiffness_init_n_per_rad` for both axles, and until the corner ends the filter explains the rear",
+        "force by too much slip rather than by a stiffer rear tire (β overshoots the truth by up to a factor of",
+        "2.4 for the first 2–3 s), with BETA_VALID = 0 and a std of about 2° while it does.",
+        "The daemon starts cold only once: it saves the learned C_f, C_r with their variances and starts from",
+        "them after a restart (`estimator/persistence.py`).",
+        "",
+    ]
 
 
 # ------------------------------------------------------------------------------------------------ the table
@@ -291,10 +382,12 @@ def _change_lines() -> list[str]:
     return lines
 
 
-def write_markdown(comp: Computation, out_dir: Path, png_name: str = "real-data.png") -> Path:
-    """Write out_dir/real-data.md (the band and stiffness tables, the plot png_name, the design changes' figures)
-    and return its path."""
-    lines = _intro_and_band_lines(comp) + _stiffness_and_plot_lines(comp, png_name) + _change_lines()
+def write_markdown(comp: Computation, out_dir: Path, png_name: str = "real-data.png",
+                   starts: list[ColdStart] = ()) -> Path:
+    """Write out_dir/real-data.md (the band and stiffness tables, the plot png_name, the cold starts, the design
+    changes' figures) and return its path."""
+    lines = _intro_and_band_lines(comp) + _stiffness_and_plot_lines(comp, png_name) + \
+        _cold_start_lines(list(starts)) + _change_lines()
     path = out_dir / "real-data.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
@@ -354,7 +447,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     comp = compute(args.table)
-    print(write_markdown(comp, out))
+    print(write_markdown(comp, out, starts=cold_starts(comp)))
     print(write_plot(comp, out))
     return 0
 

@@ -78,16 +78,20 @@ def test_zoh_discretisation_matches_a_fine_euler_integration():
     assert np.allclose(ad @ x + bd * u, y, rtol=1e-4, atol=1e-8)
 
 
-def test_band_table_has_every_row_on_the_first_30_s(tmp_path):
-    head = tmp_path / "first30.csv.gz"
+def _first_rows(tmp_path, rows: int):
+    head = tmp_path / f"first{rows}.csv.gz"
     with gzip.open(realdata.TABLE, "rt", newline="") as src, gzip.open(head, "wt", newline="") as dst:
         reader, writer = csv.reader(src), csv.writer(dst)
         writer.writerow(next(reader))
         for i, row in enumerate(reader):
-            if i >= 3000:
+            if i >= rows:
                 break
             writer.writerow(row)
-    comp = realdata.compute(head)
+    return head
+
+
+def test_band_table_has_every_row_on_the_first_30_s(tmp_path):
+    comp = realdata.compute(_first_rows(tmp_path, 3000))
     assert comp.rows == 3000
     assert [m.key for m in comp.methods] == ["hubs", "nohubs", "beta0", "kf", "kf07"]
     for m in comp.methods:
@@ -103,3 +107,19 @@ def test_band_table_has_every_row_on_the_first_30_s(tmp_path):
     md = realdata.write_markdown(comp, tmp_path)
     text = md.read_text()
     assert "not a fair method" in text and "quoted by the data README" in text
+
+
+def test_cold_start_at_zero_is_the_whole_run_and_later_ones_score_the_same_samples(tmp_path):
+    comp = realdata.compute(_first_rows(tmp_path, 4000))
+    starts = realdata.cold_starts(comp, maps=(("hubs", realdata.MAP_HUBS),), offsets_s=(0.0, 20.0))
+    assert [(s.key, s.offset_s) for s in starts] == [("hubs", 0.0), ("hubs", 20.0)]
+    whole = comp.method("hubs").report["beta"]
+    assert starts[0].cold["beta"] == whole and starts[0].warm["beta"] == whole
+    later = starts[1]
+    assert later.cold["beta"]["samples"] == later.warm["beta"]["samples"] == 2000
+    # the cold start has not seen the first 20 s: its estimates differ from the warm run's
+    assert later.cold["beta"]["rmse_deg"] != later.warm["beta"]["rmse_deg"]
+    rows = realdata.cold_start_rows(starts)
+    assert all(len(r) == 12 for r in rows)
+    text = realdata.write_markdown(comp, tmp_path, starts=starts).read_text()
+    assert "## Cold starts mid-run" in text
