@@ -172,3 +172,15 @@ def test_intrusion_keys_are_validated(tmp_path, text, message):
         config.load(_write(tmp_path, _vehicle_table() + text))
     assert message in str(info.value)
 
+
+
+def test_a_config_that_is_not_utf8_is_one_line_and_exit_2(tmp_path):
+    """A binary or Latin-1 file used to end check-config (and run, replay) in a UnicodeDecodeError traceback."""
+    path = tmp_path / "estimator.toml"
+    path.write_bytes(_vehicle_table().encode() + b"# \xe9t\xe9 tires\n")
+    with pytest.raises(ConfigError, match=r"estimator.toml: cannot read config: not UTF-8 text \(byte \d+\)$"):
+        config.load(path)
+    result = _check_config(path)
+    assert result.returncode == 2 and result.stdout == "" and "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "not UTF-8 text" in lines[0], result.stderr
