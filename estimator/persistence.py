@@ -79,16 +79,16 @@ def save(path: Path, learned: LearnedStiffness) -> None:
 def load(path: Path, config: Config) -> LearnedStiffness | None:
     """The saved estimates, or None (logged) if the file is missing, corrupt, foreign or out of range."""
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except FileNotFoundError:
         log.info("no saved state at %s: starting fresh", path)
         return None
     except OSError as exc:
         log.warning("cannot read saved state %s (%s): starting fresh", path, exc.strerror or exc)
         return None
-    try:
-        learned = _parse(json.loads(text), config)
-    except (ValueError, TypeError, KeyError) as exc:
+    try:  # a torn or foreign file: not UTF-8 (UnicodeDecodeError), an integer beyond float (OverflowError)
+        learned = _parse(json.loads(raw.decode("utf-8")), config)
+    except (ValueError, TypeError, KeyError, OverflowError) as exc:
         log.warning("ignoring saved state %s: %s; starting fresh", path, exc)
         return None
     log.info("restored C_f=%.0f C_r=%.0f N/rad from %s", learned.front_stiffness, learned.rear_stiffness, path)
