@@ -106,17 +106,43 @@ class ReplayResult:
         return line
 
 
+def memory_bytes() -> int:
+    """[bytes] this machine's physical memory."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_clock_span(frames: logio.FrameLog, timestamps: np.ndarray, lines: np.ndarray, period_s: float) -> None:
+    """LogError naming the largest clock jump if replaying the log's span at the rate needs more memory than the
+    machine has (a frame stamped years off would otherwise end in a MemoryError, or the OOM killer)."""
+    from estimator.codec import OUTPUT_MESSAGES
+
+    cycles = math.ceil((timestamps[-1] - timestamps[0]) / period_s) + 1 if timestamps.size else 0
+    needed = cycles * (len(OUTPUT_MESSAGES) * 3 * 8 + len(OUT) * 8)  # run_log's out_t, out_ids, out_data, outputs
+    if needed <= memory_bytes():
+        return
+    jump = int(np.argmax(np.diff(timestamps))) + 1
+    step = timestamps[jump] - timestamps[jump - 1]
+    raise LogError(f"{frames.path}:{lines[jump]}: the log's clock jumps {step:.6g} s (from "
+                   f"{timestamps[jump - 1]:.6f} to {timestamps[jump]:.6f} s): replaying its "
+                   f"{timestamps[-1] - timestamps[0]:.6g} s at {1.0 / period_s:g} Hz needs {cycles:,} cycles "
+                   f"({needed / 2**30:,.1f} GiB), more than this machine's {memory_bytes() / 2**30:.1f} GiB; "
+                   "fix the clock or split the log")
+
+
 def replay_frames(frames: logio.FrameLog, config: Config) -> ReplayResult:
     """Run a pre-parsed log through a fresh Estimator (deterministic)."""
     from estimator.core import Estimator
 
     timestamps, ids, dlcs, data, flags = frames.timestamps, frames.ids, frames.dlcs, frames.data, frames.flags
+    lines = frames.lines
     reordered = 0
     if timestamps.size > 1 and np.any(np.diff(timestamps) < 0.0):
         order = np.argsort(timestamps, kind="stable")
         reordered = int(np.count_nonzero(np.diff(timestamps) < 0.0))  # frames older than the one before
         log.warning("%s: %d frames out of time order; replaying them sorted by timestamp", frames.path, reordered)
         timestamps, ids, dlcs, data, flags = timestamps[order], ids[order], dlcs[order], data[order], flags[order]
+        lines = lines[order]
+    check_clock_span(frames, timestamps, lines, config.period_s)
     started = time.perf_counter()  # load or compile the kernel on one frame first, so the pass is timed alone
     Estimator(config).run_log(timestamps[:1], ids[:1].astype(np.int64), dlcs[:1].astype(np.int64), data[:1],
                               core_flags(flags[:1]))

@@ -452,3 +452,21 @@ def test_frames_left_unused_by_an_intrusion_flag_are_not_counted_as_accepted(tmp
     assert usage["frames_on_input_ids"] == others + 2 * steering
     assert status["intrusion_frames"] > steering  # the flag stood: most of both senders' frames unused
     assert others <= usage["accepted"] <= others + steering_early, (usage, status["intrusion_frames"])
+
+
+def test_a_frame_stamped_far_off_is_one_line_naming_it_not_a_memory_error(tmp_path):
+    """One frame stamped 1e9 s late (a logger whose clock jumped) used to end in a MemoryError traceback: the pass
+    would need 1e11 cycles at 100 Hz (TiB). Now the line and the jump are named, and nothing is written."""
+    lines = (DATA / "lane_change_60.log").read_text().splitlines(keepends=True)
+    _, rest = lines[-1].split(")", 1)
+    lines[-1] = f"(1000000000.000000){rest}"
+    jumped = tmp_path / "jumped.log"
+    jumped.write_text("".join(lines))
+    out = tmp_path / "out.log"
+    proc = subprocess.run([sys.executable, "-m", "estimator", "replay", str(jumped), "--output", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and f"jumped.log:{len(lines)}: the log's clock jumps" in err[0], proc.stderr
+    assert "to 1000000000.000000 s" in err[0] and "fix the clock or split the log" in err[0]
+    assert not out.exists()
