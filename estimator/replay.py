@@ -111,13 +111,20 @@ def memory_bytes() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
+def pass_size(span_s: float, period_s: float) -> tuple[int, int]:
+    """(cycles, bytes) of the arrays ``Estimator.run_log`` allocates for a log spanning ``span_s`` [s]."""
+    from estimator.codec import OUTPUT_MESSAGES
+
+    cycles = math.ceil(span_s / period_s) + 1
+    return cycles, cycles * (len(OUTPUT_MESSAGES) * 3 * 8 + len(OUT) * 8)  # out_t, out_ids, out_data; outputs
+
+
 def check_clock_span(frames: logio.FrameLog, timestamps: np.ndarray, lines: np.ndarray, period_s: float) -> None:
     """LogError naming the largest clock jump if replaying the log's span at the rate needs more memory than the
     machine has (a frame stamped years off would otherwise end in a MemoryError, or the OOM killer)."""
-    from estimator.codec import OUTPUT_MESSAGES
-
-    cycles = math.ceil((timestamps[-1] - timestamps[0]) / period_s) + 1 if timestamps.size else 0
-    needed = cycles * (len(OUTPUT_MESSAGES) * 3 * 8 + len(OUT) * 8)  # run_log's out_t, out_ids, out_data, outputs
+    if timestamps.size < 2:
+        return
+    cycles, needed = pass_size(float(timestamps[-1] - timestamps[0]), period_s)
     if needed <= memory_bytes():
         return
     jump = int(np.argmax(np.diff(timestamps))) + 1

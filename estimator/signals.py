@@ -58,8 +58,8 @@ config's ``[vehicle]`` (and ``[tuning] motor_torque_constant_nm_per_a``, ``gravi
 * :func:`derived_wheel_speeds` (v_x and yaw rate, steer effect ignored);
 * :func:`derived_motor_torques` (m a_x r / 4 per wheel, current = torque / k_t).
 
-Errors: a missing column, a unit that does not match, a non-monotonic time, a NaN or non-numeric cell, and a
-bad map each raise :class:`~estimator.errors.SignalTableError` with one line naming the column (or map key)
+Errors: a missing or duplicated column, a unit that does not match, a non-monotonic time, a time span whose
+frames would not fit in memory, a NaN or non-numeric cell, and a bad map each raise :class:`~estimator.errors.SignalTableError` with one line naming the column (or map key)
 and the row; ``estimator replay --signals`` prints that line and exits 2.
 """
 from __future__ import annotations
@@ -192,6 +192,8 @@ def load_map(path: str | Path, vehicle_db=None) -> SignalMap:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as exc:
         raise _fail(f"{path}: cannot read map: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise _fail(f"{path}: cannot read map: not UTF-8 text (byte {exc.start})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise _fail(f"{path}: not valid TOML: {exc}") from exc
     unknown = set(data) - {"time", "sampling", "signals", "derive"}
@@ -344,6 +346,10 @@ def _column_index(path: Path, header: list[str], columns: list[str]) -> list[int
         if name not in header:
             raise _fail(f"{path}: column {name!r}, row 0 (header, line 1): no such column "
                         f"(columns: {', '.join(header)})")
+        places = [i + 1 for i, other in enumerate(header) if other == name]
+        if len(places) > 1:
+            raise _fail(f"{path}: column {name!r}, row 0 (header, line 1): {len(places)} columns of that name "
+                        f"(fields {', '.join(map(str, places))}); rename all but one")
         out.append(header.index(name))
     return out
 
@@ -408,7 +414,31 @@ def _check_time(table: Table, name: str, t: np.ndarray) -> None:
     steps = np.flatnonzero(np.diff(t) <= 0.0)
     if steps.size:
         i = int(steps[0]) + 1
-        raise _fail(f"{table.path}: {table.where(name, i)}: time not increasing ({t[i]!r} after {t[i - 1]!r})")
+        cells = table.columns[name]
+        raise _fail(f"{table.path}: {table.where(name, i)}: time not increasing ({float(cells[i])!r} after "
+                    f"{float(cells[i - 1])!r})")
+
+
+FRAME_BYTES = 128  # [bytes] generate's arrays per frame (stamps, ids, payload words, samples, the sort), a bound
+
+
+def _check_span(table: Table, name: str, t: np.ndarray, messages, period_s: float) -> None:
+    """SignalTableError naming the largest time step if the frames of the table's span and their replay need more
+    memory than the machine has (a time cell years off would otherwise end in a MemoryError)."""
+    from estimator import replay
+
+    span = float(t[-1] - t[0])
+    frames = sum(math.floor(span / (m.cycle_time / 1000.0)) + 1 for m in messages)
+    cycles, pass_bytes = replay.pass_size(span, period_s)
+    needed = frames * FRAME_BYTES + pass_bytes
+    if needed <= replay.memory_bytes():
+        return
+    i = int(np.argmax(np.diff(t))) + 1
+    cells = table.columns[name]
+    raise _fail(f"{table.path}: {table.where(name, i)}: time jumps from {float(cells[i - 1])!r} to "
+                f"{float(cells[i])!r}: the table's {span:.6g} s make {frames:,} frames and {cycles:,} cycles "
+                f"({needed / 2**30:,.1f} GiB), more than this machine's {replay.memory_bytes() / 2**30:.1f} GiB; "
+                "fix the time column or split the table")
 
 
 # ------------------------------------------------------------------------------------------------ stand-ins
@@ -598,7 +628,9 @@ def generate(table_path: str | Path, map_path: str | Path, config) -> Generated:
     stamps, ids, payloads = [], [], []
     sent: dict[str, int] = {}
     clipped: dict[str, int] = {}
-    for message in _messages_to_send(db, series, smap):
+    messages = _messages_to_send(db, series, smap)
+    _check_span(table, smap.time.column, t, messages, config.period_s)
+    for message in messages:
         at = send_times(float(t[0]), float(t[-1]), message.cycle_time / 1000.0)
         values = {}
         for sig in message.signals:

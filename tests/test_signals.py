@@ -243,17 +243,27 @@ def _bad_table(tmp_path, kind):
         expected = ("IMU.LAT_ACCEL", "'m/s'")
     elif kind == "time":
         table["t_s"][7] = table["t_s"][5]
-        expected = ("'t_s'", "row 8 (line 9)")
+        expected = ("'t_s'", "row 8 (line 9)", f"({float(table['t_s'][7])!r} after {float(table['t_s'][6])!r})")
+    elif kind == "time jump":  # a cell 1e12 s off: the frames would need PiB (a MemoryError traceback before)
+        table["t_s"][13:] += 1.0e12
+        expected = ("'t_s'", "row 14 (line 15)", "time jumps from", "fix the time column or split the table")
+    elif kind == "duplicate column":  # the first of two 'ay_mps2' columns was read, the second silently ignored
+        columns = (*COLUMNS, "ay_mps2")
+        expected = ("'ay_mps2'", "row 0 (header, line 1)", "2 columns of that name (fields 6, 9)")
+    elif kind == "map not utf-8":  # a UnicodeDecodeError traceback before
+        map_text = MAP_TEXT + "# \xe9t\xe9\n"
+        expected = ("map.toml: cannot read map: not UTF-8 text",)
     else:
         table["ax_mps2"][11] = math.nan
         expected = ("'ax_mps2'", "row 12 (line 13)", "NaN")
     csv_path = _write_csv(tmp_path / "bad.csv", table, columns)
     map_path = tmp_path / "map.toml"
-    map_path.write_text(map_text)
+    map_path.write_bytes(map_text.encode("latin-1"))
     return csv_path, map_path, expected
 
 
-@pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan"])
+@pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan", "time jump", "duplicate column",
+                                  "map not utf-8"])
 def test_a_bad_table_is_one_line_naming_column_and_row(tmp_path, kind):
     csv_path, map_path, expected = _bad_table(tmp_path, kind)
     with pytest.raises(SignalTableError) as caught:
@@ -264,7 +274,8 @@ def test_a_bad_table_is_one_line_naming_column_and_row(tmp_path, kind):
         assert part in message, message
 
 
-@pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan"])
+@pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan", "time jump", "duplicate column",
+                                  "map not utf-8"])
 def test_the_cli_exits_2_with_that_one_line(tmp_path, kind):
     csv_path, map_path, expected = _bad_table(tmp_path, kind)
     out = tmp_path / "out.log"
