@@ -93,6 +93,8 @@ def load_vehicle_map(path: str | Path, mode: str | None = None) -> list[VehicleE
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: cannot read: not UTF-8 text (byte {exc.start})") from exc
     tables = doc.get("vehicles")
     if not isinstance(tables, dict) or not tables or set(doc) != {"vehicles"}:
         raise ConfigError(f"{path}: expected only [vehicles.NAME] tables with match = [...] and config = \"...\"")

@@ -78,6 +78,23 @@ def test_bad_paper_arguments_exit_2_with_one_line(tmp_path, argv, message):
     assert len(lines) == 1 and lines[0].startswith(message), result.stderr
 
 
+def test_a_fleet_vehicles_map_that_is_not_utf8_exits_2_with_one_line(tmp_path):
+    """`estimator fleet --vehicles MAP.toml` used to end in a UnicodeDecodeError traceback on such a file."""
+    pytest.importorskip("dask.distributed")
+    vehicles = tmp_path / "vehicles.toml"
+    text = b'[vehicles.car-017]\nmatch = ["*"]\nconfig = "car.toml"  # \xe9t\xe9\n'
+    vehicles.write_bytes(text)
+    log = tmp_path / "logs" / "a.log"
+    log.parent.mkdir()
+    log.write_bytes((ROOT / "tests" / "data" / "lane_change_60.log").read_bytes())
+    result = subprocess.run([sys.executable, "-m", "estimator", "fleet", str(log.parent), "--out",
+                             str(tmp_path / "out"), "--workers", "1", "--vehicles", str(vehicles)],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].endswith(f"vehicles.toml: cannot read: not UTF-8 text (byte {text.index(0xE9)})"), lines
+
+
 def test_paper_writes_into_the_working_directory_by_default(tmp_path, monkeypatch):
     """issue 14 item 9: the summary defaulted to <package tree>/../docs/paper-results.md (site-packages once
     installed)."""
