@@ -374,6 +374,7 @@ def _to_float(table: Table, name: str, cells: list[str]) -> np.ndarray:
 
 def _read_parquet(path: Path, columns: list[str]) -> Table:
     try:
+        import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError as exc:
         raise _fail(f"{path}: reading Parquet needs pyarrow (pip install pyarrow), which is not importable") \
@@ -389,6 +390,10 @@ def _read_parquet(path: Path, columns: list[str]) -> Table:
     data = pq.read_table(path, columns=columns)
     table = Table(path=str(path), columns={}, header_lines=0)
     for name in columns:
+        kind = data.schema.field(name).type
+        if pa.types.is_boolean(kind) or pa.types.is_temporal(kind):  # true = 1.0; a date or duration in its own unit
+            raise _fail(f"{path}: column {name!r}: {kind} is not a number in the map's unit (store it as integers "
+                        "or floats, the unit in the map)")
         try:
             table.columns[name] = data.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
         except (TypeError, ValueError) as exc:

@@ -7,6 +7,7 @@ stand-in derivations must satisfy the physics they stand in for. Bad tables give
 import gzip
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -192,6 +193,23 @@ def test_parquet_gives_the_same_frames_as_csv(files, tmp_path):
     a, b = signals.generate(csv_path, map_path, CFG).frames, signals.generate(parquet, map_path, CFG).frames
     assert np.array_equal(a.data, b.data) and np.array_equal(a.ids, b.ids)
     np.testing.assert_allclose(a.timestamps, b.timestamps, atol=1e-9)
+
+
+@pytest.mark.parametrize("column, values, kind", [
+    ("ay_mps2", lambda n: [True] * n, "bool"),  # read as a_y = 1.0 m/s^2 in every row before
+    ("t_s", lambda n: (12.345e6 + 2e4 * np.arange(n)).astype("datetime64[us]"), "timestamp[us]"),  # us as "s"
+    ("t_s", lambda n: (12.345e6 + 2e4 * np.arange(n)).astype("timedelta64[us]"), "duration[us]"),
+])
+def test_a_parquet_column_that_is_not_a_number_is_one_line_naming_it(files, tmp_path, column, values, kind):
+    pa = pytest.importorskip("pyarrow")
+    import pyarrow.parquet as pq
+
+    table, _, map_path = files
+    parquet = tmp_path / "run.parquet"
+    n = len(table["t_s"])
+    pq.write_table(pa.table({c: pa.array(values(n)) if c == column else table[c] for c in COLUMNS}), parquet)
+    with pytest.raises(SignalTableError, match=rf"run.parquet: column '{column}': {re.escape(kind)} is not a number"):
+        signals.generate(parquet, map_path, CFG)
 
 
 def test_real_data_metrics_against_a_truth_column(files):
