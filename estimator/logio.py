@@ -289,11 +289,17 @@ def _message_flags(msg) -> int:
     return flags
 
 
-def _add_message(out: _Collector, number: int, msg) -> None:
+def _add_message(out: _Collector, number: int, msg, cut_kind: str = "corrupt") -> None:
+    """One python-can Message into the collector; ``cut_kind`` is how a frame with fewer data bytes than its DLC
+    is reported ("truncated" on a text file's unterminated last line)."""
     payload = bytes(msg.data or b"")
     timestamp = float(msg.timestamp)
     if not np.isfinite(timestamp):
         out.problem(number, "corrupt", "non-finite timestamp")
+        return
+    if len(payload) < msg.dlc and not (msg.is_remote_frame or msg.is_error_frame):
+        out.problem(number, cut_kind, f"ID 0x{msg.arbitration_id:03X} has DLC {msg.dlc} but {len(payload)} data "
+                    "bytes (not padded with zeros: dropped)")
         return
     out.frame(number, timestamp, int(msg.arbitration_id), payload, int(msg.dlc), _message_flags(msg), msg.channel)
 
@@ -319,7 +325,8 @@ def _read_text_with_python_can(text: str, reader_class, out: _Collector) -> None
             continue
         break
     for number, msg in found:
-        _add_message(out, number, msg)
+        unterminated = number == len(lines) and not lines[-1].endswith("\n")
+        _add_message(out, number, msg, "truncated" if unterminated else "corrupt")
 
 
 def _read_binary_with_python_can(path: Path, suffix: str, out: _Collector) -> None:

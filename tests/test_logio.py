@@ -213,3 +213,24 @@ def test_bulk_and_line_by_line_candump_readers_agree(tmp_path, frames):
         np.testing.assert_array_equal(getattr(bulk, name), getattr(by_line, name), err_msg=name)
     np.testing.assert_array_equal(bulk.lines + 1, by_line.lines)
     assert bulk.channel == by_line.channel == "can0"
+
+
+def _trc(tmp_path, frames) -> tuple:
+    path = tmp_path / "in.trc"
+    with can.Logger(str(path)) as writer:
+        for msg in _messages(frames):
+            writer.on_message_received(msg)
+    return path, path.read_text().splitlines(keepends=True)
+
+
+def test_a_trc_frame_cut_short_is_reported_and_dropped_not_zero_padded(tmp_path, frames):
+    """python-can's TRCReader returns a line cut inside its data as a frame of DLC 8 with fewer bytes: it was kept,
+    padded with zeros (a payload the ECU never sent), and no problem reported."""
+    path, lines = _trc(tmp_path, frames)
+    last = lines[-1].rstrip("\n")
+    path.write_text("".join(lines[:-1]) + last[:last.rindex(" ") - 6])  # the last frame ends 3 bytes early
+    log = logio.read_log(path)
+    assert len(log) == 59
+    np.testing.assert_array_equal(log.data, frames[2][:59])
+    assert [(p.line, p.kind) for p in log.problems] == [(len(lines), "truncated")]
+    assert "has DLC 8 but 5 data bytes" in log.problems[0].detail
