@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import re
+import threading
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -304,13 +305,32 @@ def _add_message(out: _Collector, number: int, msg, cut_kind: str = "corrupt") -
     out.frame(number, timestamp, int(msg.arbitration_id), payload, int(msg.dlc), _message_flags(msg), msg.channel)
 
 
+class _SkippedLines(logging.Handler):
+    """The lines a python-can text reader warns about and skips (the TRC reader: "Failed to parse message"),
+    each with its 1-based line number; only this thread's records (fleet workers read logs on several threads)."""
+
+    def __init__(self, source: _Lines):
+        super().__init__(logging.WARNING)
+        self.source = source
+        self.thread = threading.get_ident()
+        self.lines: list[tuple[int, str]] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.thread == self.thread:
+            self.lines.append((self.source.index + 1, record.getMessage()))
+
+
 def _read_text_with_python_can(text: str, reader_class, out: _Collector) -> None:
-    """Read .asc/.trc/.csv text; a line the reader chokes on is reported, taken out, and the text re-read."""
+    """Read .asc/.trc/.csv text; a line the reader chokes on is reported, taken out, and the text re-read; a line
+    it warns about and skips is reported as corrupt."""
     lines = text.splitlines(keepends=True)
     skip: set[int] = set()
+    reader_log = logging.getLogger("can.io")
     while True:
         source = _Lines(lines, skip)
         found: list[tuple[int, object]] = []
+        skipped = _SkippedLines(source)
+        reader_log.addHandler(skipped)
         try:
             for msg in reader_class(source):
                 found.append((source.index + 1, msg))
@@ -323,7 +343,11 @@ def _read_text_with_python_can(text: str, reader_class, out: _Collector) -> None
                         f"{type(exc).__name__}: {exc}: {lines[bad].strip()[:80]!r}")
             skip.add(bad)
             continue
+        finally:
+            reader_log.removeHandler(skipped)
         break
+    for number, message in skipped.lines:
+        out.problem(number, "corrupt", message[:160])  # the reader's own words, which quote the line
     for number, msg in found:
         unterminated = number == len(lines) and not lines[-1].endswith("\n")
         _add_message(out, number, msg, "truncated" if unterminated else "corrupt")

@@ -234,3 +234,16 @@ def test_a_trc_frame_cut_short_is_reported_and_dropped_not_zero_padded(tmp_path,
     np.testing.assert_array_equal(log.data, frames[2][:59])
     assert [(p.line, p.kind) for p in log.problems] == [(len(lines), "truncated")]
     assert "has DLC 8 but 5 data bytes" in log.problems[0].detail
+
+
+def test_trc_lines_the_reader_skips_are_reported_with_their_line_numbers(tmp_path, frames):
+    """python-can's TRCReader logs 'Failed to parse message' and goes on: the frame was lost with no problem counted
+    (the report said 59 frames, no problem)."""
+    path, lines = _trc(tmp_path, frames)
+    first = next(i for i, line in enumerate(lines) if not line.startswith(";"))
+    lines[first + 5] = "garbage garbage\n"
+    path.write_text("".join(lines))
+    log = logio.read_log(path)
+    assert len(log) == 59
+    assert [(p.line, p.kind) for p in log.problems] == [(first + 6, "corrupt")]
+    assert "Failed to parse message" in log.problems[0].detail and "garbage" in log.problems[0].detail
