@@ -313,6 +313,10 @@ def _check_data_id_lists(where: str, value: Any) -> tuple[tuple[str, tuple[int, 
 
 def _check_ranges(cfg: Config) -> None:
     est, tun, veh = cfg.estimator, cfg.tuning, cfg.vehicle
+    if cfg.can.bitrate <= 0:
+        raise ConfigError(f"[can] bitrate: expected a bit rate > 0 bit/s, got {cfg.can.bitrate!r}")
+    if not cfg.can.interface:
+        raise ConfigError("[can] interface: expected a python-can interface name (socketcan, virtual, ...), got ''")
     if not 1 <= cfg.can.e2e_max_delta_counter <= 15:
         raise ConfigError(f"[can] e2e_max_delta_counter: expected 1 .. 15, got {cfg.can.e2e_max_delta_counter!r}")
     if est.hub_force_sensors not in _HUB_SENSORS:

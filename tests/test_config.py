@@ -56,6 +56,8 @@ def test_params_carry_the_vehicle_and_mode():
     ("[estimator]\nmode = \"magic\"\n", "[estimator] mode: expected one of paper, coupled, robust, got 'magic'"),
     ("[estimator]\nbad_frames_to_invalid = 2.5\n", "[estimator] bad_frames_to_invalid: expected an integer"),
     ("[can]\nbitrate = true\n", "[can] bitrate: expected an integer, got True"),
+    ("[can]\nbitrate = -500000\n", "[can] bitrate: expected a bit rate > 0 bit/s, got -500000"),  # was accepted
+    ("[can]\ninterface = \"\"\n", "[can] interface: expected a python-can interface name"),  # failed only at open
     ("[tuning]\ngravity_mps2 = false\n", "[tuning] gravity_mps2: expected a finite number, got False"),
     ("[tuning]\nrls_forgetting = 0.0995\n", "[tuning] rls_forgetting: expected a forgetting factor in (0.9, 1]"),
     ("[tuning]\ngate_steer_rad = -0.1\n", "[tuning] gate_steer_rad: expected a number >= 0 (0 = off), got -0.1"),
