@@ -92,7 +92,28 @@ def test_a_fleet_vehicles_map_that_is_not_utf8_exits_2_with_one_line(tmp_path):
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].endswith(f"vehicles.toml: cannot read: not UTF-8 text (byte {text.index(0xE9)})"), lines
+    assert len(lines) == 1, lines
+    assert lines[0].endswith(f"vehicles.toml: cannot read: not UTF-8 text (byte {text.index(0xE9)})"), lines
+
+
+def test_a_bad_fleet_signals_map_exits_2_with_one_line_before_any_table(tmp_path):
+    """A bad --signals-map used to fail every table alike, one failed row each, exit 1."""
+    pytest.importorskip("dask.distributed")
+    bad_map = tmp_path / "map.toml"
+    bad_map.write_text('[time]\ncolumn = "t_s"\nunit = "s"\n'
+                       '[signals]\n"IMU.YAW_RAT" = { column = "r", unit = "rad/s" }\n')
+    table = tmp_path / "tables" / "a.csv"
+    table.parent.mkdir()
+    table.write_text("t_s,r\n0.0,0.0\n0.01,0.0\n")
+    out = tmp_path / "out"
+    result = subprocess.run([sys.executable, "-m", "estimator", "fleet", str(table.parent), "--signals-map",
+                             str(bad_map), "--out", str(out), "--workers", "1"], capture_output=True, text=True,
+                            timeout=600)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, lines
+    assert "map.toml: [signals] IMU.YAW_RAT: message IMU has no signal 'YAW_RAT'" in lines[0], lines
+    assert not out.exists()
 
 
 def test_paper_writes_into_the_working_directory_by_default(tmp_path, monkeypatch):

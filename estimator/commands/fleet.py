@@ -62,6 +62,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers must be >= 1")
+    if args.signals_map:  # a bad map would fail every table alike, one row each: say it once, before any worker
+        from estimator.errors import SignalTableError
+        from estimator.signals import load_map
+
+        try:
+            load_map(args.signals_map)
+        except SignalTableError as exc:
+            print(f"estimator: error: {exc}", file=sys.stderr)
+            return 2
     vehicles = fleet.load_vehicle_map(args.vehicles, args.mode) if args.vehicles else None
     cfg = None if vehicles else load_config(args.config, args.mode)
     progress = sys.stderr.isatty() if args.progress is None else args.progress
