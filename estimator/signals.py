@@ -59,8 +59,9 @@ config's ``[vehicle]`` (and ``[tuning] motor_torque_constant_nm_per_a``, ``gravi
 * :func:`derived_motor_torques` (m a_x r / 4 per wheel, current = torque / k_t).
 
 Errors: a missing or duplicated column, a unit that does not match, a non-monotonic time, a time span whose
-frames would not fit in memory, a NaN or non-numeric cell, and a bad map each raise :class:`~estimator.errors.SignalTableError` with one line naming the column (or map key)
-and the row; ``estimator replay --signals`` prints that line and exits 2.
+frames would not fit in memory, a NaN, empty or non-numeric cell, and a bad map each raise
+:class:`~estimator.errors.SignalTableError` with one line naming the column (or map key) and the row;
+``estimator replay --signals`` prints that line and exits 2.
 """
 from __future__ import annotations
 
@@ -363,8 +364,7 @@ def _to_float(table: Table, name: str, cells: list[str]) -> np.ndarray:
     for i, cell in enumerate(cells):
         text = cell.strip()
         if not text:
-            out[i] = math.nan
-            continue
+            raise _fail(f"{table.path}: {table.where(name, i)}: empty cell (a missing sample; no value is made up)")
         try:
             out[i] = float(text)
         except ValueError:

@@ -268,6 +268,9 @@ def _bad_table(tmp_path, kind):
     elif kind == "duplicate column":  # the first of two 'ay_mps2' columns was read, the second silently ignored
         columns = (*COLUMNS, "ay_mps2")
         expected = ("'ay_mps2'", "row 0 (header, line 1)", "2 columns of that name (fields 6, 9)")
+    elif kind == "empty cell":  # was reported as "NaN", a value the file does not hold
+        table["ay_mps2"][4] = math.nan  # written as "nan", blanked below
+        expected = ("'ay_mps2'", "row 5 (line 6)", "empty cell")
     elif kind == "map not utf-8":  # a UnicodeDecodeError traceback before
         map_text = MAP_TEXT + "# \xe9t\xe9\n"
         expected = ("map.toml: cannot read map: not UTF-8 text",)
@@ -275,13 +278,15 @@ def _bad_table(tmp_path, kind):
         table["ax_mps2"][11] = math.nan
         expected = ("'ax_mps2'", "row 12 (line 13)", "NaN")
     csv_path = _write_csv(tmp_path / "bad.csv", table, columns)
+    if kind == "empty cell":
+        csv_path.write_text(csv_path.read_text().replace(",nan,", ",,"))
     map_path = tmp_path / "map.toml"
     map_path.write_bytes(map_text.encode("latin-1"))
     return csv_path, map_path, expected
 
 
 @pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan", "time jump", "duplicate column",
-                                  "map not utf-8"])
+                                  "map not utf-8", "empty cell"])
 def test_a_bad_table_is_one_line_naming_column_and_row(tmp_path, kind):
     csv_path, map_path, expected = _bad_table(tmp_path, kind)
     with pytest.raises(SignalTableError) as caught:
@@ -293,7 +298,7 @@ def test_a_bad_table_is_one_line_naming_column_and_row(tmp_path, kind):
 
 
 @pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan", "time jump", "duplicate column",
-                                  "map not utf-8"])
+                                  "map not utf-8", "empty cell"])
 def test_the_cli_exits_2_with_that_one_line(tmp_path, kind):
     csv_path, map_path, expected = _bad_table(tmp_path, kind)
     out = tmp_path / "out.log"
