@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import re
+import threading
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -289,22 +290,47 @@ def _message_flags(msg) -> int:
     return flags
 
 
-def _add_message(out: _Collector, number: int, msg) -> None:
+def _add_message(out: _Collector, number: int, msg, cut_kind: str = "corrupt") -> None:
+    """One python-can Message into the collector; ``cut_kind`` is how a frame with fewer data bytes than its DLC
+    is reported ("truncated" on a text file's unterminated last line)."""
     payload = bytes(msg.data or b"")
     timestamp = float(msg.timestamp)
     if not np.isfinite(timestamp):
         out.problem(number, "corrupt", "non-finite timestamp")
         return
+    if len(payload) < msg.dlc and not (msg.is_remote_frame or msg.is_error_frame):
+        out.problem(number, cut_kind, f"ID 0x{msg.arbitration_id:03X} has DLC {msg.dlc} but {len(payload)} data "
+                    "bytes (not padded with zeros: dropped)")
+        return
     out.frame(number, timestamp, int(msg.arbitration_id), payload, int(msg.dlc), _message_flags(msg), msg.channel)
 
 
+class _SkippedLines(logging.Handler):
+    """The lines a python-can text reader warns about and skips (the TRC reader: "Failed to parse message"),
+    each with its 1-based line number; only this thread's records (fleet workers read logs on several threads)."""
+
+    def __init__(self, source: _Lines):
+        super().__init__(logging.WARNING)
+        self.source = source
+        self.thread = threading.get_ident()
+        self.lines: list[tuple[int, str]] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.thread == self.thread:
+            self.lines.append((self.source.index + 1, record.getMessage()))
+
+
 def _read_text_with_python_can(text: str, reader_class, out: _Collector) -> None:
-    """Read .asc/.trc/.csv text; a line the reader chokes on is reported, taken out, and the text re-read."""
+    """Read .asc/.trc/.csv text; a line the reader chokes on is reported, taken out, and the text re-read; a line
+    it warns about and skips is reported as corrupt."""
     lines = text.splitlines(keepends=True)
     skip: set[int] = set()
+    reader_log = logging.getLogger("can.io")
     while True:
         source = _Lines(lines, skip)
         found: list[tuple[int, object]] = []
+        skipped = _SkippedLines(source)
+        reader_log.addHandler(skipped)
         try:
             for msg in reader_class(source):
                 found.append((source.index + 1, msg))
@@ -317,9 +343,14 @@ def _read_text_with_python_can(text: str, reader_class, out: _Collector) -> None
                         f"{type(exc).__name__}: {exc}: {lines[bad].strip()[:80]!r}")
             skip.add(bad)
             continue
+        finally:
+            reader_log.removeHandler(skipped)
         break
+    for number, message in skipped.lines:
+        out.problem(number, "corrupt", message[:160])  # the reader's own words, which quote the line
     for number, msg in found:
-        _add_message(out, number, msg)
+        unterminated = number == len(lines) and not lines[-1].endswith("\n")
+        _add_message(out, number, msg, "truncated" if unterminated else "corrupt")
 
 
 def _read_binary_with_python_can(path: Path, suffix: str, out: _Collector) -> None:

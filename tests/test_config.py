@@ -56,6 +56,8 @@ def test_params_carry_the_vehicle_and_mode():
     ("[estimator]\nmode = \"magic\"\n", "[estimator] mode: expected one of paper, coupled, robust, got 'magic'"),
     ("[estimator]\nbad_frames_to_invalid = 2.5\n", "[estimator] bad_frames_to_invalid: expected an integer"),
     ("[can]\nbitrate = true\n", "[can] bitrate: expected an integer, got True"),
+    ("[can]\nbitrate = -500000\n", "[can] bitrate: expected a bit rate > 0 bit/s, got -500000"),  # was accepted
+    ("[can]\ninterface = \"\"\n", "[can] interface: expected a python-can interface name"),  # failed only at open
     ("[tuning]\ngravity_mps2 = false\n", "[tuning] gravity_mps2: expected a finite number, got False"),
     ("[tuning]\nrls_forgetting = 0.0995\n", "[tuning] rls_forgetting: expected a forgetting factor in (0.9, 1]"),
     ("[tuning]\ngate_steer_rad = -0.1\n", "[tuning] gate_steer_rad: expected a number >= 0 (0 = off), got -0.1"),
@@ -172,3 +174,15 @@ def test_intrusion_keys_are_validated(tmp_path, text, message):
         config.load(_write(tmp_path, _vehicle_table() + text))
     assert message in str(info.value)
 
+
+
+def test_a_config_that_is_not_utf8_is_one_line_and_exit_2(tmp_path):
+    """A binary or Latin-1 file used to end check-config (and run, replay) in a UnicodeDecodeError traceback."""
+    path = tmp_path / "estimator.toml"
+    path.write_bytes(_vehicle_table().encode() + b"# \xe9t\xe9 tires\n")
+    with pytest.raises(ConfigError, match=r"estimator.toml: cannot read config: not UTF-8 text \(byte \d+\)$"):
+        config.load(path)
+    result = _check_config(path)
+    assert result.returncode == 2 and result.stdout == "" and "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "not UTF-8 text" in lines[0], result.stderr

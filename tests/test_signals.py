@@ -7,6 +7,7 @@ stand-in derivations must satisfy the physics they stand in for. Bad tables give
 import gzip
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -194,6 +195,23 @@ def test_parquet_gives_the_same_frames_as_csv(files, tmp_path):
     np.testing.assert_allclose(a.timestamps, b.timestamps, atol=1e-9)
 
 
+@pytest.mark.parametrize("column, values, kind", [
+    ("ay_mps2", lambda n: [True] * n, "bool"),  # read as a_y = 1.0 m/s^2 in every row before
+    ("t_s", lambda n: (12.345e6 + 2e4 * np.arange(n)).astype("datetime64[us]"), "timestamp[us]"),  # us as "s"
+    ("t_s", lambda n: (12.345e6 + 2e4 * np.arange(n)).astype("timedelta64[us]"), "duration[us]"),
+])
+def test_a_parquet_column_that_is_not_a_number_is_one_line_naming_it(files, tmp_path, column, values, kind):
+    pa = pytest.importorskip("pyarrow")
+    import pyarrow.parquet as pq
+
+    table, _, map_path = files
+    parquet = tmp_path / "run.parquet"
+    n = len(table["t_s"])
+    pq.write_table(pa.table({c: pa.array(values(n)) if c == column else table[c] for c in COLUMNS}), parquet)
+    with pytest.raises(SignalTableError, match=rf"run.parquet: column '{column}': {re.escape(kind)} is not a number"):
+        signals.generate(parquet, map_path, CFG)
+
+
 def test_real_data_metrics_against_a_truth_column(files):
     table, csv_path, map_path = files
     result = signals.replay_table(csv_path, map_path, CFG, truth_column="beta_rad")
@@ -243,17 +261,32 @@ def _bad_table(tmp_path, kind):
         expected = ("IMU.LAT_ACCEL", "'m/s'")
     elif kind == "time":
         table["t_s"][7] = table["t_s"][5]
-        expected = ("'t_s'", "row 8 (line 9)")
+        expected = ("'t_s'", "row 8 (line 9)", f"({float(table['t_s'][7])!r} after {float(table['t_s'][6])!r})")
+    elif kind == "time jump":  # a cell 1e12 s off: the frames would need PiB (a MemoryError traceback before)
+        table["t_s"][13:] += 1.0e12
+        expected = ("'t_s'", "row 14 (line 15)", "time jumps from", "fix the time column or split the table")
+    elif kind == "duplicate column":  # the first of two 'ay_mps2' columns was read, the second silently ignored
+        columns = (*COLUMNS, "ay_mps2")
+        expected = ("'ay_mps2'", "row 0 (header, line 1)", "2 columns of that name (fields 6, 9)")
+    elif kind == "empty cell":  # was reported as "NaN", a value the file does not hold
+        table["ay_mps2"][4] = math.nan  # written as "nan", blanked below
+        expected = ("'ay_mps2'", "row 5 (line 6)", "empty cell")
+    elif kind == "map not utf-8":  # a UnicodeDecodeError traceback before
+        map_text = MAP_TEXT + "# \xe9t\xe9\n"
+        expected = ("map.toml: cannot read map: not UTF-8 text",)
     else:
         table["ax_mps2"][11] = math.nan
         expected = ("'ax_mps2'", "row 12 (line 13)", "NaN")
     csv_path = _write_csv(tmp_path / "bad.csv", table, columns)
+    if kind == "empty cell":
+        csv_path.write_text(csv_path.read_text().replace(",nan,", ",,"))
     map_path = tmp_path / "map.toml"
-    map_path.write_text(map_text)
+    map_path.write_bytes(map_text.encode("latin-1"))
     return csv_path, map_path, expected
 
 
-@pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan"])
+@pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan", "time jump", "duplicate column",
+                                  "map not utf-8", "empty cell"])
 def test_a_bad_table_is_one_line_naming_column_and_row(tmp_path, kind):
     csv_path, map_path, expected = _bad_table(tmp_path, kind)
     with pytest.raises(SignalTableError) as caught:
@@ -264,7 +297,8 @@ def test_a_bad_table_is_one_line_naming_column_and_row(tmp_path, kind):
         assert part in message, message
 
 
-@pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan"])
+@pytest.mark.parametrize("kind", ["missing column", "unit", "time", "nan", "time jump", "duplicate column",
+                                  "map not utf-8", "empty cell"])
 def test_the_cli_exits_2_with_that_one_line(tmp_path, kind):
     csv_path, map_path, expected = _bad_table(tmp_path, kind)
     out = tmp_path / "out.log"
