@@ -13,7 +13,10 @@ so the estimator does not depend on firmware_sim.
 
 Sampling: linear interpolation between the table's rows (``[sampling] method = "linear"``, the default), or
 zero-order hold (``"hold"``: the last row at or before the send time). Frames are stamped at their send
-time (no transport latency). The frames then take exactly the path of a CAN log: :func:`replay_table`
+time (no transport latency). Where two consecutive rows are farther apart than a message's timeout
+(``[estimator] timeout_factor`` x its cycle time), a logger dropout, no frame of that message is made up
+inside the gap: the estimator sees the silence as on a real bus (timeouts, validity drops); one warning
+names the first gap. The frames then take exactly the path of a CAN log: :func:`replay_table`
 hands them as a :class:`~estimator.logio.FrameLog` to :func:`estimator.replay.replay_frames`
 (``Estimator.run_log``).
 
@@ -554,6 +557,37 @@ def send_times(t0: float, t1: float, cycle_s: float) -> np.ndarray:
     return t0 + cycle_s * np.arange(count)
 
 
+def gap_rows(t: np.ndarray, timeout_s: float) -> np.ndarray:
+    """0-based rows i whose next row is more than timeout_s [s] later: a gap in the table (a logger dropout)."""
+    return np.flatnonzero(np.diff(t) > timeout_s)
+
+
+def outside_gaps(at: np.ndarray, t: np.ndarray, gaps: np.ndarray) -> np.ndarray:
+    """The send times `at` [s] not strictly inside a gap (t[i], t[i + 1]) for i in gaps: no frame is made up
+    where the table has no sample."""
+    if not gaps.size:
+        return at
+    in_gap = np.zeros(t.shape[0], dtype=bool)
+    in_gap[gaps] = True
+    row = np.clip(np.searchsorted(t, at + 1e-9, side="right") - 1, 0, t.shape[0] - 1)
+    return at[~(in_gap[row] & (at > t[row] + 1e-9))]
+
+
+def _warn_gaps(table: Table, name: str, t: np.ndarray, timeout_s: float) -> None:
+    """One warning naming the first gap longer than timeout_s [s] (and how many there are), if any."""
+    gaps = gap_rows(t, timeout_s)
+    if not gaps.size:
+        return
+    i = int(gaps[0]) + 1
+    cells = table.columns[name]
+    lines = f" (lines {i + table.header_lines} and {i + 1 + table.header_lines})" if table.header_lines else ""
+    more = (f"; {gaps.size} such gaps, {float(np.sum(np.diff(t)[gaps])):.6g} s in all" if gaps.size > 1 else "")
+    log.warning("%s: column %r, rows %d and %d%s: time jumps from %r to %r (%.6g s with no row, longer than the "
+                "%.6g s message timeout): no frames generated inside it, the inputs time out as on a silent bus%s",
+                table.path, name, i, i + 1, lines, float(cells[i - 1]), float(cells[i]), float(t[i] - t[i - 1]),
+                timeout_s, more)
+
+
 def sample(t: np.ndarray, values: np.ndarray, at: np.ndarray, method: str) -> np.ndarray:
     """values(t) at the times `at`: linear interpolation, or zero-order hold (last row at or before)."""
     if method == "linear":
@@ -635,8 +669,12 @@ def generate(table_path: str | Path, map_path: str | Path, config) -> Generated:
     clipped: dict[str, int] = {}
     messages = _messages_to_send(db, series, smap)
     _check_span(table, smap.time.column, t, messages, config.period_s)
+    timeout_factor = config.estimator.timeout_factor  # a message times out after this many DBC cycle times
+    if messages:
+        _warn_gaps(table, smap.time.column, t, min(m.cycle_time for m in messages) / 1000.0 * timeout_factor)
     for message in messages:
-        at = send_times(float(t[0]), float(t[-1]), message.cycle_time / 1000.0)
+        cycle_s = message.cycle_time / 1000.0
+        at = outside_gaps(send_times(float(t[0]), float(t[-1]), cycle_s), t, gap_rows(t, cycle_s * timeout_factor))
         values = {}
         for sig in message.signals:
             if sig.name in E2E_SIGNALS:

@@ -353,3 +353,25 @@ def test_real_data_metrics_takes_a_replay_result_directly(files):
     m = real_data_metrics(result, table["t_s"], table["beta_rad"], table["ay_mps2"], settle_s=1.0)
     assert m["cf"]["clamp_min_n_per_rad"] == CFG.tuning.stiffness_min_n_per_rad and m["stiffness_settle_s"] == 1.0
     assert m["beta"]["samples"] == result.cycles
+
+
+def test_a_gap_in_the_table_makes_no_frames_and_beta_is_not_valid_inside_it(tmp_path, caplog):
+    """A 5 s logger dropout (rows cut from the real run): no frame inside it, BETA_VALID 0 there, one warning."""
+    with gzip.open(REAL / "stanford_dev.csv.gz", "rt") as handle:
+        head = [next(handle) for _ in range(2001)]
+    holed = tmp_path / "hole.csv"
+    holed.write_text("".join(head[:601] + head[1101:]))  # rows 601..1100 (t 156.00 .. 160.99 s) dropped
+    t_before, t_after = float(head[600].split(",")[0]), float(head[1101].split(",")[0])
+    with caplog.at_level("WARNING", logger="estimator.signals"):
+        result = signals.replay_table(holed, REAL / "stanford_map.toml", CFG)
+    stamps = result.frames.timestamps
+    assert not np.any((stamps > t_before + 1e-6) & (stamps < t_after - 1e-6))
+    assert np.any(stamps >= t_after)
+    gap_lines = [r.getMessage() for r in caplog.records if "time jumps" in r.getMessage()]
+    assert len(gap_lines) == 1 and "rows 600 and 601 (lines 601 and 602)" in gap_lines[0], gap_lines
+    assert f"from {t_before!r} to {t_after!r}" in gap_lines[0], gap_lines
+    est = result.estimates()
+    inside = (est.t > t_before + 0.1) & (est.t < t_after - 1e-6)
+    assert np.count_nonzero(inside) > 400
+    assert np.any(est.beta_valid[est.t < t_before])  # valid before the gap: the check below means something
+    assert not np.any(est.beta_valid[inside])
