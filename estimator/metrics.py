@@ -18,6 +18,7 @@ section, relative to its value at the section's start [%].
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,25 +125,85 @@ class Estimates:
                    cf_valid=a[:, 8] > 0.5, cr_valid=a[:, 9] > 0.5, beta_valid=a[:, 10] > 0.5)
 
 
+TRUTH_COLUMNS = ("t", "beta_deg", "cf_n_per_rad", "cr_n_per_rad")  # the columns evaluate() needs
+
+
+class TruthError(EstimatorError, ValueError):
+    """A truth CSV that cannot be used (bad user input); the message names the file, column and row/line."""
+
+
 def load_truth(path: str | Path) -> dict[str, np.ndarray]:
-    """The firmware_sim truth CSV as a dict of float arrays (one per column)."""
+    """The firmware_sim truth CSV as a dict of float arrays (one per column).
+
+    TruthError (one line naming the file, column and row/line) if the file is empty or not UTF-8, has no data
+    row, a row of the wrong length, a cell that is not a finite number, or a time column ``t`` [s] that does
+    not strictly increase.
+    """
     path = Path(path)
-    try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            reader = csv.reader(handle)
-            header = next(reader)
-            rows = [row for row in reader if row]
-    except (OSError, StopIteration) as exc:
-        raise EstimatorError(f"{path}: cannot read truth CSV: {exc}") from exc
-    try:
-        values = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(header))
-    except ValueError as exc:
-        raise EstimatorError(f"{path}: truth CSV is not a table of numbers: {exc}") from exc
-    truth = {name.strip(): values[:, i] for i, name in enumerate(header)}
-    for column in ("t", "beta_deg", "cf_n_per_rad", "cr_n_per_rad"):
-        if column not in truth:
-            raise EstimatorError(f"{path}: truth CSV lacks the column {column!r}")
+    header, lines, rows = _truth_records(path)
+    names = [name.strip() for name in header]
+    for column in TRUTH_COLUMNS:
+        if column not in names:
+            raise TruthError(f"{path}: truth CSV lacks the column {column!r} (header on line 1)")
+    if not rows:
+        raise TruthError(f"{path}: truth CSV has a header but no data row (line 2)")
+    for row, cells in enumerate(rows):
+        if len(cells) != len(names):
+            raise TruthError(f"{path}: row {row + 1} (line {lines[row]}): {len(cells)} cells, the header has "
+                             f"{len(names)}")
+    values = _truth_values(path, names, lines, rows)
+    truth = {name: values[:, i] for i, name in enumerate(names)}
+    steps = np.flatnonzero(np.diff(truth["t"]) <= 0.0)
+    if steps.size:
+        row = int(steps[0]) + 1
+        raise TruthError(f"{path}: column 't', row {row + 1} (line {lines[row]}): time not increasing "
+                         f"({float(truth['t'][row])!r} after {float(truth['t'][row - 1])!r})")
     return truth
+
+
+def _truth_records(path: Path) -> tuple[list[str], list[int], list[list[str]]]:
+    """(header, the line number of each data row, the data rows) of a CSV, blank lines skipped."""
+    try:
+        data = path.read_bytes()
+        reader = csv.reader(io.StringIO(data.decode("utf-8"), newline=""))
+        header = next(reader, None)
+        lines, rows = [], []
+        for cells in reader:
+            if cells:
+                lines.append(reader.line_num)
+                rows.append(cells)
+    except OSError as exc:
+        raise TruthError(f"{path}: cannot read truth CSV: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise TruthError(f"{path}: line {line}: truth CSV is not UTF-8 text (byte {exc.start} of the file: "
+                         f"{exc.reason})") from exc
+    except csv.Error as exc:
+        raise TruthError(f"{path}: line {reader.line_num}: truth CSV is not CSV text ({exc})") from exc
+    if header is None:
+        raise TruthError(f"{path}: truth CSV is empty (no header line, no data)")
+    return header, lines, rows
+
+
+def _truth_values(path: Path, names: list[str], lines: list[int], rows: list[list[str]]) -> np.ndarray:
+    """The cells as float64 [rows, columns]; TruthError naming the first cell that is not a finite number."""
+    def where(row: int, column: int) -> str:
+        return f"{path}: column {names[column]!r}, row {row + 1} (line {lines[row]}): {rows[row][column].strip()!r}"
+
+    def number(row: int, column: int) -> float:
+        try:
+            return float(rows[row][column])
+        except ValueError:
+            raise TruthError(f"{where(row, column)} is not a number") from None
+
+    try:
+        values = np.asarray(rows, dtype=np.float64)
+    except ValueError:
+        values = np.array([[number(row, column) for column in range(len(names))] for row in range(len(rows))])
+    bad = np.argwhere(~np.isfinite(values))
+    if bad.size:
+        raise TruthError(f"{where(int(bad[0][0]), int(bad[0][1]))} is not a finite number (a missing sample?)")
+    return values
 
 
 def _lateral_accel(truth: dict[str, np.ndarray]) -> np.ndarray:

@@ -345,7 +345,8 @@ def replay(input_path: str | Path, config: Config, *, output: str | Path | None 
            truth: str | Path | None = None, report: str | Path | None = None, plot: str | Path | None = None,
            progress: bool | None = None) -> ReplayResult:
     """INPUT log -> estimator -> optional output log, report JSON and plot. LogError if INPUT is unreadable,
-    OutputError (before anything runs) if an output is an input or cannot be written."""
+    OutputError (before anything runs) if an output is an input or cannot be written, TruthError (before the
+    replay) if the truth CSV is unusable."""
     input_path = Path(input_path)
     check_paths({"INPUT": input_path, "--truth": truth}, {"--output": output, "--report": report, "--plot": plot})
     try:
@@ -354,6 +355,7 @@ def replay(input_path: str | Path, config: Config, *, output: str | Path | None 
         raise LogError(f"{input_path}: cannot read log: {exc.strerror or exc}") from exc
     started = time.perf_counter()
     show = size > LONG_INPUT_BYTES if progress is None else progress
+    truth_data = metrics.load_truth(truth) if truth is not None else None  # a bad truth fails before the replay
     with _progress(show) as bar:
         task, advance = _stage(bar, f"reading {input_path.name}")
         frames = logio.read_log(input_path, expected_dlc=input_lengths(), progress=advance)
@@ -364,7 +366,6 @@ def replay(input_path: str | Path, config: Config, *, output: str | Path | None 
         check_inputs(result)
         if bar is not None:
             bar.update(task, total=1.0, completed=1.0)
-        truth_data = metrics.load_truth(truth) if truth is not None else None
         result.report = build_report(result, truth_data, str(output) if output is not None else None)
         write_outputs(result, input_path.name, output=output, report=None, plot=None, bar=bar)
     result.total_s = time.perf_counter() - started

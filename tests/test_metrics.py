@@ -235,3 +235,31 @@ def test_convergence_needs_the_error_to_stay_within_10_percent_for_a_second():
     report = metrics.evaluate(truth, _estimates(truth, cf=truth["cf_n_per_rad"] * (1 + rel)))
     (cf_start,) = [c for c in report["convergence"] if c["axle"] == "cf"]
     assert cf_start["after_event_s"] == pytest.approx(3.6 - report["excitation_start_s"], abs=1e-6)
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("", "truth CSV is empty"),
+    ("t,beta_deg,cf_n_per_rad,cr_n_per_rad\r\n", "header but no data row (line 2)"),
+    ("t,beta_deg,cf_n_per_rad,cr_n_per_rad\n0.0,0.1,5e4,4e4\n0.01,,5e4,4e4\n",
+     "column 'beta_deg', row 2 (line 3): '' is not a number"),
+    ("t,beta_deg,cf_n_per_rad,cr_n_per_rad\n0.0,0.1,5e4,4e4\n0.01,0.1,NaN,4e4\n",
+     "column 'cf_n_per_rad', row 2 (line 3): 'NaN' is not a finite number"),
+    ("t,beta_deg,cf_n_per_rad,cr_n_per_rad\n0.0,0.1,5e4,4e4\n0.01,0.1,5e4,4e4\n0.01,0.1,5e4,4e4\n",
+     "column 't', row 3 (line 4): time not increasing (0.01 after 0.01)"),
+    ("t,beta_deg,cf_n_per_rad,cr_n_per_rad\n0.0,0.1,5e4\n", "row 1 (line 2): 3 cells, the header has 4"),
+    ("t,beta_deg,cf_n_per_rad\n0.0,0.1,5e4\n", "lacks the column 'cr_n_per_rad'"),
+])
+def test_a_bad_truth_csv_is_one_truth_error_line(tmp_path, text, expected):
+    path = tmp_path / "truth.csv"
+    path.write_text(text)
+    with pytest.raises(metrics.TruthError) as caught:
+        metrics.load_truth(path)
+    message = str(caught.value)
+    assert "\n" not in message and message.startswith(f"{path}: ") and expected in message, message
+
+
+def test_a_truth_csv_that_is_not_utf8_names_the_line(tmp_path):
+    path = tmp_path / "truth.csv"
+    path.write_bytes(b"t,beta_deg,cf_n_per_rad,cr_n_per_rad\n0.0,0.1,5e4,4e4\n\xff\xfe\n")
+    with pytest.raises(metrics.TruthError, match=r"truth\.csv: line 3: truth CSV is not UTF-8 text"):
+        metrics.load_truth(path)

@@ -470,3 +470,46 @@ def test_a_frame_stamped_far_off_is_one_line_naming_it_not_a_memory_error(tmp_pa
     assert len(err) == 1 and f"jumped.log:{len(lines)}: the log's clock jumps" in err[0], proc.stderr
     assert "to 1000000000.000000 s" in err[0] and "fix the clock or split the log" in err[0]
     assert not out.exists()
+
+
+# ---------------------------------------------------------------- a bad --truth CSV: one line, exit 2
+
+def _bad_truth(tmp_path, kind):
+    """A truth CSV broken in one way (from the shipped lane_change_60 truth) and what its one line must name."""
+    lines = (DATA / "lane_change_60.truth.csv").read_bytes().decode().splitlines(keepends=True)
+    path = tmp_path / f"{kind.replace(' ', '_')}.truth.csv"
+    if kind == "header only":
+        path.write_text(lines[0])
+        return path, ["header but no data row", "line 2"]
+    if kind == "not utf-8":
+        path.write_bytes(lines[0].encode() + b"\xff\xfe\x00garbage\n")
+        return path, ["not UTF-8", "line 2"]
+    if kind == "empty":
+        path.write_bytes(b"")
+        return path, ["empty"]
+    cells = lines[50].split(",")
+    if kind == "time not increasing":
+        cells[0] = "0.0"
+        expected = ["column 't'", "row 50 (line 51)", "time not increasing"]
+    else:  # nan
+        cells[1] = "nan"
+        expected = ["column 'beta_deg'", "row 50 (line 51)", "'nan' is not a finite number"]
+    path.write_text("".join(lines[:50]) + ",".join(cells) + "".join(lines[51:]))
+    return path, expected
+
+
+TRUTH_KINDS = ["header only", "not utf-8", "time not increasing", "empty", "nan"]
+
+
+@pytest.mark.parametrize("kind", TRUTH_KINDS)
+def test_a_bad_truth_is_one_line_naming_file_and_place_exit_2(tmp_path, kind):
+    truth, expected = _bad_truth(tmp_path, kind)
+    out = tmp_path / "out.log"
+    proc = subprocess.run([sys.executable, "-m", "estimator", "replay", str(DATA / "lane_change_60.log"),
+                           "--truth", str(truth), "--output", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(truth) in lines[0], proc.stderr
+    for part in expected:
+        assert part in lines[0], lines[0]
+    assert not out.exists()  # refused before the replay writes anything

@@ -62,12 +62,13 @@ def _check_usage(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from estimator.errors import OutputError, SignalTableError
+    from estimator.metrics import TruthError
 
     _check_usage(args)
     cfg = load_config(args.config, args.mode)
     try:
         return _run(args, cfg)
-    except (SignalTableError, OutputError) as exc:  # bad usage: one line, exit 2
+    except (SignalTableError, TruthError, OutputError) as exc:  # bad usage: one line, exit 2
         print(f"estimator: error: {exc}", file=sys.stderr)
         return 2
 
