@@ -580,6 +580,7 @@ def robust_update(params, inputs, state, outputs):
                       learn, dt)
     else:
         x[X_YAW_RATE] = gyro - x[X_GYRO_BIAS]
+        _start_grip(params, mem, lat_accel, inputs[IN.LONG_ACCEL])
     _remember_inputs(mem, vx, delta, lat_accel, inputs[IN.LONG_ACCEL], yaw_moment,
                      fy_front if front_source == _HUBS else NO_FORCE, fy_rear if rear_source == _HUBS else NO_FORCE)
     _write_outputs(params, mem, outputs, front_source, rear_source, True)
@@ -619,6 +620,17 @@ def _track_grip(params, mem, lat_accel, long_accel, dt):
         (math.hypot(lat_accel, long_accel) - mem[_ST_PLANAR_ACCEL])
     shown = mem[_ST_PLANAR_ACCEL] / params[P.GRAVITY]
     mem[_ST_GRIP_USED] = max(shown, mem[_ST_GRIP_USED] * math.exp(-dt / GRIP_MEMORY))
+
+
+@njit(cache=True)
+def _start_grip(params, mem, lat_accel, long_accel):
+    """The first cycle: the low-passed horizontal acceleration starts at this sample, not at 0.
+
+    Started at 0, the car would show no grip for the first ~0.2 s; a cold start in a corner then met a tire
+    model free to peak below the car's a_y, saturated it, and the kinematics ran beta away (docs/estimator-design.md,
+    session 14)."""
+    mem[_ST_PLANAR_ACCEL] = math.hypot(lat_accel, long_accel)
+    mem[_ST_GRIP_USED] = max(mem[_ST_GRIP_USED], mem[_ST_PLANAR_ACCEL] / params[P.GRAVITY])
 
 
 @njit(cache=True)

@@ -237,6 +237,8 @@ class RobustReference:
                           learn and sources[REAR] != HELD, dt)
         else:
             self.x[GAMMA] = gyro - self.x[BIAS]
+            self.planar_accel = math.hypot(ay, inputs[IN.LONG_ACCEL])  # the low-pass starts at its first sample
+            self.grip = max(self.grip, self.planar_accel / p[P.GRAVITY])
         self.prev = now
         self.prev_hubs = [fy[axle] if sources[axle] == HUBS else None for axle in (FRONT, REAR)]
         return self._outputs(out, sources, True)
