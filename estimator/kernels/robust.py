@@ -89,7 +89,11 @@ _ST_LIMIT_NIS = _ST_GRIP_USED + 1  # [-] windowed (nu^2 - H P H^T) / R of the ro
 _ST_LIMIT_SCALE = _ST_LIMIT_NIS + 1  # [-] lambda of the inflation 1 + lambda (u / u_0)^4, matched to that ratio
 _ST_LOAD_FACTOR_FRONT = _ST_LIMIT_SCALE + 1  # [-] (F_z,axle / F_z,axle,static)^p of this cycle: C's load factor
 _ST_LOAD_FACTOR_REAR = _ST_LOAD_FACTOR_FRONT + 1  # [-]
-_ST_END = _ST_LOAD_FACTOR_REAR + 1
+# [-] the weights sum(k (1 - k)^i) the three online noise estimates have seen: 0 at reset, -> 1 once the window is full
+_ST_LAT_NOISE_WEIGHT = _ST_LOAD_FACTOR_REAR + 1
+_ST_FRONT_NOISE_WEIGHT = _ST_LAT_NOISE_WEIGHT + 1
+_ST_REAR_NOISE_WEIGHT = _ST_FRONT_NOISE_WEIGHT + 1
+_ST_END = _ST_REAR_NOISE_WEIGHT + 1
 # scratch (contents do not matter between cycles)
 _W_A = _ST_END  # [N_X * (N_X + 1)] matrix to triangularise
 _W_SYX = _W_A + N_X * (N_X + 1)  # [N_X] divided differences of one scalar g (48)
@@ -498,11 +502,11 @@ def _axle_sources(params, inputs, outputs):
 @njit(cache=True)
 def _track_sensor_noises(mem, lat_accel, fy_front, fy_rear, front_source, rear_source, dt):
     """The IMU a_y's and the summed hub forces' noise, from their own first differences (var(diff) = 2 sigma^2)."""
-    _track_noise(mem, _ST_LAT_NOISE_VAR, lat_accel - mem[_ST_PREV_LAT_ACCEL], dt)
+    _track_noise(mem, _ST_LAT_NOISE_VAR, _ST_LAT_NOISE_WEIGHT, lat_accel - mem[_ST_PREV_LAT_ACCEL], dt)
     if front_source == _HUBS and mem[_ST_PREV_FRONT_HUBS] != NO_FORCE:
-        _track_noise(mem, _ST_FRONT_NOISE_VAR, fy_front - mem[_ST_PREV_FRONT_HUBS], dt)
+        _track_noise(mem, _ST_FRONT_NOISE_VAR, _ST_FRONT_NOISE_WEIGHT, fy_front - mem[_ST_PREV_FRONT_HUBS], dt)
     if rear_source == _HUBS and mem[_ST_PREV_REAR_HUBS] != NO_FORCE:
-        _track_noise(mem, _ST_REAR_NOISE_VAR, fy_rear - mem[_ST_PREV_REAR_HUBS], dt)
+        _track_noise(mem, _ST_REAR_NOISE_VAR, _ST_REAR_NOISE_WEIGHT, fy_rear - mem[_ST_PREV_REAR_HUBS], dt)
 
 
 @njit(cache=True)
@@ -608,9 +612,15 @@ def _in_transient(params, x, lat_accel, vx):
 
 
 @njit(cache=True)
-def _track_noise(mem, slot, step, dt):
-    """One step of a first-difference noise-variance estimate: var <- var + k (step^2 / 2 - var)."""
-    mem[slot] += min(dt / NOISE_WINDOW, 1.0) * (0.5 * step * step - mem[slot])
+def _track_noise(mem, slot, weight_slot, step, dt):
+    """One step of a first-difference noise-variance estimate, var <- var + (k / w) (step^2 / 2 - var), with w
+    the weight the window has seen (w <- w + k (1 - w)): the exponential window without its start-up bias, so
+    the first samples give the sensor's noise instead of the configured one (a first-difference mean until the
+    window is full; started at the configured noise, a cold start trusted a noisy sensor ~25x too much for
+    ~2 s: docs/estimator-design.md, session 14)."""
+    gain = min(dt / NOISE_WINDOW, 1.0)
+    mem[weight_slot] += gain * (1.0 - mem[weight_slot])
+    mem[slot] += gain / mem[weight_slot] * (0.5 * step * step - mem[slot])
 
 
 @njit(cache=True)

@@ -105,6 +105,7 @@ class RobustReference:
         self.fx_front = 0.0
         self.lat_noise_var = p[P.ROBUST_R_LAT_ACCEL] ** 2  # online a_y noise variance
         self.force_noise_var = np.zeros(2)  # online summed hub force noise variance per axle
+        self.noise_weight = np.zeros(3)  # the weight each noise window has seen (a_y, front, rear), -> 1
         self.nis = 1.0
         self.planar_accel = 0.0  # [m/s^2] low-passed sqrt(a_x^2 + a_y^2)
         self.grip = 0.0  # [-] the friction the car has shown: decaying max of planar_accel / g
@@ -215,9 +216,9 @@ class RobustReference:
         fy = np.array([inputs[IN.FY_FL] + inputs[IN.FY_FR], inputs[IN.FY_RL] + inputs[IN.FY_RR]])  # wheel frame
         now = dict(vx=vx, delta=delta, ay=ay, ax=inputs[IN.LONG_ACCEL], yaw_moment=out[OUT.YAW_MOMENT])
         if self.prev is not None:
-            # white noise: var(first difference) = 2 sigma^2, tracked with a 2 s time constant
-            k_noise = min(dt / NOISE_WINDOW, 1.0)
-            self.lat_noise_var += k_noise * (0.5 * (ay - self.prev["ay"]) ** 2 - self.lat_noise_var)
+            # white noise: var(first difference) = 2 sigma^2, tracked with a 2 s time constant, without the
+            # window's start-up bias (gain k / w, w the weight seen so far)
+            self.lat_noise_var = self._tracked(self.lat_noise_var, 0, ay - self.prev["ay"], dt)
             # shown friction: low-passed planar acceleration / g, held as a max that decays with 20 s
             self.planar_accel += min(dt / PLANAR_ACCEL_WINDOW, 1.0) * (
                 math.hypot(ay, inputs[IN.LONG_ACCEL]) - self.planar_accel)
@@ -225,7 +226,7 @@ class RobustReference:
             for axle in (FRONT, REAR):  # hub noise only between two cycles that both used the hubs
                 if sources[axle] == HUBS and self.prev_hubs[axle] is not None:
                     step = fy[axle] - self.prev_hubs[axle]
-                    self.force_noise_var[axle] += k_noise * (0.5 * step ** 2 - self.force_noise_var[axle])
+                    self.force_noise_var[axle] = self._tracked(self.force_noise_var[axle], 1 + axle, step, dt)
             mid = {key: 0.5 * (self.prev[key] + now[key]) for key in now}
             # F_x of this cycle (observer (22)), not midpoint
             mid.update(fx_front=self.fx_front, fx_rear=out[OUT.FX_RL] + out[OUT.FX_RR])
@@ -242,6 +243,12 @@ class RobustReference:
         self.prev = now
         self.prev_hubs = [fy[axle] if sources[axle] == HUBS else None for axle in (FRONT, REAR)]
         return self._outputs(out, sources, True)
+
+    def _tracked(self, variance, window, step, dt):
+        """The noise variance after one first difference step, window 0 / 1 / 2 = a_y / front / rear."""
+        gain = min(dt / NOISE_WINDOW, 1.0)
+        self.noise_weight[window] += gain * (1.0 - self.noise_weight[window])
+        return variance + gain / self.noise_weight[window] * (0.5 * step ** 2 - variance)
 
     def _predict(self, u, dt):
         p = self.p
