@@ -133,7 +133,7 @@ class ColdStart:
     warm: dict  # the same of the whole run's estimates from that instant on
 
 
-def _write_rows_from(table_path, t_start: float, out_path: Path) -> None:
+def write_rows_from(table_path, t_start: float, out_path: Path) -> None:
     """A copy of the gzip CSV table_path with only its rows at t_s >= t_start [s]: a log that begins mid-run."""
     with gzip.open(table_path, "rt", newline="") as src, gzip.open(out_path, "wt", newline="") as dst:
         reader, writer = csv.reader(src), csv.writer(dst)
@@ -165,7 +165,7 @@ def cold_starts(comp: Computation, config_path=CONFIG, maps=(("hubs", MAP_HUBS),
         for offset in offsets_s:
             t_start = float(comp.t[0]) + offset
             sliced = Path(tmp) / f"from_{offset:g}s.csv.gz"
-            _write_rows_from(comp.table_path, t_start, sliced)
+            write_rows_from(comp.table_path, t_start, sliced)
             for key, map_path in maps:
                 cold = signals.replay_table(sliced, map_path, cfg, truth_column=TRUTH)
                 warm = metrics.real_data_metrics(_from(comp.method(key).estimates, t_start), comp.t, truth_rad,
@@ -199,10 +199,10 @@ def _cold_start_lines(starts: list[ColdStart]) -> list[str]:
                           "warm RMSE", "warm > 8", "warm max", "warm valid", "warm ≤ 3σ"],
                          cold_start_rows(starts)),
         "",
-        "A cold start inside a limit corner costs the most: the stiffness starts at the config's",
-        "`stiffness_init_n_per_rad` for both axles, and until the corner ends the filter explains the rear",
-        "force by too much slip rather than by a stiffer rear tire (β overshoots the truth by up to a factor of",
-        "2.4 for the first 2–3 s), with BETA_VALID = 0 and a std of about 2° while it does.",
+        "What a cold start still costs is mostly the stiffness: it starts at the config's",
+        "`stiffness_init_n_per_rad` for both axles, and until a corner has shown the tires the filter splits",
+        "the measured forces between β and C by its priors (BETA_STD says how far to trust it). A cold start",
+        "at every second of the first 20 s is asserted never worse than β = 0 (tests/test_real_data.py).",
         "The daemon starts cold only once: it saves the learned C_f, C_r with their variances and starts from",
         "them after a restart (`estimator/persistence.py`).",
         "",

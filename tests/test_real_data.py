@@ -5,11 +5,13 @@ The limits are what the estimator must never lose again (the issues' targets are
 with what is still missing): better than publishing beta = 0 in every |a_y| band and than the data authors'
 fixed linear KF overall, the issue targets it meets, C off its clamps, and valid most of the time.
 """
+import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from estimator import config, signals
+from estimator import config, realdata, signals
 
 REAL = Path(__file__).resolve().parent / "data" / "real"
 TABLE = REAL / "stanford_dev.csv.gz"
@@ -69,3 +71,34 @@ def test_real_run(car, map_name):
 def test_required_hubs_on_a_car_without_them_hold_everything_invalid(car):
     report = replay("stanford_map_nohubs.toml", car.with_values("estimator", hub_force_sensors="required"))
     assert report["beta"]["valid_fraction"] == 0.0
+
+
+COLD_START_OFFSETS_S = tuple(range(1, 21))  # [s] every second of the run's first 20 s: a log may begin anywhere
+# share of the valid samples within 3 BETA_STD from a cold start: below the 99 % the run from its start is held to
+# (test_real_run), as a cold start mid-corner has seen nothing of the car (98.7-99.6 % when first asserted)
+COLD_START_WITHIN_3STD = 0.98
+
+
+@pytest.mark.parametrize("map_name", ["stanford_map.toml", "stanford_map_nohubs.toml"],
+                         ids=["virtual-hub-forces", "no-hub-sensors"])
+def test_a_cold_start_anywhere_in_the_first_20_s_is_never_worse_than_beta_zero(car, map_name, tmp_path):
+    """Issue 10 item 3, "never worse than beta = 0", for a log that begins mid-run (in a corner, braking): the
+    run from each second of its first 20 s, cold, against publishing 0 over the same samples, overall, at |a_y|
+    > 8 and in max |e|; and valid samples within 3 BETA_STD. (A cold start at 3 s once ran beta away to 946 deg.)"""
+    cols = signals.read_table(TABLE, ["t_s", "beta_true_rad", "ay_mps2"]).columns
+    t, truth_deg, ay = cols["t_s"], np.degrees(cols["beta_true_rad"]), cols["ay_mps2"]
+    failures = []
+    for offset in COLD_START_OFFSETS_S:
+        start = float(t[0]) + offset
+        sliced = tmp_path / f"from_{offset}s.csv.gz"
+        realdata.write_rows_from(TABLE, start, sliced)
+        report = signals.replay_table(sliced, REAL / map_name, car, truth_column="beta_true_rad").report["real_data"]
+        zero = truth_deg[t >= start - 1e-9]  # the error of beta = 0
+        limit = (math.sqrt(np.mean(zero ** 2)), math.sqrt(np.mean(zero[np.abs(ay[t >= start - 1e-9]) > 8.0] ** 2)),
+                 float(np.max(np.abs(zero))))
+        beta = report["beta"]
+        got = (beta["rmse_deg"], report["beta_bands_lat_accel_mps2"][">8"]["rmse_deg"], beta["max_abs_deg"])
+        if not all(g < z for g, z in zip(got, limit)) or beta["within_3std_of_valid"] < COLD_START_WITHIN_3STD:
+            failures.append(f"from {offset} s: RMSE, > 8, max {got} against beta = 0's {tuple(round(z, 3) for z in limit)}, "
+                            f"within 3 std {beta['within_3std_of_valid']}")
+    assert not failures, "\n".join(failures)
