@@ -347,7 +347,6 @@ def robust_reset(params, state):
     mem[_ST_SINCE_EXCITATION] = 1.0e9
     mem[_ST_FZ_FRONT] = AXLE_LOAD_FLOOR
     mem[_ST_FZ_REAR] = AXLE_LOAD_FLOOR
-    mem[_ST_LAT_NOISE_VAR] = params[P.ROBUST_R_LAT_ACCEL] ** 2
     mem[_ST_NIS] = 1.0
     mem[_ST_LIMIT_NIS] = 1.0
     mem[_ST_LIMIT_SCALE] = 1.0

@@ -103,7 +103,7 @@ class RobustReference:
         self.load_factor = np.ones(2)  # (F_z,axle / F_z,axle,static)^p per axle
         self.delta = 0.0  # this cycle's road-wheel angle and front F_x, for the a_y observation
         self.fx_front = 0.0
-        self.lat_noise_var = p[P.ROBUST_R_LAT_ACCEL] ** 2  # online a_y noise variance
+        self.lat_noise_var = 0.0  # online a_y noise variance (its first step sets it: gain k / w = 1)
         self.force_noise_var = np.zeros(2)  # online summed hub force noise variance per axle
         self.noise_weight = np.zeros(3)  # the weight each noise window has seen (a_y, front, rear), -> 1
         self.nis = 1.0
