@@ -67,6 +67,7 @@ class Computation:
     rows: int
     t: np.ndarray
     truth_deg: np.ndarray
+    lat_accel: np.ndarray  # [m/s^2] the measured a_y per row (the bands' column)
     methods: list[Method] = field(default_factory=list)
 
     def method(self, key: str) -> Method:
@@ -103,7 +104,7 @@ def compute(table_path=TABLE, config_path=CONFIG, map_hubs=MAP_HUBS, map_nohubs=
     table = signals.read_table(table_path, [*KF_COLUMNS, TRUTH])
     cols = table.columns
     t, truth = cols["t_s"], cols[TRUTH]
-    comp = Computation(str(table_path), table.rows, t, np.degrees(truth))
+    comp = Computation(str(table_path), table.rows, t, np.degrees(truth), cols["ay_mps2"])
     comp.methods.append(_project(table_path, map_hubs, cfg, "hubs", "this project, default mode, virtual hubs"))
     comp.methods.append(_project(table_path, map_nohubs, cfg, "nohubs", "this project, default mode, no hubs"))
 
@@ -158,8 +159,7 @@ def cold_starts(comp: Computation, config_path=CONFIG, maps=(("hubs", MAP_HUBS),
     from estimator import config, metrics, signals
 
     cfg = config.load(config_path)
-    table = signals.read_table(comp.table_path, ["ay_mps2"])
-    truth_rad, lat_accel = np.radians(comp.truth_deg), table.columns["ay_mps2"]
+    truth_rad = np.radians(comp.truth_deg)
     starts = []
     with tempfile.TemporaryDirectory() as tmp:
         for offset in offsets_s:
@@ -169,7 +169,7 @@ def cold_starts(comp: Computation, config_path=CONFIG, maps=(("hubs", MAP_HUBS),
             for key, map_path in maps:
                 cold = signals.replay_table(sliced, map_path, cfg, truth_column=TRUTH)
                 warm = metrics.real_data_metrics(_from(comp.method(key).estimates, t_start), comp.t, truth_rad,
-                                                 lat_accel)
+                                                 comp.lat_accel)
                 starts.append(ColdStart(key, offset, cold.report["real_data"], warm))
     return starts
 
